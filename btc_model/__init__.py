@@ -1,0 +1,1 @@
+"""BtcDet detector (torch): sparse engine, occupancy network, backbone, heads, training, evaluation."""

@@ -1,0 +1,341 @@
+"""KITTI 3D-object files: velodyne scans, label_2, calib, ImageSets, image size; difficulty; FOV mask.
+
+Frames and box conventions are written down in docs/conventions.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+# Classes that may appear in a KITTI label file (DontCare included).
+KITTI_LABEL_CLASSES = (
+    "Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare",
+)
+# Used when image_2 is absent: the most common KITTI image size (width, height).
+DEFAULT_IMAGE_SIZE = (1242, 375)
+
+# KITTI devkit thresholds per difficulty (easy, moderate, hard).
+MIN_HEIGHT = (40.0, 25.0, 25.0)
+MAX_OCCLUSION = (0, 1, 2)
+MAX_TRUNCATION = (0.15, 0.3, 0.5)
+DIFFICULTY_NAMES = ("easy", "moderate", "hard")
+UNKNOWN_DIFFICULTY = -1
+
+
+# ----------------------------------------------------------------------------------------------
+# velodyne
+def read_velodyne(path: str | Path, allow_empty: bool = False) -> np.ndarray:
+    """Read a KITTI velodyne (or velodyne_reduced) scan as float32 (N, 4): x, y, z, reflectance."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "velodyne file not found")
+    size = path.stat().st_size
+    if size % 16:
+        raise InputError(path, f"size {size} bytes is not a multiple of 16 (float32 x 4 per point): corrupt scan")
+    points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    if len(points) == 0 and not allow_empty:
+        raise InputError(path, "empty point cloud")
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise InputError(path, f"{int(bad.sum())} points with NaN/inf values (first at point index {first})")
+    return points
+
+
+def write_velodyne(path: str | Path, points: np.ndarray) -> None:
+    points = np.ascontiguousarray(points, dtype="<f4")
+    if points.ndim != 2 or points.shape[1] != 4:
+        raise ValueError(f"points must be (N, 4), got {points.shape}")
+    _atomic_write_bytes(Path(path), points.tobytes())
+
+
+# ----------------------------------------------------------------------------------------------
+# calib
+@dataclass(frozen=True)
+class Calib:
+    """Camera-2 projection P2 (3x4), rectification R0_rect (3x3), LiDAR-to-camera Tr_velo_to_cam (3x4)."""
+
+    P2: np.ndarray
+    R0_rect: np.ndarray
+    Tr_velo_to_cam: np.ndarray
+
+    @property
+    def velo_to_rect(self) -> np.ndarray:
+        """4x4 homogeneous transform LiDAR -> rectified camera."""
+        m = np.eye(4)
+        m[:3, :4] = self.R0_rect @ self.Tr_velo_to_cam
+        return m
+
+    def lidar_to_rect(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)[:, :3]
+        m = self.velo_to_rect
+        return pts @ m[:3, :3].T + m[:3, 3]
+
+    def rect_to_lidar(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)[:, :3]
+        m = np.linalg.inv(self.velo_to_rect)
+        return pts @ m[:3, :3].T + m[:3, 3]
+
+    def rect_to_image(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project rectified-camera points; returns pixel (u, v) (N, 2) and depth (N,)."""
+        pts = np.asarray(points, dtype=np.float64)[:, :3]
+        proj = pts @ self.P2[:, :3].T + self.P2[:, 3]
+        depth = proj[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = proj[:, :2] / depth[:, None]
+        return uv, depth
+
+    def lidar_to_image(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.rect_to_image(self.lidar_to_rect(points))
+
+
+_CALIB_KEYS = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+
+
+def read_calib(path: str | Path) -> Calib:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "calib file not found")
+    values: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        if not sep:
+            raise InputError(path, f"expected 'KEY: values', got {line[:40]!r}", lineno)
+        key = key.strip()
+        if key not in _CALIB_KEYS:
+            continue
+        try:
+            nums = np.array([float(v) for v in rest.split()], dtype=np.float64)
+        except ValueError:
+            raise InputError(path, f"non-numeric value in {key}", lineno) from None
+        shape = _CALIB_KEYS[key]
+        if nums.size != shape[0] * shape[1]:
+            raise InputError(path, f"{key} has {nums.size} values, expected {shape[0] * shape[1]}", lineno)
+        if not np.isfinite(nums).all():
+            raise InputError(path, f"{key} contains NaN/inf", lineno)
+        values[key] = nums.reshape(shape)
+    missing = [k for k in _CALIB_KEYS if k not in values]
+    if missing:
+        raise InputError(path, f"missing calib key(s): {', '.join(missing)}")
+    return Calib(values["P2"], values["R0_rect"], values["Tr_velo_to_cam"])
+
+
+def write_calib(path: str | Path, calib: Calib) -> None:
+    """Write a calib file with P0..P3 (P0, P1, P3 copied from P2), R0_rect, Tr_velo_to_cam, Tr_imu_to_velo."""
+    def fmt(m: np.ndarray) -> str:
+        return " ".join(f"{v:.12e}" for v in np.asarray(m, dtype=np.float64).ravel())
+
+    lines = [f"P{i}: {fmt(calib.P2)}" for i in range(4)]
+    lines.append(f"R0_rect: {fmt(calib.R0_rect)}")
+    lines.append(f"Tr_velo_to_cam: {fmt(calib.Tr_velo_to_cam)}")
+    lines.append(f"Tr_imu_to_velo: {fmt(np.eye(4)[:3])}")
+    _atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
+
+
+# ----------------------------------------------------------------------------------------------
+# labels
+@dataclass
+class Labels:
+    """The objects of one label_2 file, as columns. `score` is None for ground truth (15 fields)."""
+
+    names: list[str]
+    truncated: np.ndarray  # (N,) float
+    occluded: np.ndarray  # (N,) int: 0 visible, 1 partly, 2 largely occluded, 3 unknown
+    alpha: np.ndarray  # (N,) observation angle, radians
+    bbox: np.ndarray  # (N, 4) left, top, right, bottom in pixels
+    dimensions: np.ndarray  # (N, 3) h, w, l in metres (file order)
+    location: np.ndarray  # (N, 3) bottom centre x, y, z in the rectified camera frame
+    rotation_y: np.ndarray  # (N,) radians, around camera y
+    score: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def empty(cls, with_score: bool = False) -> "Labels":
+        return cls([], np.zeros(0), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4)), np.zeros((0, 3)),
+                   np.zeros((0, 3)), np.zeros(0), np.zeros(0) if with_score else None)
+
+    def select(self, index: np.ndarray) -> "Labels":
+        index = np.asarray(index)
+        if index.dtype == bool:
+            index = np.flatnonzero(index)
+        return Labels(
+            [self.names[i] for i in index], self.truncated[index], self.occluded[index], self.alpha[index],
+            self.bbox[index], self.dimensions[index], self.location[index], self.rotation_y[index],
+            None if self.score is None else self.score[index],
+        )
+
+
+def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
+               with_score: bool | None = None) -> Labels:
+    """Parse a label_2 file strictly: 15 fields (ground truth) or 16 (with score).
+
+    with_score: True requires 16 fields, False requires 15, None accepts either (consistently per file).
+    An unknown class name is an error naming the file and line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "label file not found")
+    rows: list[list[str]] = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        expected = {True: (16,), False: (15,), None: (15, 16)}[with_score]
+        if len(fields) not in expected:
+            want = " or ".join(str(e) for e in expected)
+            raise InputError(path, f"{len(fields)} fields, expected {want}", lineno)
+        if rows and len(fields) != len(rows[0][1]):
+            raise InputError(path, f"{len(fields)} fields, but earlier lines have {len(rows[0][1])}", lineno)
+        if fields[0] not in classes:
+            raise InputError(path, f"unknown class {fields[0]!r} (known: {', '.join(classes)})", lineno)
+        try:
+            nums = [float(v) for v in fields[1:]]
+        except ValueError:
+            raise InputError(path, "non-numeric field", lineno) from None
+        if not all(math.isfinite(v) for v in nums):
+            raise InputError(path, "NaN/inf field", lineno)
+        rows.append([lineno, fields])
+    if not rows:
+        return Labels.empty(with_score=bool(with_score))
+    names = [r[1][0] for r in rows]
+    table = np.array([[float(v) for v in r[1][1:]] for r in rows], dtype=np.float64)
+    return Labels(
+        names=names,
+        truncated=table[:, 0],
+        occluded=table[:, 1].astype(np.int64),
+        alpha=table[:, 2],
+        bbox=table[:, 3:7],
+        dimensions=table[:, 7:10],
+        location=table[:, 10:13],
+        rotation_y=table[:, 13],
+        score=table[:, 14] if table.shape[1] == 15 else None,
+    )
+
+
+def format_label(labels: Labels) -> str:
+    """KITTI text: 2 decimals like the official files; scores with 6 so rankings survive."""
+    out = []
+    for i, name in enumerate(labels.names):
+        head = f"{name} {labels.truncated[i]:.2f} {int(labels.occluded[i])} {labels.alpha[i]:.2f}"
+        body = " ".join(f"{v:.2f}" for v in np.concatenate(
+            [labels.bbox[i], labels.dimensions[i], labels.location[i], [labels.rotation_y[i]]]))
+        line = f"{head} {body}"
+        if labels.score is not None:
+            line += f" {labels.score[i]:.6f}"
+        out.append(line)
+    return "".join(line + "\n" for line in out)
+
+
+def write_label(path: str | Path, labels: Labels) -> None:
+    _atomic_write_bytes(Path(path), format_label(labels).encode())
+
+
+# ----------------------------------------------------------------------------------------------
+# ImageSets, images
+def read_image_set(path: str | Path) -> list[str]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "ImageSets file not found")
+    ids = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        token = line.strip()
+        if not token:
+            continue
+        if not token.isdigit():
+            raise InputError(path, f"frame id {token!r} is not a number", lineno)
+        ids.append(token)
+    return ids
+
+
+def png_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) from a PNG's IHDR chunk, without an image library."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise InputError(path, "not a PNG file")
+    width, height = struct.unpack(">II", head[16:24])
+    return int(width), int(height)
+
+
+# ----------------------------------------------------------------------------------------------
+# difficulty, FOV
+def difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarray) -> np.ndarray:
+    """Per-object KITTI difficulty: 0 easy, 1 moderate, 2 hard, -1 unknown (hardest level it satisfies).
+
+    An object belongs to difficulty d when its 2D height >= MIN_HEIGHT[d], occlusion <= MAX_OCCLUSION[d]
+    and truncation <= MAX_TRUNCATION[d], the devkit's inclusion test (it ignores height < MIN_HEIGHT).
+    """
+    height = np.asarray(bbox, dtype=np.float64).reshape(-1, 4)
+    height = height[:, 3] - height[:, 1]
+    occluded = np.asarray(occluded)
+    truncated = np.asarray(truncated, dtype=np.float64)
+    level = np.full(len(height), UNKNOWN_DIFFICULTY, dtype=np.int8)
+    for d in (2, 1, 0):
+        ok = (height >= MIN_HEIGHT[d]) & (occluded <= MAX_OCCLUSION[d]) & (truncated <= MAX_TRUNCATION[d])
+        level[ok] = d
+    return level
+
+
+def fov_mask(points: np.ndarray, calib: Calib, image_size: tuple[int, int]) -> np.ndarray:
+    """Points in front of the camera (depth > 0) whose projection falls inside image_2 (width, height)."""
+    uv, depth = calib.lidar_to_image(points)
+    width, height = image_size
+    with np.errstate(invalid="ignore"):
+        return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+
+
+# ----------------------------------------------------------------------------------------------
+# dataset layout
+@dataclass(frozen=True)
+class KittiLayout:
+    """Paths of a KITTI object dataset: ROOT/ImageSets/{split}.txt and ROOT/{training|testing}/..."""
+
+    root: Path
+    subset: str = "training"
+    velodyne_dir: str = "velodyne"  # or "velodyne_reduced"
+
+    def image_set(self, split: str) -> Path:
+        return self.root / "ImageSets" / f"{split}.txt"
+
+    def velodyne(self, frame_id: str) -> Path:
+        return self.root / self.subset / self.velodyne_dir / f"{frame_id}.bin"
+
+    def label(self, frame_id: str) -> Path:
+        return self.root / self.subset / "label_2" / f"{frame_id}.txt"
+
+    def calib(self, frame_id: str) -> Path:
+        return self.root / self.subset / "calib" / f"{frame_id}.txt"
+
+    def image(self, frame_id: str) -> Path:
+        return self.root / self.subset / "image_2" / f"{frame_id}.png"
+
+    def image_size(self, frame_id: str) -> tuple[int, int]:
+        path = self.image(frame_id)
+        return png_size(path) if path.is_file() else DEFAULT_IMAGE_SIZE
+
+
+# ----------------------------------------------------------------------------------------------
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write to a temp file in the same directory, then rename: readers never see a partial file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
