@@ -14,3 +14,7 @@ class InputError(ValueError):
         self.reason = message
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):
+        # Rebuild from the parts, so the error survives the trip back from a worker process.
+        return (type(self), (self.path, self.reason, self.line))

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 
 from btc_prep.errors import InputError
+from btc_prep.gtdb import GtdbConfig, build_gtdb
 
 
 class _Group(click.Group):
@@ -24,6 +26,37 @@ class _Group(click.Group):
 @click.version_option(package_name="btcdet")
 def main() -> None:
     """BtcDet data preparation: synth, build-gtdb, assemble-shapes, bake-labels, recover-shapes."""
+
+
+@main.command("build-gtdb")
+@click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="KITTI-layout root holding ImageSets/ and training/.")
+@click.option("--split", default="train", show_default=True, help="ImageSets/<split>.txt to read.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Directory for frames_<split>.parquet and objects_<split>.parquet.")
+@click.option("--classes", default=None, help="Comma-separated label classes to keep (default: all but DontCare).")
+@click.option("--mirror-classes", default="Car,Cyclist", show_default=True,
+              help="Classes whose points are mirrored across the box's mid-plane.")
+@click.option("--mirror-tolerance", default=0.05, show_default=True, type=float,
+              help="Mirrored points closer than this (m) to an observed point are dropped.")
+@click.option("--velodyne-dir", default="velodyne", show_default=True,
+              type=click.Choice(["velodyne", "velodyne_reduced"]))
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
+def build_gtdb_cmd(data_root, split, out_dir, classes, mirror_classes, mirror_tolerance, velodyne_dir, workers):
+    """Build the ground-truth object database (Parquet) of one split."""
+    defaults = GtdbConfig()
+    config = GtdbConfig(
+        classes=_csv(classes) if classes else defaults.classes,
+        mirror_classes=_csv(mirror_classes),
+        mirror_tolerance=mirror_tolerance,
+        velodyne_dir=velodyne_dir,
+    )
+    summary = build_gtdb(data_root, split, out_dir, config, workers=workers, progress=True)
+    click.echo(summary.format())
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
 if __name__ == "__main__":

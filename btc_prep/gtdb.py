@@ -1,0 +1,242 @@
+"""build-gtdb: the frames table and the ground-truth objects table (canonical points, mirrors).
+
+Schema and units: docs/data_formats.md. One row per frame in frames_{split}.parquet, one row per
+non-DontCare object in objects_{split}.parquet, both sorted by frame id (then object index).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from .errors import InputError
+from .geometry import camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical
+from .kitti import KITTI_LABEL_CLASSES, KittiLayout, difficulty, fov_mask, read_calib, read_image_set, \
+    read_label, read_velodyne
+from .parquet_io import list_column, read_table, row_list, with_metadata, write_table_atomic
+
+GTDB_SCHEMA = "btcdet.gtdb/1"
+
+
+@dataclass(frozen=True)
+class GtdbConfig:
+    """What goes into the objects table.
+
+    classes: label classes kept (DontCare is never kept).
+    mirror_classes: classes whose points are reflected across the box's longitudinal vertical mid-plane
+        (cars and cyclists are left-right symmetric; pedestrians are not, paper Sec. 3.1).
+    mirror_tolerance: a reflected point closer than this (m) to an observed point is a duplicate and dropped;
+        0.05 m is about half the spacing of neighbouring returns on a car at 10 m.
+    velodyne_dir: "velodyne" or "velodyne_reduced".
+    """
+
+    classes: tuple[str, ...] = tuple(c for c in KITTI_LABEL_CLASSES if c != "DontCare")
+    mirror_classes: tuple[str, ...] = ("Car", "Cyclist")
+    mirror_tolerance: float = 0.05
+    velodyne_dir: str = "velodyne"
+
+    def __post_init__(self):
+        unknown = [c for c in self.classes if c not in KITTI_LABEL_CLASSES or c == "DontCare"]
+        if unknown:
+            raise ValueError(f"unknown or excluded class(es) in GtdbConfig.classes: {unknown}")
+
+
+@dataclass
+class GtdbSummary:
+    split: str
+    frames: int
+    objects_per_class: dict[str, int]
+    objects_without_points: int
+    total_points: int
+    frames_path: Path
+    objects_path: Path
+    per_class_points: dict[str, int] = field(default_factory=dict)
+
+    def format(self) -> str:
+        lines = [f"split {self.split}: {self.frames} frames, {self.total_points} points",
+                 f"{'class':<16}{'objects':>8}{'points in boxes':>18}"]
+        for name in sorted(self.objects_per_class):
+            lines.append(f"{name:<16}{self.objects_per_class[name]:>8}{self.per_class_points.get(name, 0):>18}")
+        lines.append(f"objects with 0 points: {self.objects_without_points}")
+        lines.append(f"wrote {self.frames_path} and {self.objects_path}")
+        return "\n".join(lines)
+
+
+@dataclass
+class _FrameResult:
+    frame: dict
+    objects: dict  # column name -> list of per-object values
+    points: list[np.ndarray]
+    mirrored: list[np.ndarray]
+
+
+_OBJECT_SCALARS = ("frame_id", "object_index", "class", "truncated", "occluded", "alpha",
+                   "bbox_left", "bbox_top", "bbox_right", "bbox_bottom", "dim_h", "dim_w", "dim_l",
+                   "loc_x", "loc_y", "loc_z", "rotation_y",
+                   "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw",
+                   "difficulty", "num_points", "num_mirrored")
+
+
+def _process_frame(layout: KittiLayout, frame_id: str, config: GtdbConfig) -> _FrameResult:
+    calib = read_calib(layout.calib(frame_id))
+    points = read_velodyne(layout.velodyne(frame_id))
+    labels = read_label(layout.label(frame_id), with_score=False)
+    image_size = layout.image_size(frame_id)
+
+    keep = np.array([name in config.classes for name in labels.names], dtype=bool)
+    object_index = np.flatnonzero(keep)
+    labels = labels.select(keep)
+    boxes = camera_to_lidar_boxes(labels.location, labels.dimensions, labels.rotation_y, calib)
+    inside = points_in_boxes(points, boxes)
+    level = difficulty(labels.bbox, labels.occluded, labels.truncated)
+
+    cols: dict[str, list] = {name: [] for name in _OBJECT_SCALARS}
+    own, mirrored = [], []
+    for k in range(len(labels)):
+        canonical = to_canonical(points[inside[:, k]], boxes[k]).astype(np.float32)
+        extra = (mirror_canonical(canonical, config.mirror_tolerance) if labels.names[k] in config.mirror_classes
+                 else np.zeros((0, 4), np.float32))
+        own.append(canonical)
+        mirrored.append(extra)
+        row = dict(frame_id=frame_id, object_index=int(object_index[k]), truncated=labels.truncated[k],
+                   occluded=int(labels.occluded[k]), alpha=labels.alpha[k], rotation_y=labels.rotation_y[k],
+                   difficulty=int(level[k]), num_points=len(canonical), num_mirrored=len(extra))
+        row["class"] = labels.names[k]
+        for name, value in zip(("bbox_left", "bbox_top", "bbox_right", "bbox_bottom"), labels.bbox[k]):
+            row[name] = value
+        for name, value in zip(("dim_h", "dim_w", "dim_l"), labels.dimensions[k]):
+            row[name] = value
+        for name, value in zip(("loc_x", "loc_y", "loc_z"), labels.location[k]):
+            row[name] = value
+        for name, value in zip(("box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw"), boxes[k]):
+            row[name] = value
+        for name in _OBJECT_SCALARS:
+            cols[name].append(row[name])
+
+    root = layout.root
+    frame = dict(
+        frame_id=frame_id,
+        velodyne_path=str(layout.velodyne(frame_id).relative_to(root)),
+        label_path=str(layout.label(frame_id).relative_to(root)),
+        calib_path=str(layout.calib(frame_id).relative_to(root)),
+        P2=calib.P2.ravel().tolist(), R0_rect=calib.R0_rect.ravel().tolist(),
+        Tr_velo_to_cam=calib.Tr_velo_to_cam.ravel().tolist(),
+        image_width=image_size[0], image_height=image_size[1],
+        num_points=len(points), num_points_fov=int(fov_mask(points, calib, image_size).sum()),
+    )
+    return _FrameResult(frame, cols, own, mirrored)
+
+
+def _worker_init() -> None:
+    # One process per core already; numba's own threads inside each worker would oversubscribe.
+    import numba
+
+    numba.set_num_threads(1)
+
+
+def _worker(args: tuple[KittiLayout, str, GtdbConfig]) -> _FrameResult:
+    return _process_frame(*args)
+
+
+def _check_frames(layout: KittiLayout, split: str) -> list[str]:
+    image_set = layout.image_set(split)
+    ids = read_image_set(image_set)
+    lines = {fid: i for i, fid in enumerate(image_set.read_text().splitlines(), start=1)}
+    for fid in ids:
+        for path in (layout.velodyne(fid), layout.label(fid), layout.calib(fid)):
+            if not path.is_file():
+                raise InputError(image_set, f"frame {fid}: missing {path}", lines.get(fid))
+    if len(set(ids)) != len(ids):
+        dup = next(fid for fid, n in Counter(ids).items() if n > 1)
+        raise InputError(image_set, f"frame {dup} listed twice", lines.get(dup))
+    return sorted(ids)
+
+
+_FRAME_SCHEMA = pa.schema([
+    ("frame_id", pa.string()), ("velodyne_path", pa.string()), ("label_path", pa.string()),
+    ("calib_path", pa.string()), ("P2", pa.list_(pa.float64())), ("R0_rect", pa.list_(pa.float64())),
+    ("Tr_velo_to_cam", pa.list_(pa.float64())), ("image_width", pa.int32()), ("image_height", pa.int32()),
+    ("num_points", pa.int64()), ("num_points_fov", pa.int64()),
+])
+_OBJECT_TYPES = {"frame_id": pa.string(), "object_index": pa.int32(), "class": pa.string(),
+                 "occluded": pa.int8(), "difficulty": pa.int8(), "num_points": pa.int32(),
+                 "num_mirrored": pa.int32()}
+
+
+def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: GtdbConfig = GtdbConfig(),
+               workers: int = 1, progress: bool = False) -> GtdbSummary:
+    """Read every frame of ImageSets/{split}.txt and write frames_{split}.parquet and objects_{split}.parquet."""
+    layout = KittiLayout(Path(data_root).resolve(), velodyne_dir=config.velodyne_dir)
+    ids = _check_frames(layout, split)
+    tasks = [(layout, fid, config) for fid in ids]
+    bar = tqdm(total=len(ids), desc=f"build-gtdb {split}", unit="frame", disable=not progress)
+    results: list[_FrameResult] = []
+    if workers > 1 and len(ids) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_worker_init) as pool:
+            for res in pool.imap(_worker, tasks, chunksize=max(1, min(16, len(ids) // (4 * workers)))):
+                results.append(res)
+                bar.update()
+    else:
+        for task in tasks:
+            results.append(_worker(task))
+            bar.update()
+    bar.close()
+
+    frames = pa.Table.from_pylist([r.frame for r in results], schema=_FRAME_SCHEMA)
+    columns = {name: [v for r in results for v in r.objects[name]] for name in _OBJECT_SCALARS}
+    arrays = {name: pa.array(values, type=_OBJECT_TYPES.get(name, pa.float64())) for name, values in columns.items()}
+    arrays["points"] = list_column([p for r in results for p in r.points])
+    arrays["mirrored"] = list_column([m for r in results for m in r.mirrored])
+    order = ["frame_id", "object_index", "class", "truncated", "occluded", "alpha", "bbox_left", "bbox_top",
+             "bbox_right", "bbox_bottom", "dim_h", "dim_w", "dim_l", "loc_x", "loc_y", "loc_z", "rotation_y",
+             "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw", "difficulty", "num_points",
+             "points", "num_mirrored", "mirrored"]
+    objects = pa.table({name: arrays[name] for name in order})
+
+    meta = dict(schema=GTDB_SCHEMA, split=split, data_root=str(layout.root), **_config_meta(config))
+    out_dir = Path(out_dir)
+    frames_path = out_dir / f"frames_{split}.parquet"
+    objects_path = out_dir / f"objects_{split}.parquet"
+    write_table_atomic(with_metadata(objects, {**meta, "table": "objects"}), objects_path)
+    write_table_atomic(with_metadata(frames, {**meta, "table": "frames"}), frames_path)
+
+    names = columns["class"]
+    per_class_points: Counter = Counter()
+    for name, n in zip(names, columns["num_points"]):
+        per_class_points[name] += n
+    return GtdbSummary(split=split, frames=len(ids), objects_per_class=dict(Counter(names)),
+                       objects_without_points=sum(1 for n in columns["num_points"] if n == 0),
+                       total_points=int(sum(r.frame["num_points"] for r in results)),
+                       frames_path=frames_path, objects_path=objects_path, per_class_points=dict(per_class_points))
+
+
+def _config_meta(config: GtdbConfig) -> dict:
+    meta = asdict(config)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in meta.items()}
+
+
+def read_objects(path: str | Path) -> pa.Table:
+    return read_table(path, GTDB_SCHEMA)
+
+
+def object_points(table: pa.Table, index: int) -> np.ndarray:
+    """An object's observed points, float32 (N, 4) x, y, z, intensity in its canonical box frame."""
+    return row_list(table, "points", index, 4)
+
+
+def object_mirrored(table: pa.Table, index: int) -> np.ndarray:
+    """The object's de-duplicated mirrored points (empty for classes that are not mirrored)."""
+    return row_list(table, "mirrored", index, 4)
+
+
+def lidar_boxes(table: pa.Table) -> np.ndarray:
+    """(N, 7) LiDAR boxes of an objects table."""
+    return np.stack([table.column(c).to_numpy() for c in
+                     ("box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw")], axis=1)
