@@ -165,5 +165,6 @@ def mirror_canonical(points: np.ndarray, tolerance: float = 0.05) -> np.ndarray:
         return points.copy()
     mirrored = points.copy()
     mirrored[:, 1] = -mirrored[:, 1]
-    dist, _ = cKDTree(points[:, :3]).query(mirrored[:, :3], k=1, distance_upper_bound=tolerance)
+    # The search bound only prunes the tree walk (it is exclusive); the exact test is the comparison below.
+    dist, _ = cKDTree(points[:, :3]).query(mirrored[:, :3], k=1, distance_upper_bound=tolerance + 1e-3)
     return mirrored[~(dist <= tolerance)]

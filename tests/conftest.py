@@ -1,0 +1,36 @@
+"""Shared fixtures: the real KITTI sample (../shared/kitti_sample beside the repo, or $BTCDET_KITTI_SAMPLE)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def kitti_sample_root() -> Path | None:
+    env = os.environ.get("BTCDET_KITTI_SAMPLE")
+    root = Path(env) if env else REPO.parent / "shared" / "kitti_sample"
+    return root if (root / "ImageSets" / "train.txt").is_file() else None
+
+
+@pytest.fixture(scope="session")
+def kitti_root() -> Path:
+    root = kitti_sample_root()
+    if root is None:
+        pytest.skip("real KITTI sample not found: expected ../shared/kitti_sample beside the repository "
+                    "or a path in $BTCDET_KITTI_SAMPLE")
+    return root
+
+
+@pytest.fixture(scope="session")
+def sample_gtdb(kitti_root, tmp_path_factory) -> Path:
+    """GT database of both splits of the real sample, built once per test session."""
+    from btc_prep.gtdb import build_gtdb
+
+    out = tmp_path_factory.mktemp("gtdb_sample")
+    for split in ("train", "val"):
+        build_gtdb(kitti_root, split, out)
+    return out
