@@ -175,19 +175,19 @@ def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: G
     layout = KittiLayout(Path(data_root).resolve(), velodyne_dir=config.velodyne_dir)
     ids = _check_frames(layout, split)
     tasks = [(layout, fid, config) for fid in ids]
-    bar = tqdm(total=len(ids), desc=f"build-gtdb {split}", unit="frame", disable=not progress)
     results: list[_FrameResult] = []
-    if workers > 1 and len(ids) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(workers, initializer=_worker_init) as pool:
-            for res in pool.imap(_worker, tasks, chunksize=max(1, min(16, len(ids) // (4 * workers)))):
-                results.append(res)
+    # The context manager closes the bar (ending its line) also when a frame raises.
+    with tqdm(total=len(ids), desc=f"build-gtdb {split}", unit="frame", disable=not progress) as bar:
+        if workers > 1 and len(ids) > 1:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init) as pool:
+                for res in pool.imap(_worker, tasks, chunksize=max(1, min(16, len(ids) // (4 * workers)))):
+                    results.append(res)
+                    bar.update()
+        else:
+            for task in tasks:
+                results.append(_worker(task))
                 bar.update()
-    else:
-        for task in tasks:
-            results.append(_worker(task))
-            bar.update()
-    bar.close()
 
     frames = pa.Table.from_pylist([r.frame for r in results], schema=_FRAME_SCHEMA)
     columns = {name: [v for r in results for v in r.objects[name]] for name in _OBJECT_SCALARS}
