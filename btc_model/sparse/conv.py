@@ -1,0 +1,321 @@
+"""Sparse convolution layers: per-offset gather -> matmul -> scatter-add over the rulebook pairs.
+
+Weight layout (all conv layers): (kz, ky, kx, in_channels, out_channels), the layout of spconv 1.x, so W[k] is
+the (Cin, Cout) matrix of kernel offset k. The dense equivalents are
+  conv3d weight           = weight.permute(4, 3, 0, 1, 2)   (Cout, Cin, kz, ky, kx)   SubMConv3d, SparseConv3d
+  conv_transpose3d weight = weight.permute(3, 4, 0, 1, 2)   (Cin, Cout, kz, ky, kx)   SparseConvTranspose3d,
+                                                                                      SparseInverseConv3d
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import nn
+
+from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
+from .tensor import Shape3, SparseTensor
+
+BACKENDS = ("torch", "spconv", "auto")
+
+
+def triple(value: int | tuple[int, ...]) -> Shape3:
+    if isinstance(value, int):
+        return (value, value, value)
+    value = tuple(int(v) for v in value)
+    if len(value) != 3:
+        raise ValueError(f"expected an int or 3 ints, got {value}")
+    return value
+
+
+class _PairConv(torch.autograd.Function):
+    """out[o] = bias + sum over pairs (i, o, k) of x[i] @ W[k]; the backward runs the same pairs transposed."""
+
+    @staticmethod
+    def forward(ctx, features, weight, bias, pair_in, pair_out, counts, num_out, identity):
+        num_k, c_in, c_out = weight.shape
+        features = features.contiguous()
+        if identity is not None:
+            out = features @ weight[identity]  # the centre offset of a submanifold conv pairs every site with itself
+        else:
+            out = features.new_zeros(num_out, c_out)
+        if pair_in.numel():
+            gathered = features.index_select(0, pair_in)
+            products = torch.empty(pair_in.numel(), c_out, dtype=features.dtype, device=features.device)
+            start = 0
+            for k, count in enumerate(counts):
+                if count:
+                    torch.mm(gathered[start:start + count], weight[k], out=products[start:start + count])
+                    start += count
+            out.index_add_(0, pair_out, products)
+        if bias is not None:
+            out += bias
+        ctx.save_for_backward(features, weight, pair_in, pair_out)
+        ctx.counts = counts
+        ctx.identity = identity
+        ctx.has_bias = bias is not None
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        features, weight, pair_in, pair_out = ctx.saved_tensors
+        counts, identity = ctx.counts, ctx.identity
+        grad_out = grad_out.contiguous()
+        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_x = grad_w = grad_b = None
+        has_pairs = pair_in.numel() > 0
+        grad_gathered = grad_out.index_select(0, pair_out) if has_pairs and (need_x or need_w) else None
+        if need_x:
+            if identity is not None:
+                grad_x = grad_out @ weight[identity].t()
+            else:
+                grad_x = features.new_zeros(features.shape)
+            if has_pairs:
+                back = torch.empty(pair_in.numel(), features.shape[1], dtype=features.dtype, device=features.device)
+                start = 0
+                for k, count in enumerate(counts):
+                    if count:
+                        torch.mm(grad_gathered[start:start + count], weight[k].t(), out=back[start:start + count])
+                        start += count
+                grad_x.index_add_(0, pair_in, back)
+        if need_w:
+            grad_w = torch.zeros_like(weight)
+            if has_pairs:
+                gathered = features.index_select(0, pair_in)
+                start = 0
+                for k, count in enumerate(counts):
+                    if count:
+                        torch.mm(gathered[start:start + count].t(), grad_gathered[start:start + count], out=grad_w[k])
+                        start += count
+            if identity is not None:
+                torch.mm(features.t(), grad_out, out=grad_w[identity])
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = grad_out.sum(0)
+        return grad_x, grad_w, grad_b, None, None, None, None, None
+
+
+def pair_conv(
+    features: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    pair_in: torch.Tensor,
+    pair_out: torch.Tensor,
+    counts: tuple[int, ...],
+    num_out: int,
+    identity: int | None,
+) -> torch.Tensor:
+    """Features (num_out, Cout) of a sparse conv given its pairs; weight (kz, ky, kx, Cin, Cout)."""
+    w = weight.reshape(-1, weight.shape[-2], weight.shape[-1])
+    if features.shape[1] != w.shape[1]:
+        raise ValueError(f"features have {features.shape[1]} channels, the layer expects {w.shape[1]}")
+    return _PairConv.apply(features, w, bias, pair_in, pair_out, counts, num_out, identity)
+
+
+def cached_rulebook(
+    x: SparseTensor,
+    indice_key: str | None,
+    kind: str,
+    kernel_size: Shape3,
+    stride: Shape3,
+    padding: Shape3,
+    build: Callable[[], Rulebook],
+) -> Rulebook:
+    """The rulebook stored under indice_key when it fits this layer and input, else a new one (then stored)."""
+    if indice_key is not None and indice_key in x.indice_dict:
+        rb = x.indice_dict[indice_key]
+        if not isinstance(rb, Rulebook):
+            raise ValueError(f"indice_key {indice_key!r} holds a {type(rb).__name__}, not a Rulebook (mixed backends?)")
+        if rb.matches(kind, kernel_size, stride, padding, x.indices):
+            return rb
+        raise ValueError(
+            f"indice_key {indice_key!r} already holds a {rb.kind} rulebook (kernel {rb.kernel_size}, stride "
+            f"{rb.stride}, padding {rb.padding}, {rb.in_indices.shape[0]} input sites) that does not fit this "
+            f"{kind} layer (kernel {kernel_size}, stride {stride}, padding {padding}, {x.num_sites} sites)"
+        )
+    rb = build()
+    if indice_key is not None:
+        x.indice_dict[indice_key] = rb
+    return rb
+
+
+class SparseModule(nn.Module):
+    """A module that maps SparseTensor -> SparseTensor (SparseSequential passes it the whole tensor)."""
+
+
+class _SparseConvBase(SparseModule):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | tuple[int, int, int],
+        stride: int | tuple[int, int, int],
+        padding: int | tuple[int, int, int],
+        bias: bool,
+        indice_key: str | None,
+        backend: str,
+    ) -> None:
+        super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "spconv":
+            from .spconv_compat import require_spconv
+
+            require_spconv()
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.kernel_size = triple(kernel_size)
+        self.stride = triple(stride)
+        self.padding = triple(padding)
+        self.indice_key = indice_key
+        self.backend = backend
+        self.weight = nn.Parameter(torch.empty(*self.kernel_size, in_channels, out_channels))
+        if bias:
+            self.bias = nn.Parameter(torch.empty(out_channels))
+        else:
+            self.register_parameter("bias", None)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # nn.Conv3d's default init (kaiming-uniform, a = sqrt(5)) with the same fan-in.
+        fan_in = self.in_channels * math.prod(self.kernel_size)
+        bound = 1.0 / math.sqrt(fan_in) if fan_in else 0.0
+        nn.init.uniform_(self.weight, -bound, bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def _use_spconv(self, x: SparseTensor) -> bool:
+        if self.backend == "torch" or not x.features.is_cuda:
+            return False  # spconv's CPU build is racy above one thread: never a CPU backend
+        from .spconv_compat import spconv_available
+
+        return self.backend == "spconv" or spconv_available()
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if self._use_spconv(x):
+            from .spconv_compat import spconv_forward
+
+            return spconv_forward(self, x)
+        return self._forward_torch(x)
+
+    def _forward_torch(self, x: SparseTensor) -> SparseTensor:
+        raise NotImplementedError
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
+                f"padding={self.padding}, bias={self.bias is not None}, indice_key={self.indice_key!r}")
+
+
+class SubMConv3d(_SparseConvBase):
+    """Submanifold conv: output sites = input sites; equals dense conv3d (padding k // 2) read at the sites.
+
+    stride must be 1; padding is accepted for spconv compatibility and must be 0 or kernel_size // 2 (the
+    output grid is the input grid either way).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int, int] = 3,
+                 stride: int | tuple[int, int, int] = 1, padding: int | tuple[int, int, int] = 0,
+                 bias: bool = True, indice_key: str | None = None, backend: str = "torch") -> None:
+        super().__init__(in_channels, out_channels, kernel_size, stride, padding, bias, indice_key, backend)
+        if self.stride != (1, 1, 1):
+            raise ValueError(f"SubMConv3d needs stride 1, got {self.stride}")
+        radius = tuple(k // 2 for k in self.kernel_size)
+        if self.padding not in ((0, 0, 0), radius):
+            raise ValueError(f"SubMConv3d padding must be 0 or kernel_size // 2 = {radius}, got {self.padding}")
+        if any(k % 2 == 0 for k in self.kernel_size):
+            raise ValueError(f"SubMConv3d needs odd kernel sizes, got {self.kernel_size}")
+        self.padding = radius
+
+    def _forward_torch(self, x: SparseTensor) -> SparseTensor:
+        rb = cached_rulebook(x, self.indice_key, "subm", self.kernel_size, (1, 1, 1), self.padding,
+                             lambda: build_subm(x.indices, x.spatial_shape, self.kernel_size))
+        feats = pair_conv(x.features, self.weight, self.bias, rb.pair_in, rb.pair_out, rb.counts,
+                          x.num_sites, rb.identity_offset)
+        return x.replace_feature(feats)
+
+
+class SparseConv3d(_SparseConvBase):
+    """Regular sparse conv (any stride, dilation 1): output sites are exactly those where a dense conv3d with
+    this kernel/stride/padding has an active input in its window; equals that conv3d read at those sites.
+
+    With an indice_key that already holds the rulebook of a conv of the same geometry on the same input index
+    set, that rulebook is reused, so two branches produce the same output sites in the same order.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int, int] = 3,
+                 stride: int | tuple[int, int, int] = 1, padding: int | tuple[int, int, int] = 0,
+                 bias: bool = True, indice_key: str | None = None, backend: str = "torch") -> None:
+        super().__init__(in_channels, out_channels, kernel_size, stride, padding, bias, indice_key, backend)
+
+    def _forward_torch(self, x: SparseTensor) -> SparseTensor:
+        rb = cached_rulebook(x, self.indice_key, "conv", self.kernel_size, self.stride, self.padding,
+                             lambda: build_conv(x.indices, x.spatial_shape, self.kernel_size, self.stride,
+                                                self.padding))
+        feats = pair_conv(x.features, self.weight, self.bias, rb.pair_in, rb.pair_out, rb.counts, rb.num_out, None)
+        return SparseTensor(feats, rb.out_indices, rb.out_shape, x.batch_size, x.indice_dict)
+
+
+class SparseConvTranspose3d(_SparseConvBase):
+    """Transposed sparse conv: new sites wherever a dense conv_transpose3d's output has support; equals it there.
+
+    Output grid: (in - 1) * stride - 2 * padding + kernel_size + output_padding.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int, int] = 3,
+                 stride: int | tuple[int, int, int] = 1, padding: int | tuple[int, int, int] = 0,
+                 output_padding: int | tuple[int, int, int] = 0, bias: bool = True,
+                 indice_key: str | None = None, backend: str = "torch") -> None:
+        super().__init__(in_channels, out_channels, kernel_size, stride, padding, bias, indice_key, backend)
+        self.output_padding = triple(output_padding)
+
+    def _forward_torch(self, x: SparseTensor) -> SparseTensor:
+        rb = cached_rulebook(x, self.indice_key, "transpose", self.kernel_size, self.stride, self.padding,
+                             lambda: build_transpose(x.indices, x.spatial_shape, self.kernel_size, self.stride,
+                                                     self.padding, self.output_padding))
+        if rb.out_shape != _transpose_shape(self, x.spatial_shape):
+            raise ValueError(f"indice_key {self.indice_key!r} rulebook has output grid {rb.out_shape}, this layer "
+                             f"makes {_transpose_shape(self, x.spatial_shape)}")
+        feats = pair_conv(x.features, self.weight, self.bias, rb.pair_in, rb.pair_out, rb.counts, rb.num_out, None)
+        return SparseTensor(feats, rb.out_indices, rb.out_shape, x.batch_size, x.indice_dict)
+
+
+def _transpose_shape(layer: SparseConvTranspose3d, in_shape: Shape3) -> Shape3:
+    return transpose_output_shape(in_shape, layer.kernel_size, layer.stride, layer.padding, layer.output_padding)
+
+
+class SparseInverseConv3d(_SparseConvBase):
+    """Inverse of the SparseConv3d that stored its rulebook under indice_key: maps that conv's output sites back
+    onto its input sites (same set, same order) through the transposed pairs. Equals conv_transpose3d with the
+    forward conv's kernel/stride/padding, read at the forward conv's input sites.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int, int],
+                 indice_key: str, bias: bool = True, backend: str = "torch") -> None:
+        if indice_key is None:
+            raise ValueError("SparseInverseConv3d needs the indice_key of the SparseConv3d it inverts")
+        super().__init__(in_channels, out_channels, kernel_size, 1, 0, bias, indice_key, backend)
+
+    def _forward_torch(self, x: SparseTensor) -> SparseTensor:
+        rb = x.indice_dict.get(self.indice_key)
+        if not isinstance(rb, Rulebook) or rb.kind != "conv":
+            raise ValueError(f"SparseInverseConv3d: no SparseConv3d rulebook under indice_key {self.indice_key!r}")
+        if rb.kernel_size != self.kernel_size:
+            raise ValueError(f"SparseInverseConv3d kernel {self.kernel_size} != forward conv kernel {rb.kernel_size}")
+        if not same_indices(rb.out_indices, x.indices):
+            raise ValueError(f"SparseInverseConv3d: input sites are not the output sites of {self.indice_key!r}")
+        feats = pair_conv(x.features, self.weight, self.bias, rb.pair_out, rb.pair_in, rb.counts,
+                          rb.in_indices.shape[0], None)
+        return SparseTensor(feats, rb.in_indices, rb.in_shape, x.batch_size, x.indice_dict)
+
+
+class SparseSequential(nn.Sequential):
+    """Runs SparseModules on the tensor and any other module (BatchNorm1d, ReLU, ...) on its features."""
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        for module in self:
+            if isinstance(module, SparseModule):
+                x = module(x)
+            else:
+                x = x.replace_feature(module(x.features))
+        return x

@@ -1,0 +1,225 @@
+"""Rulebooks: the (input row, output row) pairs of each kernel offset, built vectorised in torch.
+
+Kernel offsets are flattened z-major: k = (kz_i * ky + ky_i) * kx + kx_i. A pair (i, o) of offset k means
+input site i contributes x[i] @ W[k] to output site o. For a convolution, input coordinate
+in = out * stride - padding + k; for a transposed convolution, out = in * stride - padding + k. Pairs are
+stored grouped by offset (counts[k] pairs each, in offset order); within one offset every input and every
+output row appears at most once, so a scatter-add of one offset never collides.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .tensor import Shape3, flat_keys
+
+
+@dataclass(frozen=True, eq=False)
+class Rulebook:
+    """Index structure of one sparse layer geometry on one input index set."""
+
+    kind: str  # "subm", "conv" (strided / regular; also max-pool) or "transpose"
+    kernel_size: Shape3
+    stride: Shape3
+    padding: Shape3
+    in_indices: torch.Tensor  # (N_in, 4) int32
+    out_indices: torch.Tensor  # (N_out, 4) int32; the same tensor object as in_indices for "subm"
+    in_shape: Shape3
+    out_shape: Shape3
+    pair_in: torch.Tensor  # (P,) int64 rows of the input
+    pair_out: torch.Tensor  # (P,) int64 rows of the output
+    counts: tuple[int, ...]  # pairs per kernel offset, len = kz * ky * kx
+    identity_offset: int | None  # "subm": the centre offset, whose pairs (i, i) are implied, not stored
+
+    @property
+    def num_out(self) -> int:
+        return self.out_indices.shape[0]
+
+    def matches(self, kind: str, kernel_size: Shape3, stride: Shape3, padding: Shape3, indices: torch.Tensor) -> bool:
+        """True when this rulebook was built for the same geometry on the same input index set."""
+        if (kind, kernel_size, stride, padding) != (self.kind, self.kernel_size, self.stride, self.padding):
+            return False
+        return same_indices(self.in_indices, indices)
+
+
+def same_indices(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a is b or (a.shape == b.shape and a.device == b.device and bool(torch.equal(a, b)))
+
+
+def conv_output_shape(in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3) -> Shape3:
+    out = tuple((i + 2 * p - k) // s + 1 for i, k, s, p in zip(in_shape, kernel_size, stride, padding))
+    if min(out) < 1:
+        raise ValueError(f"kernel {kernel_size}, stride {stride}, padding {padding} leave no output for grid {in_shape}")
+    return out
+
+
+def transpose_output_shape(
+    in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3, output_padding: Shape3
+) -> Shape3:
+    out = tuple(
+        (i - 1) * s - 2 * p + k + op for i, k, s, p, op in zip(in_shape, kernel_size, stride, padding, output_padding)
+    )
+    if min(out) < 1:
+        raise ValueError(f"transposed kernel {kernel_size}, stride {stride}, padding {padding} give empty grid {out}")
+    return out
+
+
+def _decode(keys: torch.Tensor, shape: Shape3) -> torch.Tensor:
+    z, y, x = shape
+    xs = keys % x
+    rest = keys // x
+    ys = rest % y
+    rest = rest // y
+    zs = rest % z
+    return torch.stack([rest // z, zs, ys, xs], dim=1).to(torch.int32)
+
+
+def _empty_pairs(device: torch.device) -> torch.Tensor:
+    return torch.zeros(0, dtype=torch.int64, device=device)
+
+
+def build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3) -> Rulebook:
+    """Submanifold rulebook: output sites = input sites; neighbour i of o at o + (k - kernel_size // 2)."""
+    if any(k % 2 == 0 for k in kernel_size):
+        raise ValueError(f"submanifold kernels must be odd, got {kernel_size}")
+    device = indices.device
+    radius = tuple(k // 2 for k in kernel_size)
+    kz, ky, kx = kernel_size
+    n = indices.shape[0]
+    num_k = kz * ky * kx
+    centre = num_k // 2
+    if n == 0:
+        return Rulebook("subm", kernel_size, (1, 1, 1), radius, indices, indices, spatial_shape, spatial_shape,
+                        _empty_pairs(device), _empty_pairs(device), (0,) * num_k, centre)
+    # In the grid padded by the kernel radius, a neighbour's key is the site's key plus a constant and
+    # never wraps into another row, so neighbour search is a search for shifted keys.
+    keys = flat_keys(indices, spatial_shape, radius)
+    perm = None
+    if n > 1 and not bool((keys[1:] > keys[:-1]).all()):
+        keys, perm = torch.sort(keys)
+    yp = spatial_shape[1] + 2 * radius[1]
+    xp = spatial_shape[2] + 2 * radius[2]
+    rows = torch.arange(n, device=device)
+    last = n - 1
+    found: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # offset -> (input pos, output pos), sorted order
+
+    # Offsets k > centre are searched; offset num_k - 1 - k is the negated displacement, whose pairs are the
+    # same pairs with roles swapped. Within one (dz, dy) row the kx neighbours have consecutive keys, so one
+    # sorted search finds the first candidate and the others follow at the next positions.
+    row_centre = centre // kx
+    for row in range(row_centre + 1, kz * ky):
+        dz, dy = row // ky - radius[0], row % ky - radius[1]
+        base = keys + (dz * yp + dy) * xp - radius[2]
+        pos = torch.searchsorted(keys, base)
+        step = torch.zeros_like(pos)
+        for j in range(kx):
+            cand = torch.clamp(pos + step, max=last)
+            hit = keys[cand] == base + j
+            found[row * kx + j] = (cand[hit], rows[hit])
+            step += hit
+    # Centre row, dx > 0: the candidates are the sites right after the site itself in key order.
+    step = torch.ones_like(rows)
+    for j in range(1, radius[2] + 1):
+        cand = torch.clamp(rows + step, max=last)
+        hit = keys[cand] == keys + j
+        found[centre + j] = (cand[hit], rows[hit])
+        step += hit
+
+    pair_in, pair_out, counts = [], [], []
+    for k in range(num_k):
+        if k == centre:
+            counts.append(0)
+            continue
+        if k > centre:
+            src, dst = found[k]
+        else:
+            dst, src = found[num_k - 1 - k]
+        pair_in.append(src)
+        pair_out.append(dst)
+        counts.append(int(src.numel()))
+    pin = torch.cat(pair_in) if pair_in else _empty_pairs(device)
+    pout = torch.cat(pair_out) if pair_out else _empty_pairs(device)
+    if perm is not None:
+        pin, pout = perm[pin], perm[pout]
+    return Rulebook("subm", kernel_size, (1, 1, 1), radius, indices, indices, spatial_shape, spatial_shape,
+                    pin, pout, tuple(counts), centre)
+
+
+def _axis_candidates(coord: torch.Tensor, k: int, s: int, p: int, out: int, transpose: bool):
+    """Per kernel index along one axis: (valid mask, output coordinate) for every input site."""
+    res = []
+    for i in range(k):
+        if transpose:
+            o = coord * s - p + i
+            valid = (o >= 0) & (o < out)
+        else:
+            num = coord + p - i
+            o = torch.div(num, s, rounding_mode="floor")
+            valid = (num >= 0) & (num - o * s == 0) & (o < out)
+        res.append((valid, o))
+    return res
+
+
+def _build_strided(
+    kind: str,
+    indices: torch.Tensor,
+    in_shape: Shape3,
+    out_shape: Shape3,
+    kernel_size: Shape3,
+    stride: Shape3,
+    padding: Shape3,
+) -> Rulebook:
+    device = indices.device
+    num_k = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    n = indices.shape[0]
+    if n == 0:
+        return Rulebook(kind, kernel_size, stride, padding, indices, indices.new_zeros(0, 4), in_shape, out_shape,
+                        _empty_pairs(device), _empty_pairs(device), (0,) * num_k, None)
+    idx = indices.long()
+    transpose = kind == "transpose"
+    axes = [
+        _axis_candidates(idx[:, a + 1], kernel_size[a], stride[a], padding[a], out_shape[a], transpose)
+        for a in range(3)
+    ]
+    batch_base = idx[:, 0] * out_shape[0]
+    rows_all = torch.arange(n, device=device)
+    pair_in, keys, counts = [], [], []
+    for iz, (vz, oz) in enumerate(axes[0]):
+        kz_base = batch_base + oz
+        for iy, (vy, oy) in enumerate(axes[1]):
+            vzy = vz & vy
+            kzy = kz_base * out_shape[1] + oy
+            for ix, (vx, ox) in enumerate(axes[2]):
+                rows = rows_all[vzy & vx]
+                pair_in.append(rows)
+                keys.append((kzy[rows] * out_shape[2]) + ox[rows])
+                counts.append(rows.numel())
+    pin = torch.cat(pair_in)
+    # Sorted unique output keys give the output sites in canonical (b, z, y, x) order, and the inverse map is
+    # each pair's output row. The order depends only on the site set, so any two layers producing the same
+    # set (a max-pool and a conv of one input, say) line up exactly.
+    uniq, pout = torch.unique(torch.cat(keys), sorted=True, return_inverse=True)
+    out_indices = _decode(uniq, out_shape)
+    return Rulebook(kind, kernel_size, stride, padding, indices, out_indices, in_shape, out_shape,
+                    pin, pout, tuple(int(c) for c in counts), None)
+
+
+def build_conv(indices: torch.Tensor, in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3) -> Rulebook:
+    """Regular (strided) sparse conv: an output site is active iff its dense receptive field holds an active site."""
+    out_shape = conv_output_shape(in_shape, kernel_size, stride, padding)
+    return _build_strided("conv", indices, in_shape, out_shape, kernel_size, stride, padding)
+
+
+def build_transpose(
+    indices: torch.Tensor,
+    in_shape: Shape3,
+    kernel_size: Shape3,
+    stride: Shape3,
+    padding: Shape3,
+    output_padding: Shape3 = (0, 0, 0),
+) -> Rulebook:
+    """Transposed sparse conv: every in-grid site that some active input reaches through the kernel is active."""
+    out_shape = transpose_output_shape(in_shape, kernel_size, stride, padding, output_padding)
+    return _build_strided("transpose", indices, in_shape, out_shape, kernel_size, stride, padding)

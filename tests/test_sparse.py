@@ -1,0 +1,343 @@
+"""Sparse conv engine vs dense torch ops (conv3d, conv_transpose3d, max_pool3d) read at the active sites."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch.func import functional_call
+
+from btc_model.sparse import (
+    SparseConv3d,
+    SparseConvTranspose3d,
+    SparseInverseConv3d,
+    SparseMaxPool3d,
+    SparseSequential,
+    SparseTensor,
+    SubMConv3d,
+    build_subm,
+    cat_features,
+    convert_spconv_state_dict,
+    weight_from_spconv1,
+    weight_from_spconv2,
+    weight_to_spconv1,
+    weight_to_spconv2,
+)
+
+DEVICES = [
+    "cpu",
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")),
+]
+SHAPE = (5, 6, 7)
+
+
+def random_sparse(seed: int, batch: int, per_sample: int, channels: int, shape=SHAPE, device="cpu",
+                  dtype=torch.float32, shuffle: bool = True) -> SparseTensor:
+    """Distinct random sites per sample, rows shuffled across samples (exercises the unsorted path)."""
+    g = torch.Generator().manual_seed(seed)
+    volume = shape[0] * shape[1] * shape[2]
+    coords = []
+    for b in range(batch):
+        flat = torch.randperm(volume, generator=g)[:per_sample]
+        z, rest = flat // (shape[1] * shape[2]), flat % (shape[1] * shape[2])
+        coords.append(torch.stack([torch.full_like(flat, b), z, rest // shape[2], rest % shape[2]], 1))
+    coords = torch.cat(coords) if coords else torch.zeros(0, 4, dtype=torch.int64)
+    if shuffle:
+        coords = coords[torch.randperm(len(coords), generator=g)]
+    feats = torch.randn(len(coords), channels, generator=g, dtype=dtype)
+    return SparseTensor.from_voxels(feats.to(device), coords.to(device), shape, batch)
+
+
+def gather(dense: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+    """(B, C, Z, Y, X) read at (N, 4) sites -> (N, C)."""
+    i = indices.long()
+    return dense[i[:, 0], :, i[:, 1], i[:, 2], i[:, 3]]
+
+
+def support(mask: torch.Tensor, op) -> set[tuple[int, ...]]:
+    """Sites where a dense op applied to the 0/1 occupancy has non-zero support."""
+    active = op(mask) > 0.5
+    return {tuple(v) for v in active.nonzero()[:, [0, 2, 3, 4]].tolist()}
+
+
+def site_set(indices: torch.Tensor) -> set[tuple[int, ...]]:
+    return {tuple(v) for v in indices.tolist()}
+
+
+def occupancy(x: SparseTensor) -> torch.Tensor:
+    return x.replace_feature(torch.ones(x.num_sites, 1, dtype=torch.float64, device=x.features.device)).dense()
+
+
+def assert_close(a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-5) -> None:
+    scale = max(float(b.detach().abs().max()) if b.numel() else 0.0, 1.0)
+    torch.testing.assert_close(a, b, rtol=0, atol=rtol * scale)
+
+
+def init_layer(layer: torch.nn.Module, seed: int) -> torch.nn.Module:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.3)
+    return layer
+
+
+def dense_conv_weight(layer) -> torch.Tensor:
+    return layer.weight.permute(4, 3, 0, 1, 2)
+
+
+def dense_transpose_weight(layer) -> torch.Tensor:
+    return layer.weight.permute(3, 4, 0, 1, 2)
+
+
+def check_against_dense(x: SparseTensor, layer, dense_op, out_indices_ref=None):
+    """Forward at the output sites and gradients (features, weight, bias) against a dense op on x.dense()."""
+    feats = x.features.clone().requires_grad_()
+    out = layer(x.replace_feature(feats))
+    g = torch.Generator().manual_seed(7)
+    probe = torch.randn(out.features.shape, generator=g, dtype=out.features.dtype).to(out.features.device)
+    (out.features * probe).sum().backward()
+
+    feats_ref = x.features.clone().requires_grad_()
+    params = [p for p in layer.parameters()]
+    ref_params = [p.detach().clone().requires_grad_() for p in params]
+    dense_out = dense_op(x.replace_feature(feats_ref).dense(), *ref_params)
+    ref = gather(dense_out, out.indices)
+    assert_close(out.features.detach(), ref.detach())
+    (ref * probe).sum().backward()
+    assert_close(feats.grad, feats_ref.grad)
+    for p, rp in zip(params, ref_params):
+        assert_close(p.grad, rp.grad)
+    return out
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kernel", [3, (3, 1, 3), 5])
+@pytest.mark.parametrize("bias", [False, True])
+def test_subm_matches_dense(device, kernel, bias):
+    x = random_sparse(1, batch=2, per_sample=40, channels=3, device=device)
+    layer = init_layer(SubMConv3d(3, 4, kernel, bias=bias), 2).to(device)
+    pad = tuple(k // 2 for k in layer.kernel_size)
+
+    def op(d, w, b=None):
+        return F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=pad)
+
+    out = check_against_dense(x, layer, op)
+    assert out.indices is x.indices
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize(
+    "kernel,stride,padding",
+    [(3, 2, 1), (3, 1, 1), (2, 2, 0), ((3, 1, 1), (2, 1, 1), 0), (3, 2, (0, 1, 1)), ((1, 3, 2), (1, 2, 3), (0, 1, 1))],
+)
+def test_sparse_conv_sites_and_values_match_dense(device, kernel, stride, padding):
+    x = random_sparse(3, batch=2, per_sample=30, channels=3, device=device)
+    layer = init_layer(SparseConv3d(3, 5, kernel, stride, padding, bias=True), 4).to(device)
+    k, s, p = layer.kernel_size, layer.stride, layer.padding
+
+    def op(d, w, b):
+        return F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=s, padding=p)
+
+    out = check_against_dense(x, layer, op)
+    ones = torch.ones(1, 1, *k, dtype=torch.float64, device=device)
+    expected = support(occupancy(x), lambda m: F.conv3d(m, ones, stride=s, padding=p))
+    assert site_set(out.indices) == expected and len(expected) == out.num_sites
+    keys = [tuple(v) for v in out.indices.tolist()]
+    assert keys == sorted(keys)  # canonical (b, z, y, x) order
+    assert out.spatial_shape == tuple(F.conv3d(occupancy(x), ones, stride=s, padding=p).shape[2:])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize(
+    "kernel,stride,padding,output_padding",
+    [(3, 2, 1, 0), (3, 2, 1, 1), (2, 2, 0, 0), (3, 1, 1, 0), ((3, 1, 3), (2, 1, 2), (1, 0, 0), (1, 0, 0))],
+)
+def test_transpose_conv_generates_dense_support(device, kernel, stride, padding, output_padding):
+    x = random_sparse(5, batch=2, per_sample=12, channels=3, shape=(3, 4, 4), device=device)
+    layer = init_layer(SparseConvTranspose3d(3, 2, kernel, stride, padding, output_padding, bias=True), 6).to(device)
+    k, s, p, op_ = layer.kernel_size, layer.stride, layer.padding, layer.output_padding
+
+    def op(d, w, b):
+        return F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=s, padding=p, output_padding=op_)
+
+    out = check_against_dense(x, layer, op)
+    ones = torch.ones(1, 1, *k, dtype=torch.float64, device=device)
+    dense_support = lambda m: F.conv_transpose3d(m, ones, stride=s, padding=p, output_padding=op_)  # noqa: E731
+    expected = support(occupancy(x), dense_support)
+    assert site_set(out.indices) == expected and len(expected) == out.num_sites
+    assert out.num_sites > x.num_sites  # new (empty-voxel) sites appear
+    assert out.spatial_shape == tuple(dense_support(occupancy(x)).shape[2:])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kernel,stride,padding", [(3, 2, 1), (2, 2, 0), ((3, 1, 1), (2, 1, 1), 0)])
+def test_inverse_conv_restores_sites_and_matches_dense(device, kernel, stride, padding):
+    x = random_sparse(8, batch=2, per_sample=30, channels=3, device=device)
+    down = init_layer(SparseConv3d(3, 4, kernel, stride, padding, bias=False, indice_key="down"), 9).to(device)
+    up = init_layer(SparseInverseConv3d(4, 2, kernel, indice_key="down", bias=True), 10).to(device)
+    mid = down(x)
+    mid = mid.replace_feature(mid.features.detach())
+    k, s, p = down.kernel_size, down.stride, down.padding
+    base = tuple((o - 1) * si - 2 * pi + ki for o, si, pi, ki in zip(mid.spatial_shape, s, p, k))
+    out_pad = tuple(a - b for a, b in zip(x.spatial_shape, base))
+
+    def op(d, w, b):
+        return F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=s, padding=p, output_padding=out_pad)
+
+    out = check_against_dense(mid, up, op)
+    assert out.indices is x.indices and out.spatial_shape == x.spatial_shape
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kernel,stride,padding", [(3, 2, 1), (2, 2, 0), (3, 1, 1)])
+@pytest.mark.parametrize("ties", [False, True])
+def test_maxpool_matches_dense_with_inactive_as_minus_inf(device, kernel, stride, padding, ties):
+    x = random_sparse(11, batch=2, per_sample=40, channels=3, device=device)
+    if ties:  # a few distinct values: the gradient must go where dense max_pool3d sends it
+        x = x.replace_feature(torch.round(x.features * 1.5))
+    pool = SparseMaxPool3d(kernel, stride, padding)
+    k, s, p = pool.kernel_size, pool.stride, pool.padding
+
+    def op(d):
+        filled = torch.where(occupancy(x).to(d.dtype).expand_as(d) > 0, d, torch.full_like(d, float("-inf")))
+        return F.max_pool3d(filled, k, s, p)
+
+    out = check_against_dense(x, pool, op)
+    ones = torch.ones(1, 1, *k, dtype=torch.float64, device=device)
+    assert site_set(out.indices) == support(occupancy(x), lambda m: F.conv3d(m, ones, stride=s, padding=p))
+    conv = SparseConv3d(3, 1, kernel, stride, padding).to(device)
+    assert torch.equal(conv(x).indices, out.indices)  # lines up with a conv of the same geometry
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_gradcheck_float64_every_layer(device):
+    x = random_sparse(12, batch=2, per_sample=6, channels=2, shape=(3, 3, 4), device=device, dtype=torch.float64)
+    down = SparseConv3d(2, 2, 3, 2, 1, bias=True, indice_key="k").double().to(device)
+    mid = down(x)
+    cases = [
+        (SubMConv3d(2, 2, 3, bias=True), x),
+        (down, x),
+        (SparseConvTranspose3d(2, 2, 3, 2, 1, bias=True), x),
+        (SparseInverseConv3d(2, 2, 3, indice_key="k", bias=True), mid),
+    ]
+    for layer, inp in cases:
+        layer = layer.double().to(device)
+
+        def fn(f, w, b, layer=layer, inp=inp):
+            return functional_call(layer, {"weight": w, "bias": b}, (inp.replace_feature(f),)).features
+
+        args = (inp.features.detach().clone().requires_grad_(), layer.weight.detach().clone().requires_grad_(),
+                layer.bias.detach().clone().requires_grad_())
+        assert torch.autograd.gradcheck(fn, args)
+    pool = SparseMaxPool3d(3, 2, 1)
+    assert torch.autograd.gradcheck(lambda f: pool(x.replace_feature(f)).features,
+                                    (x.features.clone().requires_grad_(),))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_batch_samples_stay_apart(device):
+    x = random_sparse(13, batch=2, per_sample=40, channels=3, device=device)
+    net = init_layer(SparseSequential(
+        SubMConv3d(3, 4, 3, indice_key="s1"), torch.nn.ReLU(),
+        SparseConv3d(4, 4, 3, 2, 1, indice_key="c2"), torch.nn.ReLU(),
+        SparseConvTranspose3d(4, 2, 3, 2, 1),
+    ), 14).to(device)
+    both = net(x)
+    for b in range(2):
+        keep = x.indices[:, 0] == b
+        idx = x.indices[keep].clone()
+        idx[:, 0] = 0
+        alone = net(SparseTensor(x.features[keep], idx, x.spatial_shape, 1))
+        mine = both.indices[:, 0] == b
+        expect_idx = both.indices[mine].clone()
+        expect_idx[:, 0] = 0
+        assert torch.equal(alone.indices, expect_idx)
+        assert_close(alone.features, both.features[mine])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_empty_input_and_single_voxel(device):
+    layers = [SubMConv3d(3, 2, 3), SparseConv3d(3, 2, 3, 2, 1), SparseConvTranspose3d(3, 2, 3, 2, 1),
+              SparseMaxPool3d(3, 2, 1)]
+    empty = random_sparse(0, batch=1, per_sample=0, channels=3, device=device)
+    for layer in layers:
+        layer = layer.to(device)
+        feats = empty.features.clone().requires_grad_()
+        out = layer(empty.replace_feature(feats))
+        assert out.features.shape == (0, 2 if not isinstance(layer, SparseMaxPool3d) else 3)
+        assert out.indices.shape == (0, 4)
+        out.features.sum().backward()
+        assert out.dense().abs().sum() == 0
+    one = SparseTensor.from_voxels(torch.ones(1, 3, device=device), torch.tensor([[0, 2, 3, 4]]), SHAPE)
+    sub = init_layer(SubMConv3d(3, 2, 3, bias=False), 1).to(device)
+    assert_close(sub(one).features, (one.features @ sub.weight[1, 1, 1]).detach())  # only the centre tap
+    conv = SparseConv3d(3, 2, 3, 2, 1).to(device)
+    # k3 s2 p1: an even coordinate c reaches output c/2 only, an odd one (c±1)/2: z=2, y=3, x=4 -> 1*2*1 sites.
+    assert site_set(conv(one).indices) == {(0, 1, 1, 2), (0, 1, 2, 2)}
+    up = SparseConvTranspose3d(3, 2, 3, 2, 1).to(device)
+    assert up(one).num_sites == 27  # an interior voxel spreads over the full 3x3x3 kernel
+
+
+def test_rulebook_reuse_equals_recomputation():
+    x = random_sparse(15, batch=2, per_sample=50, channels=4)
+    a = init_layer(SubMConv3d(4, 4, 3, indice_key="subm1"), 16)
+    b = init_layer(SubMConv3d(4, 4, 3, indice_key="subm1"), 17)
+    b_fresh = init_layer(SubMConv3d(4, 4, 3), 17)
+    y = a(x)
+    cached = x.indice_dict["subm1"]
+    z = b(y)
+    assert x.indice_dict["subm1"] is cached and y.indice_dict is x.indice_dict
+    assert torch.equal(z.features, b_fresh(SparseTensor(y.features, y.indices, SHAPE, 2)).features)
+    fresh = build_subm(x.indices, x.spatial_shape, (3, 3, 3))
+    assert torch.equal(fresh.pair_in, cached.pair_in) and torch.equal(fresh.pair_out, cached.pair_out)
+
+    # A second strided conv with the key of the first reuses its output sites: branches concatenate exactly.
+    c1 = SparseConv3d(4, 3, 3, 2, 1, indice_key="spconv2")
+    c2 = SparseConv3d(4, 5, 3, 2, 1, indice_key="spconv2")
+    pool = SparseMaxPool3d(3, 2, 1, indice_key="spconv2")
+    o1, o2, o3 = c1(x), c2(x), pool(x)
+    assert o1.indices is o2.indices is o3.indices
+    assert cat_features(o1, o2, o3).features.shape == (o1.num_sites, 3 + 5 + 4)
+    with pytest.raises(ValueError, match="different index sets"):
+        cat_features(o1, x)
+    with pytest.raises(ValueError, match="does not fit"):
+        SparseConv3d(4, 3, 2, 2, 0, indice_key="spconv2")(x)
+    with pytest.raises(ValueError, match="does not fit"):
+        SubMConv3d(3, 3, 3, indice_key="subm1")(o1)
+
+
+def test_weight_loaders_round_trip_and_convert_state_dict():
+    g = torch.Generator().manual_seed(20)
+    ours = torch.randn(3, 1, 5, 4, 6, generator=g)
+    assert torch.equal(weight_from_spconv2(weight_to_spconv2(ours)), ours)
+    assert torch.equal(weight_from_spconv1(weight_to_spconv1(ours)), ours)
+    w2 = weight_to_spconv2(ours)
+    assert w2.shape == (6, 3, 1, 5, 4)
+    # Element-wise meaning: spconv 2.x [cout, kz, ky, kx, cin] == ours [kz, ky, kx, cin, cout].
+    assert w2[5, 2, 0, 3, 1] == ours[2, 0, 3, 1, 5]
+
+    model = SparseSequential(SubMConv3d(4, 6, (3, 1, 5), bias=False), torch.nn.BatchNorm1d(6))
+    sd2 = {k: (weight_to_spconv2(v) if v.dim() == 5 else v) for k, v in model.state_dict().items()}
+    converted = convert_spconv_state_dict(sd2, model, 2)
+    for k, v in model.state_dict().items():
+        assert torch.equal(converted[k], v)
+    with pytest.raises(ValueError, match="expects"):
+        convert_spconv_state_dict(sd2, model, 1)
+
+
+def test_dense_writes_channels_first():
+    x = random_sparse(21, batch=2, per_sample=30, channels=3)
+    d = x.dense()
+    ref = torch.zeros(2, 3, *SHAPE)
+    for (b, z, y, xx), f in zip(x.indices.tolist(), x.features):
+        ref[b, :, z, y, xx] = f
+    assert torch.equal(d, ref)
+
+
+def test_from_voxels_rejects_bad_coordinates():
+    with pytest.raises(ValueError, match="duplicate"):
+        SparseTensor.from_voxels(torch.ones(2, 1), torch.tensor([[0, 1, 1, 1], [0, 1, 1, 1]]), SHAPE)
+    with pytest.raises(ValueError, match="outside"):
+        SparseTensor.from_voxels(torch.ones(1, 1), torch.tensor([[0, 5, 0, 0]]), SHAPE)
+    with pytest.raises(ValueError, match="rows"):
+        SparseTensor(torch.ones(2, 1), torch.zeros(1, 4, dtype=torch.int32), SHAPE, 1)
