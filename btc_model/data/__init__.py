@@ -1,0 +1,1 @@
+"""Detector data pipeline: scenes from the Parquet tables, augmentations, voxelization, batching."""
