@@ -141,3 +141,27 @@ def test_voxelize_against_dict_reference():
         np.testing.assert_allclose(f, members.mean(axis=0), rtol=1e-5, atol=1e-6)
     linear = (vox.coords[:, 0] * 16 + vox.coords[:, 1]) * 16 + vox.coords[:, 2]
     assert (np.diff(linear) > 0).all()
+
+
+def test_dataset_on_real_sample(sample_gtdb, kitti_root):
+    from btc_model.data.collate import collate
+    from btc_model.data.dataset import BtcDataset, DataSources
+
+    grid = VoxelGrid()
+    sources = DataSources(kitti_root, sample_gtdb, "train")
+    plain = BtcDataset(sources, ("Car", "Pedestrian", "Cyclist"), grid)
+    sample = plain[4]  # 000142: 9 cars, 4 pedestrians, 1 cyclist
+    assert sample.frame_id == "000142" and len(sample.boxes) == 14 and sample.rotation == 0.0
+    assert 10_000 < len(sample.voxels.coords) < 30_000
+    assert sample.occupancy is not None and sample.occupancy.label.sum() > 0
+    train = BtcDataset(sources, ("Car", "Pedestrian", "Cyclist"), grid, training=True, seed=3)
+    a, b = train[4], train[4]
+    np.testing.assert_array_equal(a.points, b.points)  # same seed, epoch and index: same sample
+    train.set_epoch(1)
+    c = train[4]
+    assert len(c.boxes) > len(sample.boxes) or not np.array_equal(c.points, a.points)
+    # boxes in the detection frame contain the points that were pasted with them (no point lost outside)
+    assert (points_in_boxes(c.points, c.boxes).sum(axis=0) >= 1).mean() > 0.8
+    batch = collate([sample, c])
+    assert batch.voxel_coords.shape[1] == 4 and set(batch.voxel_coords[:, 0].tolist()) == {0, 1}
+    assert batch.spherical_coords[:, 0].max() == 1 and len(batch.gt_boxes) == 2

@@ -1,0 +1,60 @@
+"""Batching of FrameSamples into torch tensors with a leading batch index on every sparse coordinate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from btc_prep.kitti import Calib
+from btc_prep.labels import OccupancyLabels
+
+from .dataset import FrameSample
+
+
+@dataclass
+class Batch:
+    frame_ids: list[str]
+    voxel_coords: torch.Tensor  # (V, 4) int64 (batch, z, y, x)
+    voxel_features: torch.Tensor  # (V, 4) float32 mean x, y, z, intensity
+    spherical_coords: torch.Tensor  # (S, 4) int64 (batch, i_r, i_phi, i_theta), pre-rotation frame
+    spherical_features: torch.Tensor  # (S, 4) float32
+    gt_boxes: list[torch.Tensor]  # per sample (M_i, 7) float32, detection frame
+    gt_labels: list[torch.Tensor]  # per sample (M_i,) int64, 1-based class index
+    rotation: torch.Tensor  # (B,) float32 radians
+    occupancy: list[OccupancyLabels | None]
+    calibs: list[Calib]
+    points: list[torch.Tensor]  # per sample (N_i, 4) raw points, detection frame
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.frame_ids)
+
+    def to(self, device: torch.device | str) -> "Batch":
+        move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
+        return Batch(self.frame_ids, move(self.voxel_coords), move(self.voxel_features),
+                     move(self.spherical_coords), move(self.spherical_features),
+                     [move(b) for b in self.gt_boxes], [move(l) for l in self.gt_labels], move(self.rotation),
+                     self.occupancy, self.calibs, [move(p) for p in self.points])
+
+
+def _with_batch_index(arrays: list[np.ndarray]) -> torch.Tensor:
+    parts = [np.column_stack([np.full(len(a), b, np.int64), a.astype(np.int64)]) for b, a in enumerate(arrays)]
+    return torch.from_numpy(np.concatenate(parts) if parts else np.zeros((0, 4), np.int64))
+
+
+def collate(samples: list[FrameSample]) -> Batch:
+    return Batch(
+        frame_ids=[s.frame_id for s in samples],
+        voxel_coords=_with_batch_index([s.voxels.coords for s in samples]),
+        voxel_features=torch.from_numpy(np.concatenate([s.voxels.features for s in samples])),
+        spherical_coords=_with_batch_index([s.spherical.coords for s in samples]),
+        spherical_features=torch.from_numpy(np.concatenate([s.spherical.features for s in samples])),
+        gt_boxes=[torch.from_numpy(s.boxes) for s in samples],
+        gt_labels=[torch.from_numpy(s.labels) for s in samples],
+        rotation=torch.tensor([s.rotation for s in samples], dtype=torch.float32),
+        occupancy=[s.occupancy for s in samples],
+        calibs=[s.calib for s in samples],
+        points=[torch.from_numpy(s.points) for s in samples],
+    )
