@@ -1,0 +1,102 @@
+"""Spherical -> Cartesian occupancy (Eq. 9) and its fusion into the detection backbone (Eq. 10)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from btc_prep.spherical import SphericalGrid
+
+from .data.voxelize import VoxelGrid
+from .sparse import SparseMaxPool3d, SparseTensor, flat_keys
+
+
+def spherical_centres(indices: torch.Tensor, grid: SphericalGrid) -> torch.Tensor:
+    """Cartesian centres (S, 3) of spherical voxels given sparse indices (b, i_theta, i_phi, i_r)."""
+    r0, dr, p0, dp, t0, dt, *_ = grid.params
+    idx = indices.to(torch.float64)
+    r = r0 + (idx[:, 3] + 0.5) * dr
+    phi = p0 + (idx[:, 2] + 0.5) * dp
+    theta = t0 + (idx[:, 1] + 0.5) * dt
+    return torch.stack([r * torch.cos(theta) * torch.cos(phi), r * torch.cos(theta) * torch.sin(phi),
+                        r * torch.sin(theta)], dim=1)
+
+
+def spherical_to_cartesian_max(prob: torch.Tensor, indices: torch.Tensor, grid: SphericalGrid,
+                               rotation: torch.Tensor, voxel_grid: VoxelGrid, batch_size: int) -> SparseTensor:
+    """P(O_S)_perp: each spherical voxel's centre, rotated by its sample's augmentation angle, falls in one
+    Cartesian voxel; a Cartesian voxel takes the max probability of the spherical voxels in it (Eq. 9).
+
+    Returns 2 channels (probability, 1 = "has a value") at the Cartesian sites (b, z, y, x) that received
+    at least one spherical voxel, sorted by site. Gradients flow to the maximal element of each voxel.
+    """
+    device = prob.device
+    centres = spherical_centres(indices, grid)
+    angle = rotation.to(torch.float64)[indices[:, 0].long()]
+    c, s = torch.cos(angle), torch.sin(angle)
+    x = c * centres[:, 0] - s * centres[:, 1]
+    y = s * centres[:, 0] + c * centres[:, 1]
+    xyz = torch.stack([x, y, centres[:, 2]], dim=1)
+    lo = torch.tensor(voxel_grid.point_range[:3], dtype=torch.float64, device=device)
+    vs = torch.tensor(voxel_grid.voxel_size, dtype=torch.float64, device=device)
+    nx, ny, nz = voxel_grid.shape_xyz
+    cell = torch.floor((xyz - lo) / vs).long()
+    ok = (cell >= 0).all(dim=1) & (cell[:, 0] < nx) & (cell[:, 1] < ny) & (cell[:, 2] < nz)
+    cell, p, b = cell[ok], prob[ok], indices[ok, 0].long()
+    sites = torch.stack([b, cell[:, 2], cell[:, 1], cell[:, 0]], dim=1)
+    keys = flat_keys(sites, voxel_grid.spatial_shape)
+    unique_keys, inverse = torch.unique(keys, return_inverse=True)
+    out = p.new_full((len(unique_keys),), -math.inf).scatter_reduce(0, inverse, p, reduce="amax", include_self=True)
+    first = torch.full((len(unique_keys),), len(keys), dtype=torch.long, device=device)
+    first = first.scatter_reduce(0, inverse, torch.arange(len(keys), device=device), reduce="amin")
+    features = torch.stack([out, torch.ones_like(out)], dim=1)
+    return SparseTensor(features, sites[first].to(torch.int32), voxel_grid.spatial_shape, batch_size)
+
+
+def gather_at(sites: torch.Tensor, source: SparseTensor) -> torch.Tensor:
+    """Features of `source` at the given sites (N, 4); zeros where source has no such site."""
+    out = source.features.new_zeros(sites.shape[0], source.features.shape[1])
+    if source.num_sites == 0 or sites.shape[0] == 0:
+        return out
+    src_keys = flat_keys(source.indices, source.spatial_shape)
+    order = torch.argsort(src_keys)
+    sorted_keys = src_keys[order]
+    query = flat_keys(sites, source.spatial_shape)
+    pos = torch.searchsorted(sorted_keys, query).clamp(max=len(sorted_keys) - 1)
+    hit = sorted_keys[pos] == query
+    out[hit] = source.features[order[pos[hit]]]
+    return out
+
+
+def merge_into_input(voxels: SparseTensor, occupancy: SparseTensor, voxel_grid: VoxelGrid) -> SparseTensor:
+    """Layer-1 fusion: the union of point voxels and occupancy voxels with features [point features, occ].
+
+    A voxel that holds only occupancy gets its voxel centre as (x, y, z) and 0 intensity, so its point
+    channels say where it is without claiming a LiDAR return.
+    """
+    device = voxels.features.device
+    keys_v = flat_keys(voxels.indices, voxels.spatial_shape)
+    keys_o = flat_keys(occupancy.indices, occupancy.spatial_shape)
+    only_occ = ~torch.isin(keys_o, keys_v)
+    extra = occupancy.indices[only_occ].long()
+    lo = torch.tensor(voxel_grid.point_range[:3], device=device, dtype=voxels.features.dtype)
+    vs = torch.tensor(voxel_grid.voxel_size, device=device, dtype=voxels.features.dtype)
+    centre = lo + (extra[:, [3, 2, 1]].to(voxels.features.dtype) + 0.5) * vs
+    extra_point = torch.cat([centre, centre.new_zeros(len(extra), voxels.features.shape[1] - 3)], dim=1)
+    indices = torch.cat([voxels.indices.long(), extra])
+    point_feats = torch.cat([voxels.features, extra_point])
+    order = torch.argsort(flat_keys(indices, voxels.spatial_shape))
+    indices, point_feats = indices[order], point_feats[order]
+    occ = gather_at(indices, occupancy)
+    return SparseTensor(torch.cat([point_feats, occ], dim=1), indices.to(torch.int32).contiguous(),
+                        voxels.spatial_shape, voxels.batch_size)
+
+
+def max_pool_occupancy(occupancy: SparseTensor, paddings: list[tuple[int, int, int]]) -> SparseTensor:
+    """maxpool^{i-1} of Eq. 10: one kernel-3 stride-2 max-pool per backbone stage passed, each with that
+    stage's padding, so the pooled sites lie on the same grid as the stage's strided conv output."""
+    x = SparseTensor(occupancy.features, occupancy.indices, occupancy.spatial_shape, occupancy.batch_size)
+    for padding in paddings:
+        x = SparseMaxPool3d(3, 2, padding)(x)
+    return x

@@ -1,0 +1,118 @@
+"""The shape occupancy network Omega (paper Sec. 3.1, App. D) and its focal loss (Eq. 7-8).
+
+Omega runs on the spherical grid. Sparse indices are (batch, i_theta, i_phi, i_r): the grid's
+(n_theta, n_phi, n_r) plays the role of (Z, Y, X), so elevation is the "vertical" axis of the convolutions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from btc_prep.spherical import SphericalGrid
+
+from .sparse import (SparseConv3d, SparseConvTranspose3d, SparseInverseConv3d, SparseSequential, SparseTensor,
+                     SubMConv3d, conv_output_shape)
+
+UP_MODES = ("transpose", "inverse")
+
+
+def _bn_relu(channels: int) -> list[nn.Module]:
+    return [nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01), nn.ReLU()]
+
+
+def spherical_sparse_shape(grid: SphericalGrid) -> tuple[int, int, int]:
+    n_r, n_phi, n_theta = grid.shape
+    return n_theta, n_phi, n_r
+
+
+def spherical_input(coords: torch.Tensor, features: torch.Tensor, grid: SphericalGrid, batch_size: int
+                    ) -> SparseTensor:
+    """SparseTensor from batched spherical voxels: coords (S, 4) = (batch, i_r, i_phi, i_theta)."""
+    idx = torch.stack([coords[:, 0], coords[:, 3], coords[:, 2], coords[:, 1]], dim=1)
+    return SparseTensor(features, idx.to(torch.int32).contiguous(), spherical_sparse_shape(grid), batch_size)
+
+
+class OccupancyNet(nn.Module):
+    """Omega: conv (c0) -> [strided conv + SubM] (c1) -> [strided conv + SubM] (c2) -> [up + SubM] (c3)
+    -> [up + SubM] (c4) -> SubM head (1 logit of P(O_S)).
+
+    The first layer is a regular (site-dilating) conv and, with up_mode "transpose", the up-sampling layers
+    are transposed convs that create sites; both let Omega predict at empty voxels around the observed
+    ones, which is where occluded shape lies. up_mode "inverse" restores the down-sampling layers' site sets
+    instead (fewer sites, cheaper), as spconv's inverse convs do.
+    """
+
+    def __init__(self, grid: SphericalGrid, in_channels: int = 4, channels: tuple[int, ...] = (16, 32, 64, 32, 32),
+                 up_mode: str = "transpose"):
+        super().__init__()
+        if len(channels) != 5:
+            raise ValueError(f"OccupancyNet needs 5 channel counts, got {channels}")
+        if up_mode not in UP_MODES:
+            raise ValueError(f"up_mode must be one of {UP_MODES}, got {up_mode!r}")
+        c0, c1, c2, c3, c4 = channels
+        s0 = spherical_sparse_shape(grid)
+        s1 = conv_output_shape(s0, (3, 3, 3), (2, 2, 2), (1, 1, 1))
+        s2 = conv_output_shape(s1, (3, 3, 3), (2, 2, 2), (1, 1, 1))
+        self.spatial_shape = s0
+
+        def up(cin: int, cout: int, coarse: tuple[int, int, int], fine: tuple[int, int, int], key: str) -> nn.Module:
+            if up_mode == "inverse":
+                return SparseInverseConv3d(cin, cout, 3, indice_key=key, bias=False)
+            # output = 2 * in - 1 + output_padding for kernel 3, stride 2, padding 1
+            out_pad = tuple(f - (2 * c - 1) for c, f in zip(coarse, fine))
+            return SparseConvTranspose3d(cin, cout, 3, stride=2, padding=1, output_padding=out_pad, bias=False)
+
+        self.conv0 = SparseSequential(SparseConv3d(in_channels, c0, 3, padding=1, bias=False), *_bn_relu(c0))
+        self.down1 = SparseSequential(SparseConv3d(c0, c1, 3, stride=2, padding=1, bias=False, indice_key="occ_down1"),
+                                      *_bn_relu(c1), SubMConv3d(c1, c1, 3, bias=False, indice_key="occ_subm1"),
+                                      *_bn_relu(c1))
+        self.down2 = SparseSequential(SparseConv3d(c1, c2, 3, stride=2, padding=1, bias=False, indice_key="occ_down2"),
+                                      *_bn_relu(c2), SubMConv3d(c2, c2, 3, bias=False, indice_key="occ_subm2"),
+                                      *_bn_relu(c2))
+        self.up1 = SparseSequential(up(c2, c3, s2, s1, "occ_down2"), *_bn_relu(c3),
+                                    SubMConv3d(c3, c3, 3, bias=False), *_bn_relu(c3))
+        self.up2 = SparseSequential(up(c3, c4, s1, s0, "occ_down1"), *_bn_relu(c4),
+                                    SubMConv3d(c4, c4, 3, bias=False), *_bn_relu(c4))
+        self.head = SubMConv3d(c4, 1, 3, bias=True)
+        nn.init.constant_(self.head.bias, -2.0)  # start near P = 0.12: most region voxels are empty
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        """1-channel logits of P(O_S) at the output sites."""
+        x = self.up2(self.up1(self.down2(self.down1(self.conv0(x)))))
+        return self.head(x)
+
+
+@dataclass
+class OccupancyTargets:
+    """Dense per-sample targets on the spherical grid, (B, n_r, n_phi, n_theta)."""
+
+    region: torch.Tensor  # bool: R_OC u R_SM
+    label: torch.Tensor  # float 0/1
+    weight: torch.Tensor  # float w_v (0 outside the region)
+
+
+def gather_sites(targets: OccupancyTargets, logits: SparseTensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(in_region, label, weight) at Omega's output sites (indices (b, i_theta, i_phi, i_r))."""
+    idx = logits.indices.long()
+    b, t, p, r = idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]
+    return targets.region[b, r, p, t], targets.label[b, r, p, t], targets.weight[b, r, p, t]
+
+
+def occupancy_focal_loss(logits: SparseTensor, targets: OccupancyTargets, gamma: float = 2.0) -> torch.Tensor:
+    """Eq. 7-8: sum over region voxels of w_v * (1 - p_v)^gamma * -log(p_v), divided by |R_OC u R_SM|.
+
+    Region voxels that Omega has no site for contribute no gradient; they are counted in the normaliser,
+    as the paper's sum runs over the whole region.
+    """
+    in_region, label, weight = gather_sites(targets, logits)
+    z = logits.features[:, 0]
+    # log p_v and log(1 - p_v) from the logit, numerically stable.
+    log_p = torch.where(label > 0, F.logsigmoid(z), F.logsigmoid(-z))
+    p_v = log_p.exp()
+    loss = weight * (1 - p_v).pow(gamma) * -log_p
+    loss = torch.where(in_region, loss, torch.zeros_like(loss))
+    return loss.sum() / targets.region.sum().clamp(min=1)
