@@ -1,0 +1,180 @@
+"""btc-eval on the real KITTI sample (GT as predictions), file parsing and errors, JSON / PNG outputs."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from btc_model.evaluation import evaluate, load_frames
+from btc_prep.errors import InputError
+from btc_prep.kitti import read_label, write_label
+from cli.eval import main
+
+REPO = Path(__file__).resolve().parents[1]
+LIMITS = ((40, 0, 0.15), (25, 1, 0.3), (25, 2, 0.5))
+
+
+def _write_gt_as_predictions(gt_dir: Path, out: Path) -> None:
+    out.mkdir()
+    for path in sorted(gt_dir.glob("*.txt")):
+        labels = read_label(path)
+        keep = np.array([i for i, n in enumerate(labels.names) if n != "DontCare"], dtype=np.int64)
+        labels = labels.select(keep)
+        labels.score = np.ones(len(labels))
+        write_label(out / path.name, labels)
+
+
+def _valid_counts(gt_dir: Path, cls: str) -> list[int]:
+    """Objects per difficulty by the devkit rule (height > min, occlusion and truncation <= max)."""
+    counts = [0, 0, 0]
+    for path in gt_dir.glob("*.txt"):
+        for line in path.read_text().splitlines():
+            f = line.split()
+            if not f or f[0] != cls:
+                continue
+            height = float(f[7]) - float(f[5])
+            for d, (h, occ, tr) in enumerate(LIMITS):
+                counts[d] += height > h and int(f[2]) <= occ and float(f[1]) <= tr
+    return counts
+
+
+def _expected_perfect(n: int) -> tuple[float, float]:
+    """(R11, R40) of a perfect detector with equal scores: n thresholds of precision 1 (at most 41)."""
+    if n == 0:
+        return 0.0, 0.0
+    m = min(n, 41)
+    return 100 * math.ceil(m / 4) / 11, 100 * (m - 1) / 40
+
+
+@pytest.fixture()
+def sample(kitti_root, tmp_path):
+    gt_dir = kitti_root / "training" / "label_2"
+    pred_dir = tmp_path / "pred"
+    _write_gt_as_predictions(gt_dir, pred_dir)
+    return gt_dir, pred_dir, tmp_path
+
+
+def test_cli_gt_as_predictions_on_real_sample(sample):
+    gt_dir, pred_dir, tmp = sample
+    out_json, out_png = tmp / "eval.json", tmp / "pr.png"
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(out_json),
+                                    "--pr-png", str(out_png), "--loose"])
+    assert res.exit_code == 0, res.output
+    assert "Car AP@0.70, 0.70, 0.70:" in res.output and "Car AP_R40@0.70, 0.50, 0.50:" in res.output
+    assert "Pedestrian AP@0.50, 0.25, 0.25:" in res.output and "aos  AP:" in res.output
+    doc = json.loads(out_json.read_text())
+    assert doc["n_frames"] == 13 and doc["missing_predictions"] == [] and doc["compute_aos"] is True
+    for cls in ("Car", "Pedestrian", "Cyclist"):
+        counts = _valid_counts(gt_dir, cls)
+        assert list(doc["classes"][cls]["n_valid_gt"].values()) == counts
+        for s in ("strict", "loose"):
+            for kind in ("bbox", "bev", "3d", "aos"):
+                for d, diff in enumerate(("easy", "moderate", "hard")):
+                    entry = doc["classes"][cls]["overlap_sets"][s]["results"][kind][diff]
+                    r11, r40 = _expected_perfect(counts[d])
+                    assert entry["ap_r11"] == pytest.approx(r11, abs=1e-9), (cls, s, kind, diff)
+                    assert entry["ap_r40"] == pytest.approx(r40, abs=1e-9), (cls, s, kind, diff)
+                    assert len(entry["precision"]) == 41
+    # the table prints the same numbers (4 decimals)
+    r11, r40 = _expected_perfect(_valid_counts(gt_dir, "Car")[1])
+    assert f"{r11:.4f}" in res.output and f"{r40:.4f}" in res.output
+    assert doc["summary"]["Car_3d/moderate_R40"] == pytest.approx(r40)
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_perfect_with_enough_objects_gives_100(sample):
+    """The 13 frames repeated until every class has >= 41 valid objects per difficulty: all 100."""
+    gt_dir, pred_dir, tmp = sample
+    frames = load_frames(gt_dir, pred_dir)
+    min_count = min(min(_valid_counts(gt_dir, c)) for c in ("Car", "Pedestrian", "Cyclist"))
+    reps = math.ceil(41 / min_count)
+    r = evaluate(frames.gt * reps, frames.pred * reps)
+    assert r.n_gt.min() >= 41
+    assert np.all(r.ap_r11 == 100.0) and np.all(r.ap_r40 == 100.0)
+
+
+def test_missing_prediction_file_is_reported_and_counts_as_empty(sample):
+    gt_dir, pred_dir, tmp = sample
+    car_frame = max(sorted(gt_dir.glob("*.txt")), key=lambda p: read_label(p).names.count("Car")).stem
+    (pred_dir / f"{car_frame}.txt").unlink()
+    out_json = tmp / "e.json"
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(out_json)])
+    assert res.exit_code == 0, res.output
+    assert f"missing prediction files (counted as no detections): 1 [{car_frame}]" in res.output
+    doc = json.loads(out_json.read_text())
+    assert doc["missing_predictions"] == [car_frame] and doc["n_missing_predictions"] == 1
+    full = load_frames(gt_dir, pred_dir)
+    assert full.missing_predictions == (car_frame,) and len(full.pred[full.ids.index(car_frame)]) == 0
+    # that frame's cars are false negatives now: the hard Car curve stops below recall 1
+    hard = doc["classes"]["Car"]["overlap_sets"]["strict"]["results"]["bbox"]["hard"]
+    assert 0 < max(hard["recall"]) < 1 and hard["n_thresholds"] < _valid_counts(gt_dir, "Car")[2]
+
+
+def test_repeated_spaces_and_blank_lines_are_tolerated(sample):
+    gt_dir, pred_dir, tmp = sample
+    base = load_frames(gt_dir, pred_dir)
+    for path in pred_dir.glob("*.txt"):
+        text = path.read_text()
+        path.write_text("\n" + text.replace(" ", "   ").replace("\n", "  \n") + "\n\n")
+    spaced = load_frames(gt_dir, pred_dir)
+    a, b = evaluate(base.gt, base.pred), evaluate(spaced.gt, spaced.pred)
+    np.testing.assert_array_equal(a.ap_r40, b.ap_r40)
+
+
+def test_wrong_field_count_names_file_and_line(sample):
+    gt_dir, pred_dir, tmp = sample
+    victim = sorted(pred_dir.glob("*.txt"))[2]
+    lines = victim.read_text().splitlines()
+    lines[1] = " ".join(lines[1].split()[:15])  # a ground-truth line (no score) among predictions
+    victim.write_text("\n".join(lines) + "\n")
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir)])
+    assert res.exit_code == 1
+    assert f"{victim}:2: 15 fields, expected 16" in res.output
+    with pytest.raises(InputError, match=":2: 15 fields"):
+        load_frames(gt_dir, pred_dir)
+
+
+def test_ground_truth_with_scores_is_rejected(tmp_path):
+    gt_dir, pred_dir = tmp_path / "gt", tmp_path / "pred"
+    gt_dir.mkdir()
+    pred_dir.mkdir()
+    line = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57"
+    (gt_dir / "000000.txt").write_text(line + " 0.9\n")
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir)])
+    assert res.exit_code == 1 and f"{gt_dir / '000000.txt'}:1: 16 fields, expected 15" in res.output
+
+
+def test_ids_file_and_usage_errors(sample):
+    gt_dir, pred_dir, tmp = sample
+    ids = tmp / "ids.txt"
+    ids.write_text("000000\n000001\n")
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--ids", str(ids),
+                                    "--classes", "Car"])
+    assert res.exit_code == 0 and res.output.startswith("frames: 2\n") and "Pedestrian" not in res.output
+    ids.write_text("000000\n999999\n")
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--ids", str(ids)])
+    assert res.exit_code == 1 and "999999.txt: label file not found" in res.output
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--classes", "Car,Van"])
+    assert res.exit_code == 2 and "Van" in res.output
+    res = CliRunner().invoke(main, ["--gt", str(tmp / "nope"), "--pred", str(pred_dir)])
+    assert res.exit_code == 1 and "ground-truth label directory not found" in res.output
+
+
+def test_console_script_exit_codes_and_no_torch(sample):
+    gt_dir, pred_dir, tmp = sample
+    code = ("import sys; import btc_model.evaluation, btc_model.evaluation.pr_plot, cli.eval; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=REPO).returncode == 0
+    ok = subprocess.run([sys.executable, "-m", "cli.eval", "--gt", str(gt_dir), "--pred", str(pred_dir)],
+                        cwd=REPO, capture_output=True, text=True)
+    assert ok.returncode == 0 and "Cyclist AP_R40@0.50, 0.50, 0.50:" in ok.stdout
+    bad = subprocess.run([sys.executable, "-m", "cli.eval", "--gt", str(gt_dir)], cwd=REPO,
+                         capture_output=True, text=True)
+    assert bad.returncode == 2
