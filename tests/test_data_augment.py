@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from btc_model.data.augment import (ObjectBank, SamplerConfig, bev_overlap, flip_x, occlusion_merge, rotate,
                                     sample_ground_truth, scale)
@@ -165,3 +166,9 @@ def test_dataset_on_real_sample(sample_gtdb, kitti_root):
     batch = collate([sample, c])
     assert batch.voxel_coords.shape[1] == 4 and set(batch.voxel_coords[:, 0].tolist()) == {0, 1}
     assert batch.spherical_coords[:, 0].max() == 1 and len(batch.gt_boxes) == 2
+    targets = batch.occupancy_targets
+    assert targets.region.shape == (2, *train.spherical_grid.shape) and torch.equal(targets.region, batch.regions)
+    assert (targets.label[~targets.region] == 0).all() and targets.label.sum() > 0
+    inference = BtcDataset(sources, ("Car",), grid, with_labels=False)[4]
+    assert inference.occupancy is None
+    np.testing.assert_array_equal(inference.regions.mask, sample.regions.mask)  # labels do not change regions

@@ -8,8 +8,7 @@ import numpy as np
 import torch
 
 from btc_prep.kitti import Calib
-from btc_prep.labels import OccupancyLabels
-
+from ..occupancy_net import OccupancyTargets
 from .dataset import FrameSample
 
 
@@ -23,7 +22,8 @@ class Batch:
     gt_boxes: list[torch.Tensor]  # per sample (M_i, 7) float32, detection frame
     gt_labels: list[torch.Tensor]  # per sample (M_i,) int64, 1-based class index
     rotation: torch.Tensor  # (B,) float32 radians
-    occupancy: list[OccupancyLabels | None]
+    regions: torch.Tensor  # (B, n_r, n_phi, n_theta) bool R_OC u R_SM
+    occupancy_targets: OccupancyTargets | None  # dense labels and weights; None without labels
     calibs: list[Calib]
     points: list[torch.Tensor]  # per sample (N_i, 4) raw points, detection frame
 
@@ -33,15 +33,27 @@ class Batch:
 
     def to(self, device: torch.device | str) -> "Batch":
         move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
+        targets = None if self.occupancy_targets is None else OccupancyTargets(
+            move(self.occupancy_targets.region), move(self.occupancy_targets.label),
+            move(self.occupancy_targets.weight))
         return Batch(self.frame_ids, move(self.voxel_coords), move(self.voxel_features),
                      move(self.spherical_coords), move(self.spherical_features),
                      [move(b) for b in self.gt_boxes], [move(l) for l in self.gt_labels], move(self.rotation),
-                     self.occupancy, self.calibs, [move(p) for p in self.points])
+                     move(self.regions), targets, self.calibs, [move(p) for p in self.points])
 
 
 def _with_batch_index(arrays: list[np.ndarray]) -> torch.Tensor:
     parts = [np.column_stack([np.full(len(a), b, np.int64), a.astype(np.int64)]) for b, a in enumerate(arrays)]
     return torch.from_numpy(np.concatenate(parts) if parts else np.zeros((0, 4), np.int64))
+
+
+def _targets(samples: list[FrameSample]) -> OccupancyTargets | None:
+    if any(s.occupancy is None for s in samples):
+        return None
+    dense = [s.occupancy.dense() for s in samples]
+    return OccupancyTargets(region=torch.from_numpy(np.stack([d[0] for d in dense])),
+                            label=torch.from_numpy(np.stack([d[1] for d in dense]).astype(np.float32)),
+                            weight=torch.from_numpy(np.stack([d[2] for d in dense])))
 
 
 def collate(samples: list[FrameSample]) -> Batch:
@@ -54,7 +66,8 @@ def collate(samples: list[FrameSample]) -> Batch:
         gt_boxes=[torch.from_numpy(s.boxes) for s in samples],
         gt_labels=[torch.from_numpy(s.labels) for s in samples],
         rotation=torch.tensor([s.rotation for s in samples], dtype=torch.float32),
-        occupancy=[s.occupancy for s in samples],
+        regions=torch.from_numpy(np.stack([s.regions.mask for s in samples])),
+        occupancy_targets=_targets(samples),
         calibs=[s.calib for s in samples],
         points=[torch.from_numpy(s.points) for s in samples],
     )

@@ -24,7 +24,7 @@ from btc_prep.gtdb import GTDB_SCHEMA, lidar_boxes, object_mirrored, object_poin
 from btc_prep.kitti import Calib, fov_mask, read_velodyne
 from btc_prep.labels import LabelConfig, OccupancyLabels, compute_labels
 from btc_prep.parquet_io import flat_list_column, read_table
-from btc_prep.spherical import SphericalGrid, SphericalVoxels
+from btc_prep.spherical import Regions, SphericalGrid, SphericalVoxels, compute_regions
 from btc_prep.spherical import voxelize as spherical_voxelize
 
 from .augment import (GlobalAugConfig, ObjectBank, SamplerConfig, random_flip_and_scale, random_rotation,
@@ -55,6 +55,7 @@ class FrameSample:
     boxes: np.ndarray  # (M, 7) float32, detection frame
     labels: np.ndarray  # (M,) int64, 1-based index into the detector's classes
     spherical: SphericalVoxels
+    regions: Regions  # R_OC and R_SM, computed from the points alone (valid at test time)
     occupancy: OccupancyLabels | None  # None when labels are not requested (inference)
     rotation: float  # radians; detection frame = rotate(pre-rotation frame, rotation)
     calib: Calib
@@ -183,8 +184,13 @@ class BtcDataset(torch.utils.data.Dataset):
         if self.global_aug is not None:
             scene = random_flip_and_scale(scene, self.global_aug, rng)
         spherical = spherical_voxelize(scene.points, self.spherical_grid)
-        occupancy = (compute_labels(scene.points, scene.boxes, scene.shapes, scene.shape_num_own,
-                                    self.spherical_grid, self.label_config) if self.with_labels else None)
+        if self.with_labels:
+            occupancy = compute_labels(scene.points, scene.boxes, scene.shapes, scene.shape_num_own,
+                                       self.spherical_grid, self.label_config)
+            regions = occupancy.region()
+        else:
+            occupancy = None
+            regions = compute_regions(scene.points, self.spherical_grid, self.label_config.region)
         if self.global_aug is not None:
             scene = random_rotation(scene, self.global_aug, rng)
 
@@ -195,4 +201,4 @@ class BtcDataset(torch.utils.data.Dataset):
         return FrameSample(
             frame_id=scene.frame_id, points=scene.points, voxels=voxelize(scene.points, self.grid),
             boxes=scene.boxes[inside].astype(np.float32), labels=labels[inside], spherical=spherical,
-            occupancy=occupancy, rotation=scene.rotation, calib=calib)
+            regions=regions, occupancy=occupancy, rotation=scene.rotation, calib=calib)
