@@ -59,5 +59,10 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
+from cli.shapes_cmd import assemble_shapes_cmd  # noqa: E402
+
+main.add_command(assemble_shapes_cmd)
+
+
 if __name__ == "__main__":
     main()
