@@ -59,6 +59,9 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
+from cli.synth_cmd import synth  # noqa: E402
+
+main.add_command(synth)
 from cli.shapes_cmd import assemble_shapes_cmd  # noqa: E402
 
 main.add_command(assemble_shapes_cmd)
