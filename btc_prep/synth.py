@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from tqdm import tqdm
 
 from .geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
 from .kitti import Calib, KittiLayout, Labels, _atomic_write_bytes, write_calib, write_label, write_velodyne
@@ -274,13 +275,14 @@ def _cast_kernel(elev, az, prims, owner, n_labelled, col_ptr, col_idx, params, k
             out_owner[b, c] = OWNER_NONE
             if best_owner == OWNER_NONE:
                 continue
-            if best_owner == OWNER_GROUND:
-                drop, side_drop, refl = 0.0, 0.0, ground_refl
-            else:
-                drop, side_drop, refl = prims[best_prim, F_DROP], prims[best_prim, F_SIDE_DROP], prims[best_prim,
-                                                                                                       F_REFL]
-            if u >= _keep_probability(best_cos, best_side, drop, side_drop, random_drop, graze_start, cos_graze_start,
-                                      graze_max):
+            drop, side_drop, refl = 0.0, 0.0, ground_refl
+            if best_owner != OWNER_GROUND:
+                drop = prims[best_prim, F_DROP]
+                side_drop = prims[best_prim, F_SIDE_DROP]
+                refl = prims[best_prim, F_REFL]
+            keep = _keep_probability(best_cos, best_side, drop, side_drop, random_drop, graze_start,
+                                     cos_graze_start, graze_max)
+            if u >= keep:
                 continue
             n_range, n_intensity = _gauss_pair(key, ray, 1)
             r = best_t + min(max(noise_std * n_range, -noise_clip), noise_clip)
@@ -533,8 +535,6 @@ def write_dataset(root: str | Path, config: SynthConfig, progress: bool = True, 
     config gives identical bytes whatever `workers` is. Files of frames beyond config.frames from an
     earlier run are left as they are (ImageSets lists only the new frames).
     """
-    from tqdm import tqdm
-
     root = Path(root)
     t0 = time.perf_counter()
     tasks = [(root, config, i) for i in range(config.frames)]

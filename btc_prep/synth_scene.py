@@ -43,7 +43,7 @@ class SynthConfig:
     random_dropout: float = 0.01  # any return is lost with this probability
     glass_dropout: float = 0.9  # returns from car windows (cabin side faces)
     # Grazing dropout rises quadratically from 0 at grazing_start_deg to grazing_dropout_max at 90 deg;
-    # the defaults keep ~90% of ground returns at 40 m and ~80% at 60 m, as KITTI's rings do.
+    # the defaults keep ~87% of ground returns at 40 m and ~81% at 60 m, near what KITTI's rings show.
     grazing_start_deg: float = 84.0
     grazing_dropout_max: float = 0.35
     ground_reflectance: float = 0.25
