@@ -1,0 +1,295 @@
+"""Rotated box overlaps (BEV and 3-D) and NMS in torch, on any device, for LiDAR boxes (x, y, z, l, w, h, yaw).
+
+The BEV intersection area of two rotated rectangles comes from Green's theorem over the boundary of their
+(convex) intersection: the edges of each box clipped to the other box (see _paired_intersection_chunk), with
+no vertex sorting and a fixed amount of work per pair. Each pair is computed in the frame of its first box (centred,
+axis-aligned), so float32 keeps its precision far from the sensor. Only pairs whose axis-aligned bounding
+rectangles overlap are evaluated; all others are exactly 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+# Pairs evaluated at once by the clipping routine.
+_PAIR_CHUNK = 1 << 16
+# Rows of the bounding-rectangle test evaluated at once: bounds the (rows x M) boolean temporaries.
+_MASK_ELEMENTS = 1 << 23
+
+
+@dataclass
+class Boxes:
+    """Detections or proposals of one sample: boxes (N, 7), scores (N,), labels (N,) int64, 1-based like the
+    data pipeline's GT labels (label c + 1 is config.data.classes[c])."""
+
+    boxes: Tensor
+    scores: Tensor
+    labels: Tensor
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+    def select(self, index: Tensor) -> "Boxes":
+        return Boxes(self.boxes[index], self.scores[index], self.labels[index])
+
+    def to(self, device: torch.device | str) -> "Boxes":
+        return Boxes(self.boxes.to(device), self.scores.to(device), self.labels.to(device))
+
+
+def bev_corners(boxes: Tensor) -> Tensor:
+    """(N, 7) -> (N, 4, 2) BEV corners, counter-clockwise from front-left (+l/2, +w/2)."""
+    x, y, l, w, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6]
+    sx = torch.tensor([0.5, -0.5, -0.5, 0.5], dtype=boxes.dtype, device=boxes.device)
+    sy = torch.tensor([0.5, 0.5, -0.5, -0.5], dtype=boxes.dtype, device=boxes.device)
+    u = l[:, None] * sx
+    v = w[:, None] * sy
+    c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+    return torch.stack([x[:, None] + c * u - s * v, y[:, None] + s * u + c * v], dim=-1)
+
+
+def _half_extents(boxes: Tensor) -> tuple[Tensor, Tensor]:
+    c, s = torch.cos(boxes[:, 6]).abs(), torch.sin(boxes[:, 6]).abs()
+    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
+    return c * hl + s * hw, s * hl + c * hw
+
+
+def overlapping_pairs(boxes_a: Tensor, boxes_b: Tensor, upper_only: bool = False) -> tuple[Tensor, Tensor]:
+    """Index pairs (i, j) whose axis-aligned BEV bounding rectangles overlap with positive area.
+
+    upper_only keeps only j > i (for a set against itself). A small margin keeps float round-off from
+    dropping pairs that touch; such pairs just evaluate to a zero intersection.
+    """
+    n, m = boxes_a.shape[0], boxes_b.shape[0]
+    dev = boxes_a.device
+    if n == 0 or m == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=dev)
+        return empty, empty
+    ea_x, ea_y = _half_extents(boxes_a)
+    eb_x, eb_y = _half_extents(boxes_b)
+    margin = 1e-5 if boxes_a.dtype == torch.float32 else 1e-9
+    rows = max(1, _MASK_ELEMENTS // m)
+    out_i, out_j = [], []
+    for start in range(0, n, rows):
+        sl = slice(start, min(n, start + rows))
+        dx = (boxes_a[sl, 0, None] - boxes_b[None, :, 0]).abs()
+        dy = (boxes_a[sl, 1, None] - boxes_b[None, :, 1]).abs()
+        mask = (dx < ea_x[sl, None] + eb_x[None] + margin) & (dy < ea_y[sl, None] + eb_y[None] + margin)
+        if upper_only:
+            ii = torch.arange(sl.start, sl.stop, device=dev)[:, None]
+            mask &= torch.arange(m, device=dev)[None] > ii
+        i, j = mask.nonzero(as_tuple=True)
+        out_i.append(i + start)
+        out_j.append(j)
+    return torch.cat(out_i), torch.cat(out_j)
+
+
+def _clipped_fraction(p: Tensor, r: Tensor, hx: Tensor, hy: Tensor, tol: Tensor, tol_dir: float,
+                      keep_on_boundary: bool) -> Tensor:
+    """Length fraction (t1 - t0) of each edge p + t r, t in [0, 1], inside the box [-hx, hx] x [-hy, hy].
+
+    p, r: (K, 4, 2) in the box's frame; hx, hy, tol: (K, 1). An edge lying on the box's boundary line
+    (parallel, within tol) counts as inside only when keep_on_boundary and it runs the same way as the
+    box's own counter-clockwise edge there: such a stretch then bounds the intersection exactly once.
+    """
+    t0 = torch.zeros_like(p[..., 0])
+    t1 = torch.ones_like(t0)
+    ok = torch.ones_like(t0, dtype=torch.bool)
+    norm = r.abs().amax(dim=-1)
+    for k, h in ((0, hx), (1, hy)):
+        pk, rk = p[..., k], r[..., k]
+        par = rk.abs() <= tol_dir * norm
+        safe = torch.where(par, torch.ones_like(rk), rk)
+        ta, tb = (-h - pk) / safe, (h - pk) / safe
+        t0 = torch.where(par, t0, torch.maximum(t0, torch.minimum(ta, tb)))
+        t1 = torch.where(par, t1, torch.minimum(t1, torch.maximum(ta, tb)))
+        dist = pk.abs() - h
+        passes = dist < -tol
+        if keep_on_boundary:
+            # Counter-clockwise box: on x = +h its edge runs +y, on y = +h it runs -x (and mirrored).
+            along = r[..., 1 - k] * torch.sign(pk)
+            same_way = along > 0 if k == 0 else along < 0
+            passes |= (dist.abs() <= tol) & same_way
+        ok &= ~par | passes
+    return torch.where(ok, (t1 - t0).clamp(min=0), torch.zeros_like(t0))
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _paired_intersection_chunk(a: Tensor, b: Tensor) -> Tensor:
+    """BEV intersection area of a[k] and b[k]; a, b: (K, 7).
+
+    Green's theorem: the area of a convex region is half the sum of cross(P0, P1) over its boundary
+    segments. The boundary of A n B is the part of each edge of A inside B plus the part of each edge of B
+    inside A; for a convex box each such part is one sub-segment [t0, t1] of the edge (Liang-Barsky
+    clipping), and its term is (t1 - t0) * cross(p, r). Everything is summed in A's frame.
+    """
+    eps = torch.finfo(a.dtype).eps * 64
+    ca, sa = torch.cos(a[:, 6]), torch.sin(a[:, 6])
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    bx, by = ca * dx + sa * dy, -sa * dx + ca * dy  # b's centre in a's frame
+    dyaw = b[:, 6] - a[:, 6]
+    zero = torch.zeros_like(bx)
+    frame_a = torch.stack([zero, zero, zero, a[:, 3], a[:, 4], zero, zero], dim=1)
+    pa = bev_corners(frame_a)  # (K, 4, 2), A axis-aligned at the origin
+    pb = bev_corners(torch.stack([bx, by, zero, b[:, 3], b[:, 4], zero, dyaw], dim=1))
+    ra = pa.roll(-1, dims=1) - pa
+    rb = pb.roll(-1, dims=1) - pb
+    # A's edges in B's frame.
+    cr, sr = torch.cos(dyaw)[:, None], torch.sin(dyaw)[:, None]
+    qx, qy = pa[..., 0] - bx[:, None], pa[..., 1] - by[:, None]
+    pa_b = torch.stack([cr * qx + sr * qy, -sr * qx + cr * qy], dim=-1)
+    ra_b = torch.stack([cr * ra[..., 0] + sr * ra[..., 1], -sr * ra[..., 0] + cr * ra[..., 1]], dim=-1)
+    scale = torch.maximum(torch.maximum(a[:, 3], a[:, 4]),
+                          torch.maximum(torch.maximum(b[:, 3], b[:, 4]), bx.abs() + by.abs()))
+    tol = (eps * scale)[:, None]
+    frac_a = _clipped_fraction(pa_b, ra_b, (b[:, 3] / 2)[:, None], (b[:, 4] / 2)[:, None], tol, eps, True)
+    frac_b = _clipped_fraction(pb, rb, (a[:, 3] / 2)[:, None], (a[:, 4] / 2)[:, None], tol, eps, False)
+    area = 0.5 * ((frac_a * _cross(pa, ra)).sum(dim=1) + (frac_b * _cross(pb, rb)).sum(dim=1))
+    return area.clamp(min=0)
+
+
+def paired_bev_intersection(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """BEV intersection area of boxes_a[k] and boxes_b[k]; (K, 7), (K, 7) -> (K,)."""
+    if boxes_a.shape != boxes_b.shape or boxes_a.dim() != 2 or boxes_a.shape[1] < 7:
+        raise ValueError(f"expected two (K, 7) tensors, got {tuple(boxes_a.shape)} and {tuple(boxes_b.shape)}")
+    out = boxes_a.new_zeros(boxes_a.shape[0])
+    for start in range(0, boxes_a.shape[0], _PAIR_CHUNK):
+        sl = slice(start, start + _PAIR_CHUNK)
+        out[sl] = _paired_intersection_chunk(boxes_a[sl], boxes_b[sl])
+    return out
+
+
+def _check_sets(boxes_a: Tensor, boxes_b: Tensor) -> None:
+    for name, t in (("boxes_a", boxes_a), ("boxes_b", boxes_b)):
+        if t.dim() != 2 or t.shape[1] != 7:
+            raise ValueError(f"{name} must be (N, 7) (x, y, z, l, w, h, yaw), got {tuple(t.shape)}")
+    if boxes_a.dtype != boxes_b.dtype or boxes_a.device != boxes_b.device:
+        raise ValueError("boxes_a and boxes_b need the same dtype and device")
+
+
+def bev_intersection(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """Rotated BEV intersection areas, (N, 7) x (M, 7) -> (N, M)."""
+    _check_sets(boxes_a, boxes_b)
+    out = boxes_a.new_zeros(boxes_a.shape[0], boxes_b.shape[0])
+    i, j = overlapping_pairs(boxes_a, boxes_b)
+    out[i, j] = paired_bev_intersection(boxes_a[i], boxes_b[j])
+    return out
+
+
+def _iou_from(inter: Tensor, area_a: Tensor, area_b: Tensor) -> Tensor:
+    union = area_a + area_b - inter
+    return (inter / union.clamp(min=torch.finfo(inter.dtype).tiny)).clamp(0.0, 1.0)
+
+
+def bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """Exact rotated BEV IoU, (N, 7) x (M, 7) -> (N, M)."""
+    inter = bev_intersection(boxes_a, boxes_b)
+    area_a = boxes_a[:, 3] * boxes_a[:, 4]
+    area_b = boxes_b[:, 3] * boxes_b[:, 4]
+    return _iou_from(inter, area_a[:, None], area_b[None, :])
+
+
+def _z_overlap(za: Tensor, ha: Tensor, zb: Tensor, hb: Tensor) -> Tensor:
+    top = torch.minimum(za + ha / 2, zb + hb / 2)
+    bottom = torch.maximum(za - ha / 2, zb - hb / 2)
+    return (top - bottom).clamp(min=0)
+
+
+def iou3d(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """3-D IoU = BEV intersection x vertical overlap over the union volume, (N, 7) x (M, 7) -> (N, M)."""
+    inter = bev_intersection(boxes_a, boxes_b)
+    inter = inter * _z_overlap(boxes_a[:, None, 2], boxes_a[:, None, 5], boxes_b[None, :, 2], boxes_b[None, :, 5])
+    vol_a = boxes_a[:, 3] * boxes_a[:, 4] * boxes_a[:, 5]
+    vol_b = boxes_b[:, 3] * boxes_b[:, 4] * boxes_b[:, 5]
+    return _iou_from(inter, vol_a[:, None], vol_b[None, :])
+
+
+def paired_bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """Rotated BEV IoU of boxes_a[k] and boxes_b[k]; (K, 7), (K, 7) -> (K,)."""
+    inter = paired_bev_intersection(boxes_a, boxes_b)
+    return _iou_from(inter, boxes_a[:, 3] * boxes_a[:, 4], boxes_b[:, 3] * boxes_b[:, 4])
+
+
+def paired_iou3d(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """3-D IoU of boxes_a[k] and boxes_b[k]; (K, 7), (K, 7) -> (K,)."""
+    inter = paired_bev_intersection(boxes_a, boxes_b)
+    inter = inter * _z_overlap(boxes_a[:, 2], boxes_a[:, 5], boxes_b[:, 2], boxes_b[:, 5])
+    vol_a = boxes_a[:, 3] * boxes_a[:, 4] * boxes_a[:, 5]
+    vol_b = boxes_b[:, 3] * boxes_b[:, 4] * boxes_b[:, 5]
+    return _iou_from(inter, vol_a, vol_b)
+
+
+def nearest_bev_rects(boxes: Tensor) -> Tensor:
+    """(N, 7) -> (N, 4) axis-aligned (x1, y1, x2, y2): each box snapped to the nearer of yaw 0 and 90 deg."""
+    yaw = torch.remainder(boxes[:, 6] + math.pi / 2, math.pi) - math.pi / 2  # in [-pi/2, pi/2)
+    swap = yaw.abs() > math.pi / 4
+    l = torch.where(swap, boxes[:, 4], boxes[:, 3])
+    w = torch.where(swap, boxes[:, 3], boxes[:, 4])
+    x, y = boxes[:, 0], boxes[:, 1]
+    return torch.stack([x - l / 2, y - w / 2, x + l / 2, y + w / 2], dim=1)
+
+
+def nearest_bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """OpenPCDet's cheap matching IoU: axis-aligned IoU of nearest_bev_rects, (N, 7) x (M, 7) -> (N, M)."""
+    _check_sets(boxes_a, boxes_b)
+    ra, rb = nearest_bev_rects(boxes_a), nearest_bev_rects(boxes_b)
+    iw = (torch.minimum(ra[:, None, 2], rb[None, :, 2]) - torch.maximum(ra[:, None, 0], rb[None, :, 0])).clamp(min=0)
+    ih = (torch.minimum(ra[:, None, 3], rb[None, :, 3]) - torch.maximum(ra[:, None, 1], rb[None, :, 1])).clamp(min=0)
+    area_a = (ra[:, 2] - ra[:, 0]) * (ra[:, 3] - ra[:, 1])
+    area_b = (rb[:, 2] - rb[:, 0]) * (rb[:, 3] - rb[:, 1])
+    return _iou_from(iw * ih, area_a[:, None], area_b[None, :])
+
+
+def rotated_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, pre_max: int | None = None,
+                post_max: int | None = None) -> Tensor:
+    """Greedy NMS on exact rotated BEV IoU. Returns int64 indices into `boxes`, by decreasing score.
+
+    Only the `pre_max` best-scoring boxes take part (ties keep input order); a box is dropped when its IoU
+    with an already kept box is > iou_threshold; at most `post_max` indices are returned.
+    """
+    if boxes.dim() != 2 or boxes.shape[1] != 7 or scores.shape != boxes.shape[:1]:
+        raise ValueError(f"expected boxes (N, 7) and scores (N,), got {tuple(boxes.shape)}, {tuple(scores.shape)}")
+    order = torch.sort(scores, descending=True, stable=True).indices
+    if pre_max is not None:
+        order = order[:pre_max]
+    k = order.shape[0]
+    if k == 0:
+        return order
+    cand = boxes[order]
+    i, j = overlapping_pairs(cand, cand, upper_only=True)
+    iou = _iou_from(paired_bev_intersection(cand[i], cand[j]), cand[i, 3] * cand[i, 4], cand[j, 3] * cand[j, 4])
+    hit = iou > iou_threshold
+    i, j = i[hit], j[hit]
+    # The greedy pass is sequential; run it on the CPU over a CSR list of the suppressed pairs.
+    perm = torch.argsort(i, stable=True)
+    i_np, j_np = i[perm].cpu().numpy(), j[perm].cpu().numpy()
+    starts = np.searchsorted(i_np, np.arange(k + 1))
+    limit = k if post_max is None else post_max
+    alive = np.ones(k, dtype=bool)
+    kept: list[int] = []
+    for idx in range(k):
+        if not alive[idx]:
+            continue
+        kept.append(idx)
+        if len(kept) >= limit:
+            break
+        alive[j_np[starts[idx]:starts[idx + 1]]] = False
+    return order[torch.as_tensor(kept, dtype=torch.long, device=order.device)]
+
+
+def classwise_nms(boxes: Tensor, scores: Tensor, labels: Tensor, iou_threshold: float,
+                  pre_max: int | None = None, post_max: int | None = None) -> Tensor:
+    """rotated_nms within each label separately (pre/post counts per class); indices by decreasing score."""
+    kept = [torch.nonzero(labels == c, as_tuple=True)[0] for c in torch.unique(labels).tolist()]
+    kept = [idx[rotated_nms(boxes[idx], scores[idx], iou_threshold, pre_max, post_max)] for idx in kept]
+    if not kept:
+        return torch.zeros(0, dtype=torch.long, device=boxes.device)
+    out = torch.cat(kept)
+    return out[torch.sort(scores[out], descending=True, stable=True).indices]
