@@ -457,9 +457,11 @@ def frame_from_scene(objects: list[SceneObject], occluders: list[SceneObject], c
         location=location,
         rotation_y=rotation_y,
     )
-    row_of = np.full(len(objects) + len(occluders) + 1, -1, dtype=np.int32)
+    row_of = np.full(len(objects) + len(occluders), -1, dtype=np.int32)
     row_of[keep] = np.arange(len(keep), dtype=np.int32)
-    point_object = np.where(cast.owner >= 0, row_of[cast.owner], -1).astype(np.int32)
+    point_object = np.full(len(cast.owner), -1, dtype=np.int32)
+    entity = cast.owner >= 0
+    point_object[entity] = row_of[cast.owner[entity]]
     return SynthFrame(f"{frame_index:06d}", cast.points, point_object, labels, boxes, visible, unoccluded, calib,
                       tuple(config.image_size))
 

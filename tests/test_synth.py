@@ -381,3 +381,14 @@ def test_config_validation():
     assert np.all(np.diff(elev) < 0)
     _, step, az = azimuth_grid(SynthConfig())
     assert len(az) == 1125 and np.degrees(az[0] - step / 2) == pytest.approx(-45.0)
+
+
+def test_empty_scene_has_ground_only_and_no_labels(tmp_path):
+    none = (0, 0)
+    config = dataclasses.replace(COARSE, frames=1, cars=none, parked_cars=none, pedestrians=none, cyclists=none,
+                                 walls=none, poles=none, bushes=none)
+    frame = generate_frame(config, 0)
+    assert len(frame.labels) == 0 and frame.boxes_lidar.shape == (0, 7) and len(frame.points) > 1000
+    assert (frame.point_object == -1).all()
+    write_dataset(tmp_path, config, progress=False)
+    assert (tmp_path / "training" / "label_2" / "000000.txt").read_bytes() == b""
