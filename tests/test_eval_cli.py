@@ -178,3 +178,18 @@ def test_console_script_exit_codes_and_no_torch(sample):
     bad = subprocess.run([sys.executable, "-m", "cli.eval", "--gt", str(gt_dir)], cwd=REPO,
                          capture_output=True, text=True)
     assert bad.returncode == 2
+
+
+def test_extra_metric_groups_reach_table_and_json(sample, tmp_path):
+    from btc_model.evaluation import format_table, to_json_dict
+
+    gt_dir, pred_dir, _ = sample
+    frames = load_frames(gt_dir, pred_dir)
+    base = evaluate(frames.gt, frames.pred)
+    result = base.with_extra("occupancy", {"precision": 0.75, "recall": 0.5, "f1": 0.6})
+    assert base.extra == {} and result.extra == {"occupancy": {"precision": 0.75, "recall": 0.5, "f1": 0.6}}
+    assert "occupancy: precision 0.7500, recall 0.5000, f1 0.6000\n" in format_table(result)
+    assert to_json_dict(result)["extra"] == {"occupancy": {"precision": 0.75, "recall": 0.5, "f1": 0.6}}
+    assert json.dumps(to_json_dict(result.with_extra("x", {"nan": float("nan")})), allow_nan=False)
+    with pytest.raises(ValueError, match="already present"):
+        result.with_extra("occupancy", {"f1": 0.1})

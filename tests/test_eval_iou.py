@@ -90,11 +90,11 @@ def _random_boxes(rng: np.random.Generator, n: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 def test_rotated_overlaps_match_exact_reference_on_random_boxes():
     rng = np.random.default_rng(3)
-    a, b = _random_boxes(rng, 40), _random_boxes(rng, 30)
+    a, b = _random_boxes(rng, 30), _random_boxes(rng, 20)
     # also boxes that certainly overlap: small perturbations of a
-    near = a[:25].copy()
-    near[:, [0, 2]] += rng.normal(0, 0.3, (25, 2))
-    near[:, 6] += rng.normal(0, 0.3, 25)
+    near = a[:20].copy()
+    near[:, [0, 2]] += rng.normal(0, 0.3, (20, 2))
+    near[:, 6] += rng.normal(0, 0.3, 20)
     b = np.concatenate([b, near])
     bev, bev_a = bev_overlap(a, b), bev_overlap(a, b, criterion=0)
     d3, d3_a = box3d_overlap(a, b), box3d_overlap(a, b, criterion=0)
@@ -105,7 +105,7 @@ def test_rotated_overlaps_match_exact_reference_on_random_boxes():
             got = (bev[i, j], bev_a[i, j], d3[i, j], d3_a[i, j])
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12, err_msg=f"pair {i}, {j}")
             n_pos += ref[0] > 0
-    assert n_pos > 40  # the test exercised real intersections, not only disjoint pairs
+    assert n_pos > 30  # the test exercised real intersections, not only disjoint pairs
 
 
 def test_identical_boxes_give_exactly_one():

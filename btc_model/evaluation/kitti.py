@@ -15,10 +15,11 @@ No torch here: this module runs in numpy-only environments.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numba
 import numpy as np
@@ -77,6 +78,16 @@ class EvalResult:
     frame_ids: tuple[str, ...] = ()
     missing_predictions: tuple[str, ...] = ()
     n_detections: dict[str, int] = field(default_factory=dict)
+    # Further metric groups computed elsewhere (e.g. occupancy precision / recall / F1 of the model's Omega);
+    # printed and written to JSON next to the APs. Add with with_extra().
+    extra: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def with_extra(self, group: str, metrics: Mapping[str, float]) -> "EvalResult":
+        """A copy with one more metric group, e.g. result.with_extra("occupancy", {"f1": 0.8})."""
+        if group in self.extra:
+            raise ValueError(f"metric group {group!r} already present")
+        values = {str(k): float(v) for k, v in metrics.items()}
+        return dataclasses.replace(self, extra={**self.extra, group: values})
 
     def ap(self, cls: str, kind: str, difficulty: str, overlap_set: str = "strict",
            recall_points: int = 40) -> float | None:

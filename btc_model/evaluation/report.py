@@ -42,6 +42,8 @@ def format_table(result: EvalResult) -> str:
                         continue
                     digits = 2 if kind == "aos" else 4
                     lines.append(_ROW_LABEL[kind] + ", ".join(_fmt(v, digits) for v in table[ci, si, ki]))
+    for group, metrics in result.extra.items():
+        lines.append(f"{group}: " + ", ".join(f"{k} {_fmt(v, 4)}" for k, v in metrics.items()))
     return "\n".join(lines) + "\n"
 
 
@@ -99,6 +101,7 @@ def to_json_dict(result: EvalResult) -> dict:
         "compute_aos": result.compute_aos,
         "classes": classes,
         "summary": result.summary(),
+        "extra": {g: {k: _num(v) for k, v in m.items()} for g, m in result.extra.items()},
     }
 
 
