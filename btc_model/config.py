@@ -1,0 +1,467 @@
+"""Detector configuration: frozen dataclasses with the paper's defaults, TOML loading, named ablation variants.
+
+Sources of the defaults, marked at each field: "paper" = the AAAI-22 paper (Sec. 3-4, App. C-D);
+"released" = the authors' released code (Xharlie/BtcDet, `btcdet_kitti_car.yaml`, OpenPCDet 0.3.0), used
+where the paper is silent. `load_config(path)` reads a TOML file whose tables mirror the dataclasses
+(`[data]`, `[data.augment]`, `[model.rpn]`, `[[model.rpn.anchors]]`, ...); missing keys keep their defaults,
+unknown keys and wrongly typed values are rejected with the file and the full dotted key. A top-level
+`variant = "BtcDet_3"` applies one of the ablation variants of the paper's Tables 4 and 5 (`VARIANTS`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from btc_prep.errors import InputError
+
+# Psi down-samples x and y by 8 (three stride-2 sparse convs, App. D); the RPN runs at that resolution.
+BACKBONE_STRIDE = 8
+
+
+class ConfigError(ValueError):
+    """A bad value in a configuration mapping; `key` is the full dotted key (e.g. model.rpn.focal_alpha)."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        super().__init__(message)
+
+
+def _bad(key: str, reason: str) -> ConfigError:
+    return ConfigError(key, f"{key}: {reason}")
+
+
+def _choices(*names: str) -> dict[str, tuple[str, ...]]:
+    return {"choices": names}
+
+
+# ----------------------------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentations (paper Sec. 4: GT sampling, flip, scaling, rotation; values from released)."""
+
+    gt_sampling: bool = True
+    # (class, count) pairs, TOML [["Car", 15], ...]; only the classes in data.classes are sampled.
+    # Released: Car 15; Pedestrian / Cyclist 10 follow OpenPCDet's 3-class KITTI configs.
+    gt_sample_counts: tuple[tuple[str, int], ...] = (("Car", 15), ("Pedestrian", 10), ("Cyclist", 10))
+    gt_min_points: int = 5  # released: database objects with fewer points are never pasted
+    flip_probability: float = 0.5  # released: random flip about the x axis (y -> -y) with p = 0.5
+    rotation_range: tuple[float, float] = (-math.pi / 4, math.pi / 4)  # released: about the sensor's z axis
+    scale_range: tuple[float, float] = (0.95, 1.05)  # released: uniform global scaling
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Point-cloud range, detection voxels and classes (released kitti_dataset.yaml / btcdet_kitti_car.yaml)."""
+
+    classes: tuple[str, ...] = ("Car",)  # released: the only published model config is Car-only
+    point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
+    voxel_size: tuple[float, float, float] = (0.05, 0.05, 0.1)
+    max_points_per_voxel: int = 5
+    max_voxels_train: int = 16000
+    max_voxels_test: int = 40000
+    fov_only: bool = True  # released: only points that project into the camera image
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    @property
+    def grid_size(self) -> tuple[int, int, int]:
+        """Detection voxels along (x, y, z)."""
+        r, v = self.point_cloud_range, self.voxel_size
+        return tuple(int(round((r[i + 3] - r[i]) / v[i])) for i in range(3))  # type: ignore[return-value]
+
+    @property
+    def bev_feature_shape(self) -> tuple[int, int]:
+        """(H, W) = (y, x) cells of the BEV feature map the RPN sees."""
+        nx, ny, _ = self.grid_size
+        return ny // BACKBONE_STRIDE, nx // BACKBONE_STRIDE
+
+
+# ---------------------------------------------------------------------------------------------- model
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """Shape occupancy network Omega, its loss L_shape (paper Sec. 3.1) and its fusion into Psi (Sec. 3.2)."""
+
+    grid: str = "kitti"  # spherical grid preset (paper Sec. 4: 0.32 m x 0.52 deg x 0.42 deg)
+    channels: tuple[int, ...] = (16, 32, 64, 32, 32)  # paper App. D: output dims of Omega's five layers
+    # What is fused: "learned" P(O_S) from Omega; "region_map" = the binary R_OC u R_SM map (BtcDet_2,
+    # no Omega); "none" = no occupancy at all (BtcDet_1, the base detector).
+    source: str = field(default="learned", metadata=_choices("learned", "region_map", "none"))
+    # Coordinates Omega predicts in: "spherical" (paper main) or "cartesian" (BtcDet_3).
+    coords: str = field(default="spherical", metadata=_choices("spherical", "cartesian"))
+    # "soft" fuses the probability (paper main); "hard" fuses 1(P >= hard_threshold) (BtcDet_4).
+    integration: str = field(default="soft", metadata=_choices("soft", "hard"))
+    hard_threshold: float = 0.5  # paper Table 4
+    fusion_layers: tuple[int, ...] = (1, 2)  # paper Table 5: Psi layers whose inputs get P(O_S)
+    fuse_fgeo: bool = True  # paper Table 5: P(O_S) also forms f_geo for the proposal refinement
+    # The paper says only "end-to-end optimized" and never whether the detection loss reaches Omega;
+    # the released code detaches P(O_S) (PASS_GRAD False), so Omega learns from L_shape alone.
+    detach: bool = True
+    delta: float = 0.2  # paper Sec. 4: weight w_v of shape-miss voxels in L_shape
+    focal_gamma: float = 2.0  # paper Sec. 4: gamma of the shape focal loss
+    loss_weight: float = 0.3  # paper Sec. 3.4: L_total = 0.3 L_shape + L_rpn + L_pr
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Sparse 3-D backbone Psi (paper App. D gives no widths; released VoxelBackBone8xOcc)."""
+
+    channels: tuple[int, int, int, int, int] = (16, 32, 64, 64, 128)  # conv1..conv4, conv_out
+
+
+@dataclass(frozen=True)
+class BevConfig:
+    """2-D BEV network (OpenPCDet BaseBEVBackbone; paper App. D: 128-channel intermediate maps)."""
+
+    layer_nums: tuple[int, ...] = (5, 5)  # extra 3x3 convs per block after its (strided) first conv
+    layer_strides: tuple[int, ...] = (1, 2)
+    num_filters: tuple[int, ...] = (128, 128)
+    upsample_strides: tuple[int, ...] = (1, 2)
+    num_upsample_filters: tuple[int, ...] = (128, 128)  # concatenated: 256 channels into the RPN
+
+
+@dataclass(frozen=True)
+class AnchorClassConfig:
+    """Anchors of one class (paper App. C: average object size, yaws 0 and 90 deg; matching thresholds)."""
+
+    name: str
+    size: tuple[float, float, float]  # (l, w, h), metres
+    bottom_height: float  # z of the anchor's bottom face; its centre is at bottom_height + h / 2
+    matched_threshold: float  # BEV IoU >= this -> positive
+    unmatched_threshold: float  # BEV IoU < this -> negative; in between -> ignored
+    rotations: tuple[float, ...] = (0.0, math.pi / 2)
+
+
+@dataclass(frozen=True)
+class NmsConfig:
+    """Proposal selection: top `pre_max` by score, rotated BEV NMS at `iou_threshold`, keep `post_max`."""
+
+    pre_max: int
+    post_max: int
+    iou_threshold: float
+
+
+@dataclass(frozen=True)
+class RpnConfig:
+    """Anchor head, target assignment and losses (paper App. C, Eq. 11-13)."""
+
+    # Sizes and bottoms: OpenPCDet's KITTI averages (released config for Car); thresholds: paper App. C.
+    anchors: tuple[AnchorClassConfig, ...] = (
+        AnchorClassConfig("Car", (3.9, 1.6, 1.56), -1.78, 0.6, 0.45),
+        AnchorClassConfig("Pedestrian", (0.8, 0.6, 1.73), -0.6, 0.5, 0.35),
+        AnchorClassConfig("Cyclist", (1.76, 0.6, 1.73), -0.6, 0.5, 0.35),
+    )
+    # Overlap used for matching: "rotated" = exact rotated BEV IoU (the paper says "IoU"); "nearest_bev" =
+    # OpenPCDet's axis-aligned approximation (each box snapped to the nearer of 0 / 90 deg).
+    assign_iou: str = field(default="rotated", metadata=_choices("rotated", "nearest_bev"))
+    focal_alpha: float = 0.25  # paper App. C
+    focal_gamma: float = 2.0  # paper App. C
+    cls_weight: float = 1.0  # paper Eq. 13
+    loc_weight: float = 2.0  # paper Eq. 13: 2 (L_theta + L_reg)
+    dir_weight: float = 0.2  # paper Eq. 13
+    code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7  # released
+    smooth_l1_beta: float = 1.0 / 9.0  # released
+    num_dir_bins: int = 2  # released
+    dir_offset: float = math.pi / 4  # released (0.78539): bin 0 holds yaws in [pi/4, 5pi/4)
+    prior_probability: float = 0.01  # released: cls bias -log((1 - pi) / pi)
+    # Released ROI-head proposal layer; OpenPCDet's PV-RCNN keeps 512 after training NMS.
+    nms_train: NmsConfig = NmsConfig(pre_max=9000, post_max=256, iou_threshold=0.8)
+    nms_test: NmsConfig = NmsConfig(pre_max=1024, post_max=100, iou_threshold=0.7)
+
+
+@dataclass(frozen=True)
+class RoiConfig:
+    """Proposal refinement (paper Sec. 3.3, App. C "Proposal Refinement", App. D; sampling from released)."""
+
+    grid_size: tuple[int, int, int] = (12, 4, 2)  # paper App. D: cells along the proposal's local x, y, z
+    shift_lambda: float = 0.25  # paper App. D: 3x3x3 local grids shifted by {-lambda, 0, +lambda} x size
+    size_factor: float = 1.05  # paper Sec. 3.3 (mu): local grid = mu x proposal size
+    rois_per_image: int = 128  # released
+    fg_ratio: float = 0.5  # released
+    reg_fg_threshold: float = 0.55  # paper App. C: regression only on proposals with 3-D IoU >= 0.55
+    cls_fg_threshold: float = 0.75  # paper App. C: IoU-based confidence target is 1 above
+    cls_bg_threshold: float = 0.25  # paper App. C: ... and 0 at or below (2 IoU - 0.5 between)
+    hard_bg_ratio: float = 0.8  # released
+    bg_low_threshold: float = 0.1  # released: "easy" backgrounds have IoU below this
+    # Final detections. Released uses 0.60 (0.78 before a late commit); R11 AP is very sensitive to a
+    # hard cut (reference notes sec. 5), so keep a low threshold and let the AP curve rank the boxes.
+    score_threshold: float = 0.1
+    nms_iou_threshold: float = 0.1  # released: class-agnostic final NMS
+    nms_pre_max: int = 4096  # released
+    nms_post_max: int = 500  # released
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    bev: BevConfig = field(default_factory=BevConfig)
+    rpn: RpnConfig = field(default_factory=RpnConfig)
+    roi: RoiConfig = field(default_factory=RoiConfig)
+
+
+# ------------------------------------------------------------------------------------------ optimiser
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam with a one-cycle schedule (paper Sec. 4: Adam from scratch, 40 epochs, batch 8; rest released)."""
+
+    lr: float = 0.01  # released OPTIMIZATION (detector modules)
+    weight_decay: float = 0.01  # released, decoupled ("true") weight decay
+    occ_lr: float = 0.003  # released OCC_OPTIMIZATION (Omega has its own optimiser)
+    occ_weight_decay: float = 0.001  # released
+    betas: tuple[float, float] = (0.9, 0.99)  # released
+    moms: tuple[float, float] = (0.95, 0.85)  # released: beta1 follows the cycle from moms[0] to moms[1]
+    pct_start: float = 0.4  # released
+    div_factor: float = 10.0  # released: the cycle starts at lr / div_factor
+    final_div_factor: float = 1e4  # released (fastai one-cycle): it ends at lr / div_factor / 1e4
+    grad_clip: float = 10.0  # released: gradient-norm clip, per optimiser
+    epochs: int = 40  # paper Sec. 4
+    batch_size: int = 8  # paper Sec. 4: total over all processes (4 GPUs x 2)
+
+
+@dataclass(frozen=True)
+class BtcDetConfig:
+    # "" = no named variant: model.occupancy is as written (its defaults are the paper's main model).
+    # A name from VARIANTS fixes the occupancy/fusion fields of that ablation; the file may not contradict it.
+    variant: str = ""
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+
+# ------------------------------------------------------------------------------------------- variants
+
+# Paper Tables 4 and 5, as settings of model.occupancy. Every variant fixes all five fields, so a variant
+# name alone says what is fused where. BtcDet (main): learned spherical P(O_S), soft, layers 1 and 2, f_geo.
+_MAIN = {"source": "learned", "coords": "spherical", "integration": "soft", "fusion_layers": (1, 2),
+         "fuse_fgeo": True}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "BtcDet": dict(_MAIN),
+    "BtcDet_1": {**_MAIN, "source": "none", "fusion_layers": (), "fuse_fgeo": False},  # base detector
+    "BtcDet_2": {**_MAIN, "source": "region_map"},  # binary R_OC u R_SM map fused instead of P(O_S)
+    "BtcDet_3": {**_MAIN, "coords": "cartesian"},  # Omega learns P(O_S) on Cartesian voxels
+    "BtcDet_4": {**_MAIN, "integration": "hard"},  # fuse 1(P(O_S) >= 0.5)
+    "BtcDet_5": {**_MAIN, "fusion_layers": ()},  # P(O_S) only in f_geo
+    "BtcDet_6": {**_MAIN, "fuse_fgeo": False},  # P(O_S) only in Psi layers 1, 2
+    "BtcDet_7": {**_MAIN, "fusion_layers": (1,)},
+    "BtcDet_8": {**_MAIN, "fusion_layers": (1, 2, 3)},
+}
+
+
+# ------------------------------------------------------------------------------------ dict conversion
+
+
+def _type_name(value: Any) -> str:
+    return {bool: "boolean", int: "integer", float: "float", str: "string", list: "array",
+            tuple: "array", dict: "table"}.get(type(value), type(value).__name__)
+
+
+def _convert(tp: Any, value: Any, key: str, meta: typing.Mapping[str, Any], base: Any = None) -> Any:
+    """Check `value` (from TOML or a plain dict) against the annotation `tp`; tuples come back as tuples.
+
+    A table for a dataclass field starts from `base` (the value it replaces), so it may set only some keys.
+    """
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise _bad(key, f"expected a table, got {_type_name(value)} {value!r}")
+        return _build(tp, value, key, base)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise _bad(key, f"expected an array, got {_type_name(value)} {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            elem_types = [args[0]] * len(value)
+        else:
+            if len(value) != len(args):
+                raise _bad(key, f"expected an array of {len(args)} values, got {len(value)}")
+            elem_types = list(args)
+        return tuple(_convert(t, v, f"{key}[{i}]", {}) for i, (t, v) in enumerate(zip(elem_types, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _bad(key, f"expected a boolean, got {_type_name(value)} {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _bad(key, f"expected an integer, got {_type_name(value)} {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _bad(key, f"expected a number, got {_type_name(value)} {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise _bad(key, f"expected a string, got {_type_name(value)} {value!r}")
+        choices = meta.get("choices")
+        if choices is not None and value not in choices:
+            raise _bad(key, f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
+        return value
+    raise TypeError(f"{key}: unsupported annotation {tp!r}")  # a bug in this module, not in the input
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str, base: Any = None) -> Any:
+    hints = typing.get_type_hints(cls)
+    flds = {f.name: f for f in dataclasses.fields(cls)}
+    for name in data:
+        if name not in flds:
+            key = f"{prefix}.{name}" if prefix else name
+            close = difflib.get_close_matches(name, list(flds), n=1)
+            hint = f" (did you mean {close[0]}?)" if close else f" (known keys: {', '.join(flds)})"
+            raise ConfigError(key, f"unknown key {key}{hint}")
+    kwargs = {}
+    for name, f in flds.items():
+        key = f"{prefix}.{name}" if prefix else name
+        current = getattr(base, name) if base is not None else None
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], key, f.metadata, current)
+        elif base is not None:
+            kwargs[name] = current
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise _bad(key, "missing required key")
+    return cls(**kwargs)
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_to_dict(config: BtcDetConfig) -> dict[str, Any]:
+    """Plain nested dict (lists, numbers, strings, booleans): JSON/TOML-able, safe inside a checkpoint."""
+    return _plain(config)
+
+
+def config_from_dict(data: dict[str, Any]) -> BtcDetConfig:
+    """Inverse of config_to_dict; also accepts partial dicts (missing keys keep their defaults).
+
+    Raises ConfigError naming the dotted key.
+    """
+    variant = data.get("variant", "")
+    if not isinstance(variant, str) or (variant and variant not in VARIANTS):
+        raise _bad("variant", f"{variant!r} is not one of {', '.join(VARIANTS)} (or \"\" for none)")
+    config = _build(BtcDetConfig, data, "", BtcDetConfig())
+    occ_raw = data.get("model", {}).get("occupancy", {})
+    overrides = VARIANTS.get(variant, {})
+    for name, want in overrides.items():
+        if name in occ_raw and getattr(config.model.occupancy, name) != want:
+            key = f"model.occupancy.{name}"
+            raise ConfigError(key, f"{key} = {occ_raw[name]!r} conflicts with variant {variant}, "
+                                   f"which sets {_plain(want)!r}")
+    occ = dataclasses.replace(config.model.occupancy, **overrides)
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, occupancy=occ))
+    validate(config)
+    return config
+
+
+def load_config(path: str | Path) -> BtcDetConfig:
+    """Read a TOML config; every problem raises InputError naming the file (and the dotted key)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise InputError(path, f"cannot read config: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, f"invalid TOML: {exc}") from exc
+    try:
+        return config_from_dict(data)
+    except ConfigError as exc:
+        raise InputError(path, str(exc)) from exc
+
+
+# --------------------------------------------------------------------------------------------- checks
+
+
+def _check(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise _bad(key, message)
+
+
+def anchor_classes(config: BtcDetConfig) -> tuple[AnchorClassConfig, ...]:
+    """The anchor settings of data.classes, in that order (class index c <-> anchors[c])."""
+    by_name = {a.name: a for a in config.model.rpn.anchors}
+    return tuple(by_name[name] for name in config.data.classes)
+
+
+def validate(config: BtcDetConfig) -> None:
+    """Cross-field checks that the types alone cannot express."""
+    data, model = config.data, config.model
+    r, v = data.point_cloud_range, data.voxel_size
+    for i, axis in enumerate("xyz"):
+        _check(r[i + 3] > r[i], "data.point_cloud_range", f"{axis} max must exceed {axis} min")
+        _check(v[i] > 0, "data.voxel_size", "voxel sizes must be positive")
+        cells = (r[i + 3] - r[i]) / v[i]
+        _check(abs(cells - round(cells)) < 1e-4, "data.voxel_size",
+               f"the {axis} extent {r[i + 3] - r[i]:g} m is not a whole number of {v[i]:g} m voxels")
+    bev_stride = BACKBONE_STRIDE * math.prod(model.bev.layer_strides)
+    nx, ny, _ = data.grid_size
+    _check(nx % bev_stride == 0 and ny % bev_stride == 0, "data.point_cloud_range",
+           f"the grid is {nx} x {ny} voxels (x, y); both must be divisible by {bev_stride} "
+           f"(Psi's stride {BACKBONE_STRIDE} times the BEV strides {list(model.bev.layer_strides)})")
+    _check(len(data.classes) > 0, "data.classes", "at least one class is needed")
+    _check(len(set(data.classes)) == len(data.classes), "data.classes", "classes must be unique")
+    names = [a.name for a in model.rpn.anchors]
+    _check(len(set(names)) == len(names), "model.rpn.anchors", "anchor class names must be unique")
+    for c in data.classes:
+        _check(c in names, "data.classes", f"class {c!r} has no entry in model.rpn.anchors ({', '.join(names)})")
+    for i, a in enumerate(model.rpn.anchors):
+        key = f"model.rpn.anchors[{i}]"
+        _check(all(s > 0 for s in a.size), f"{key}.size", "sizes must be positive")
+        _check(0.0 <= a.unmatched_threshold <= a.matched_threshold <= 1.0, key,
+               "need 0 <= unmatched_threshold <= matched_threshold <= 1")
+        _check(len(a.rotations) > 0, f"{key}.rotations", "at least one rotation is needed")
+    aug = data.augment
+    for name in ("rotation_range", "scale_range"):
+        lo, hi = getattr(aug, name)
+        _check(lo <= hi, f"data.augment.{name}", "min must not exceed max")
+    _check(aug.scale_range[0] > 0, "data.augment.scale_range", "scales must be positive")
+    _check(0.0 <= aug.flip_probability <= 1.0, "data.augment.flip_probability", "must be in [0, 1]")
+    for i, (_, count) in enumerate(aug.gt_sample_counts):
+        _check(count >= 0, f"data.augment.gt_sample_counts[{i}][1]", "counts must be >= 0")
+    occ = model.occupancy
+    _check(list(occ.fusion_layers) == sorted(set(occ.fusion_layers)) and all(1 <= k <= 4 for k in occ.fusion_layers),
+           "model.occupancy.fusion_layers", "layers must be distinct, increasing, each in 1..4")
+    if occ.source == "none":
+        _check(not occ.fusion_layers and not occ.fuse_fgeo, "model.occupancy.source",
+               "'none' fuses nothing: fusion_layers must be empty and fuse_fgeo false")
+    _check(0.0 < occ.hard_threshold < 1.0, "model.occupancy.hard_threshold", "must be in (0, 1)")
+    _check(len(occ.channels) == 5, "model.occupancy.channels", "Omega has five layers (App. D)")
+    bev = model.bev
+    n = len(bev.layer_nums)
+    _check(n > 0 and all(len(getattr(bev, k)) == n for k in ("layer_strides", "num_filters", "upsample_strides",
+                                                               "num_upsample_filters")),
+           "model.bev", "layer_nums, layer_strides, num_filters, upsample_strides and num_upsample_filters "
+           "need the same non-zero length")
+    down = 1
+    for i in range(n):
+        down *= bev.layer_strides[i]
+        _check(bev.upsample_strides[i] == down, f"model.bev.upsample_strides[{i}]",
+               f"must equal the cumulative layer stride {down} so every block returns to the input resolution")
+    rpn = model.rpn
+    _check(rpn.num_dir_bins >= 2, "model.rpn.num_dir_bins", "must be >= 2")
+    for name in ("nms_train", "nms_test"):
+        nms = getattr(rpn, name)
+        _check(nms.pre_max > 0 and nms.post_max > 0, f"model.rpn.{name}", "pre_max and post_max must be > 0")
+        _check(0.0 < nms.iou_threshold <= 1.0, f"model.rpn.{name}.iou_threshold", "must be in (0, 1]")
+    roi = model.roi
+    _check(0.0 <= roi.cls_bg_threshold < roi.cls_fg_threshold <= 1.0, "model.roi",
+           "need 0 <= cls_bg_threshold < cls_fg_threshold <= 1")
+    _check(0.0 < roi.fg_ratio <= 1.0, "model.roi.fg_ratio", "must be in (0, 1]")
+    opt = config.optim
+    _check(opt.epochs > 0 and opt.batch_size > 0, "optim", "epochs and batch_size must be > 0")
+    _check(0.0 < opt.pct_start < 1.0, "optim.pct_start", "must be in (0, 1)")

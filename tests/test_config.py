@@ -1,0 +1,171 @@
+"""Detector configs: paper defaults, shipped TOML files, strict loading, dict round trip, ablation variants."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from btc_model.config import (VARIANTS, BtcDetConfig, ConfigError, anchor_classes, config_from_dict,
+                              config_to_dict, load_config, validate)
+from btc_prep.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = sorted((REPO / "configs").glob("*.toml"))
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "x.toml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_are_the_papers():
+    c = BtcDetConfig()
+    validate(c)
+    assert c.data.point_cloud_range == (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
+    assert c.data.voxel_size == (0.05, 0.05, 0.1)
+    assert c.data.grid_size == (1408, 1600, 40) and c.data.bev_feature_shape == (200, 176)
+    assert dict(c.data.augment.gt_sample_counts) == {"Car": 15, "Pedestrian": 10, "Cyclist": 10}
+    assert c.data.augment.rotation_range == (-math.pi / 4, math.pi / 4)
+    assert c.data.augment.scale_range == (0.95, 1.05)
+    occ = c.model.occupancy
+    assert (occ.grid, occ.delta, occ.focal_gamma, occ.loss_weight) == ("kitti", 0.2, 2.0, 0.3)
+    assert (occ.source, occ.coords, occ.integration, occ.fusion_layers, occ.fuse_fgeo) == \
+        ("learned", "spherical", "soft", (1, 2), True)
+    bev = c.model.bev
+    assert (bev.layer_nums, bev.layer_strides, bev.num_filters, bev.upsample_strides) == \
+        ((5, 5), (1, 2), (128, 128), (1, 2))
+    assert sum(bev.num_upsample_filters) == 256
+    rpn = c.model.rpn
+    car, ped, cyc = rpn.anchors
+    assert (car.name, car.size, car.bottom_height, car.matched_threshold, car.unmatched_threshold) == \
+        ("Car", (3.9, 1.6, 1.56), -1.78, 0.6, 0.45)
+    assert (ped.size, ped.bottom_height, ped.matched_threshold, ped.unmatched_threshold) == \
+        ((0.8, 0.6, 1.73), -0.6, 0.5, 0.35)
+    assert (cyc.size, cyc.matched_threshold, cyc.unmatched_threshold) == ((1.76, 0.6, 1.73), 0.5, 0.35)
+    assert car.rotations == (0.0, math.pi / 2)
+    assert (rpn.focal_alpha, rpn.focal_gamma, rpn.cls_weight, rpn.loc_weight, rpn.dir_weight) == \
+        (0.25, 2.0, 1.0, 2.0, 0.2)
+    assert (rpn.nms_test.pre_max, rpn.nms_test.post_max, rpn.nms_test.iou_threshold) == (1024, 100, 0.7)
+    roi = c.model.roi
+    assert (roi.grid_size, roi.shift_lambda, roi.size_factor, roi.reg_fg_threshold) == ((12, 4, 2), 0.25, 1.05, 0.55)
+    assert (roi.cls_fg_threshold, roi.cls_bg_threshold) == (0.75, 0.25)
+    opt = c.optim
+    assert (opt.pct_start, opt.div_factor, opt.grad_clip, opt.epochs, opt.weight_decay) == (0.4, 10.0, 10.0, 40, 0.01)
+
+
+def test_shipped_configs_load():
+    names = {p.stem for p in SHIPPED}
+    assert {"kitti_car", "kitti_3class", "synth_tiny"} <= names
+    for path in SHIPPED:
+        c = load_config(path)
+        nx, ny, _ = c.data.grid_size
+        assert nx % 8 == 0 and ny % 8 == 0
+        assert config_from_dict(config_to_dict(c)) == c
+    assert load_config(REPO / "configs" / "kitti_car.toml").model == BtcDetConfig().model
+    three = load_config(REPO / "configs" / "kitti_3class.toml")
+    assert [a.name for a in anchor_classes(three)] == ["Car", "Pedestrian", "Cyclist"]
+    tiny = load_config(REPO / "configs" / "synth_tiny.toml")
+    assert tiny.data.grid_size == (256, 256, 20) and tiny.data.bev_feature_shape == (32, 32)
+    assert tiny.optim.epochs <= 2
+    # A partial [model.rpn.nms_train] table keeps the other fields' defaults.
+    assert tiny.model.rpn.nms_train.iou_threshold == BtcDetConfig().model.rpn.nms_train.iou_threshold
+
+
+def test_unknown_key_names_file_and_dotted_key(tmp_path):
+    path = write(tmp_path, "[model.rpn]\nfocal_alpa = 0.3\n")
+    with pytest.raises(InputError) as err:
+        load_config(path)
+    assert str(err.value) == f"{path}: unknown key model.rpn.focal_alpa (did you mean focal_alpha?)"
+    path = write(tmp_path, "[[model.rpn.anchors]]\nname = 'Car'\nsise = [1, 1, 1]\n")
+    with pytest.raises(InputError, match=r"unknown key model\.rpn\.anchors\[0\]\.sise \(did you mean size\?\)"):
+        load_config(path)
+    path = write(tmp_path, "[trainig]\nepochs = 3\n")
+    with pytest.raises(InputError, match=r"x\.toml: unknown key trainig"):
+        load_config(path)
+
+
+@pytest.mark.parametrize("text,pattern", [
+    ("[optim]\nlr = 'fast'\n", r"optim\.lr: expected a number, got string 'fast'"),
+    ("[optim]\nepochs = 2.5\n", r"optim\.epochs: expected an integer, got float 2\.5"),
+    ("[optim]\nepochs = true\n", r"optim\.epochs: expected an integer, got boolean True"),
+    ("[data]\nfov_only = 1\n", r"data\.fov_only: expected a boolean, got integer 1"),
+    ("[data]\nvoxel_size = [0.1, 0.1]\n", r"data\.voxel_size: expected an array of 3 values, got 2"),
+    ("[data]\nclasses = 'Car'\n", r"data\.classes: expected an array, got string"),
+    ("[data]\nclasses = ['Car', 3]\n", r"data\.classes\[1\]: expected a string, got integer 3"),
+    ("[data.augment]\ngt_sample_counts = [['Car', 'many']]\n", r"gt_sample_counts\[0\]\[1\]: expected an integer"),
+    ("[model.occupancy]\ncoords = 'polar'\n", r"model\.occupancy\.coords: 'polar' is not one of"),
+    ("data = 3\n", r"data: expected a table, got integer 3"),
+    ("[[model.rpn.anchors]]\nname = 'Car'\n", r"model\.rpn\.anchors\[0\]\.size: missing required key"),
+    ("[data]\nclasses = ['Truck']\n", r"data\.classes: class 'Truck' has no entry in model\.rpn\.anchors"),
+    ("[data]\npoint_cloud_range = [0, -40, -3, 70.0, 40, 1]\n", r"divisible by 16"),
+    ("[data]\nvoxel_size = [0.07, 0.05, 0.1]\n", r"not a whole number of 0\.07 m voxels"),
+    ("variant = 'BtcDet_9'\n", r"variant: 'BtcDet_9' is not one of"),
+    ("[optim\n", r"invalid TOML"),
+])
+def test_bad_values_rejected_with_file_and_key(tmp_path, text, pattern):
+    path = write(tmp_path, text)
+    with pytest.raises(InputError, match=pattern) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: ")
+
+
+def test_missing_file_is_an_input_error(tmp_path):
+    with pytest.raises(InputError, match="cannot read config"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_dict_round_trip_is_exact():
+    c = BtcDetConfig()
+    d = config_to_dict(c)
+    assert json.loads(json.dumps(d)) == d  # plain types only
+    assert config_from_dict(json.loads(json.dumps(d))) == c
+    assert config_to_dict(config_from_dict(d)) == d
+    assert isinstance(d["model"]["rpn"]["anchors"], list) and isinstance(d["model"]["rpn"]["anchors"][0], dict)
+    assert d["data"]["augment"]["rotation_range"][1] == math.pi / 4  # floats bit-exact
+
+
+def test_from_dict_errors_are_config_errors():
+    with pytest.raises(ConfigError) as err:
+        config_from_dict({"model": {"bev": {"num_filters": [128]}}})
+    assert err.value.key == "model.bev"
+
+
+# Paper Tables 4 and 5: (source, coords, integration, fusion_layers, fuse_fgeo).
+EXPECTED_VARIANTS = {
+    "BtcDet": ("learned", "spherical", "soft", (1, 2), True),
+    "BtcDet_1": ("none", "spherical", "soft", (), False),
+    "BtcDet_2": ("region_map", "spherical", "soft", (1, 2), True),
+    "BtcDet_3": ("learned", "cartesian", "soft", (1, 2), True),
+    "BtcDet_4": ("learned", "spherical", "hard", (1, 2), True),
+    "BtcDet_5": ("learned", "spherical", "soft", (), True),
+    "BtcDet_6": ("learned", "spherical", "soft", (1, 2), False),
+    "BtcDet_7": ("learned", "spherical", "soft", (1,), True),
+    "BtcDet_8": ("learned", "spherical", "soft", (1, 2, 3), True),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED_VARIANTS))
+def test_every_variant_resolves(tmp_path, name):
+    assert set(VARIANTS) == set(EXPECTED_VARIANTS)
+    c = load_config(write(tmp_path, f'variant = "{name}"\n[optim]\nepochs = 3\n'))
+    occ = c.model.occupancy
+    assert (occ.source, occ.coords, occ.integration, occ.fusion_layers, occ.fuse_fgeo) == EXPECTED_VARIANTS[name]
+    assert c.variant == name and c.optim.epochs == 3
+    assert config_from_dict(config_to_dict(c)) == c
+
+
+def test_variant_conflicts_are_rejected(tmp_path):
+    path = write(tmp_path, 'variant = "BtcDet_1"\n[model.occupancy]\nfusion_layers = [1, 2]\n')
+    with pytest.raises(InputError, match=r"model\.occupancy\.fusion_layers = \[1, 2\] conflicts with variant "
+                                         r"BtcDet_1, which sets \[\]"):
+        load_config(path)
+    # Restating the variant's own value is fine; other occupancy fields stay free.
+    ok = load_config(write(tmp_path, 'variant = "BtcDet_7"\n[model.occupancy]\nfusion_layers = [1]\ndelta = 0.5\n'))
+    assert ok.model.occupancy.fusion_layers == (1,) and ok.model.occupancy.delta == 0.5
+    # Without a variant the occupancy fields are free, but 'none' cannot fuse anything.
+    with pytest.raises(InputError, match=r"'none' fuses nothing"):
+        load_config(write(tmp_path, '[model.occupancy]\nsource = "none"\n'))
