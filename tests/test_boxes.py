@@ -11,6 +11,16 @@ import torch
 from btc_model.boxes import (Boxes, bev_intersection, bev_iou, classwise_nms, iou3d, nearest_bev_iou,
                              overlapping_pairs, paired_bev_iou, paired_iou3d, rotated_nms)
 
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Small tensors: extra intra-op threads only add contention on a shared 2-core machine.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # ------------------------------------------------------------------------------------ reference (float64)
 
 
