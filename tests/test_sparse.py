@@ -228,6 +228,7 @@ def test_gradcheck_float64_every_layer(device):
 
         args = (inp.features.detach().clone().requires_grad_(), layer.weight.detach().clone().requires_grad_(),
                 layer.bias.detach().clone().requires_grad_())
+        assert not torch.allclose(fn(args[0], 2 * args[1], args[2]), fn(*args))  # w really is an input
         assert torch.autograd.gradcheck(fn, args)
     pool = SparseMaxPool3d(3, 2, 1)
     assert torch.autograd.gradcheck(lambda f: pool(x.replace_feature(f)).features,
