@@ -122,13 +122,15 @@ def from_canonical(points: np.ndarray, box: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, parallel=True)
+# Serial on purpose: numba's OpenMP threads spin badly when the cores are shared (measured 76 ms vs 1.6 ms
+# serial for 60k points x 10 boxes at load 9); callers parallelise over frames with processes instead.
+@numba.njit(cache=True)
 def _points_in_boxes(points: np.ndarray, boxes: np.ndarray, out: np.ndarray) -> None:
     n_boxes = boxes.shape[0]
     cos_yaw = np.cos(boxes[:, 6])
     sin_yaw = np.sin(boxes[:, 6])
     radius_sq = (boxes[:, 3] ** 2 + boxes[:, 4] ** 2) / 4.0
-    for i in numba.prange(points.shape[0]):
+    for i in range(points.shape[0]):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         for j in range(n_boxes):
             dx = px - boxes[j, 0]
@@ -166,5 +168,6 @@ def mirror_canonical(points: np.ndarray, tolerance: float = 0.05) -> np.ndarray:
     mirrored = points.copy()
     mirrored[:, 1] = -mirrored[:, 1]
     # The search bound only prunes the tree walk (it is exclusive); the exact test is the comparison below.
-    dist, _ = cKDTree(points[:, :3]).query(mirrored[:, :3], k=1, distance_upper_bound=tolerance + 1e-3)
+    tree = cKDTree(points[:, :3], balanced_tree=False, compact_nodes=False)  # cheaper to build, as fast here
+    dist, _ = tree.query(mirrored[:, :3], k=1, distance_upper_bound=tolerance + 1e-3)
     return mirrored[~(dist <= tolerance)]

@@ -98,8 +98,11 @@ def _process_frame(layout: KittiLayout, frame_id: str, config: GtdbConfig) -> _F
 
     cols: dict[str, list] = {name: [] for name in _OBJECT_SCALARS}
     own, mirrored = [], []
+    # One pass over the mask for all boxes: member point indices of each box, in scan order.
+    box_of, point_of = np.nonzero(inside.T)
+    members = np.split(point_of, np.searchsorted(box_of, np.arange(1, len(labels))))
     for k in range(len(labels)):
-        canonical = to_canonical(points[inside[:, k]], boxes[k]).astype(np.float32)
+        canonical = to_canonical(points[members[k]], boxes[k]).astype(np.float32)
         extra = (mirror_canonical(canonical, config.mirror_tolerance) if labels.names[k] in config.mirror_classes
                  else np.zeros((0, 4), np.float32))
         own.append(canonical)

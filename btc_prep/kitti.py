@@ -291,10 +291,14 @@ def difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarray) ->
 
 def fov_mask(points: np.ndarray, calib: Calib, image_size: tuple[int, int]) -> np.ndarray:
     """Points in front of the camera (depth > 0) whose projection falls inside image_2 (width, height)."""
-    uv, depth = calib.lidar_to_image(points)
+    # One 3x4 projection written out per row: this runs on every scan, and a (N, 3) @ (3, 3) matmul goes
+    # through multi-threaded BLAS, which is slow when the cores are shared.
+    m = (calib.P2 @ calib.velo_to_rect).astype(np.float32)
+    x, y, z = (np.asarray(points, dtype=np.float32)[:, i] for i in range(3))
+    u, v, depth = (m[i, 0] * x + m[i, 1] * y + m[i, 2] * z + m[i, 3] for i in range(3))
     width, height = image_size
-    with np.errstate(invalid="ignore"):
-        return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    # u / depth in [0, width) and v / depth in [0, height), tested without dividing: depth > 0 keeps the signs.
+    return (depth > 0) & (u >= 0) & (u < width * depth) & (v >= 0) & (v < height * depth)
 
 
 # ----------------------------------------------------------------------------------------------
