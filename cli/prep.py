@@ -65,6 +65,10 @@ main.add_command(synth)
 from cli.shapes_cmd import assemble_shapes_cmd  # noqa: E402
 
 main.add_command(assemble_shapes_cmd)
+from cli.labels_cmd import bake_labels_cmd, recover_shapes_cmd  # noqa: E402
+
+main.add_command(bake_labels_cmd)
+main.add_command(recover_shapes_cmd)
 
 
 if __name__ == "__main__":

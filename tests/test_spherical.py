@@ -68,6 +68,8 @@ def test_eq5_hand_values_and_round_trip():
 @pytest.mark.parametrize("grid", [KITTI, WAYMO, SMALL], ids=lambda g: g.name)
 def test_voxel_centres_round_trip(grid):
     coords = all_coords(grid)
+    if len(coords) > 2_000_000:  # Waymo: 12.6 M voxels; a fixed random half million keeps the test quick
+        coords = coords[np.sort(np.random.default_rng(5).choice(len(coords), 500_000, replace=False))]
     centres = voxel_centres_cartesian(coords, grid)
     np.testing.assert_array_equal(voxel_indices(centres, grid), coords)
     # spherical centres by hand for one voxel
@@ -76,7 +78,7 @@ def test_voxel_centres_round_trip(grid):
     assert r == pytest.approx(grid.r_range[0] + 1.5 * (grid.r_range[1] - grid.r_range[0]) / n_r)
     assert math.degrees(phi) == pytest.approx(grid.phi_range[0] + 2.5 * (grid.phi_range[1] - grid.phi_range[0]) / n_phi)
     assert math.degrees(theta) == pytest.approx(grid.theta_range[0] + 3.5 * (grid.theta_range[1] - grid.theta_range[0]) / n_theta)
-    keys = linear_key(coords, grid)
+    keys = linear_key(all_coords(grid), grid)
     assert np.all(np.diff(keys) == 1)  # argwhere order is the linear-key order
 
 
