@@ -275,8 +275,9 @@ def png_size(path: str | Path) -> tuple[int, int]:
 def difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarray) -> np.ndarray:
     """Per-object KITTI difficulty: 0 easy, 1 moderate, 2 hard, -1 unknown (hardest level it satisfies).
 
-    An object belongs to difficulty d when its 2D height >= MIN_HEIGHT[d], occlusion <= MAX_OCCLUSION[d]
-    and truncation <= MAX_TRUNCATION[d], the devkit's inclusion test (it ignores height < MIN_HEIGHT).
+    An object belongs to difficulty d when its 2D height > MIN_HEIGHT[d], occlusion <= MAX_OCCLUSION[d]
+    and truncation <= MAX_TRUNCATION[d]: the current devkit ignores a ground truth with
+    height <= MIN_HEIGHT (docs/evaluation.md), and btc-eval does the same, so the two always agree.
     """
     height = np.asarray(bbox, dtype=np.float64).reshape(-1, 4)
     height = height[:, 3] - height[:, 1]
@@ -284,7 +285,7 @@ def difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarray) ->
     truncated = np.asarray(truncated, dtype=np.float64)
     level = np.full(len(height), UNKNOWN_DIFFICULTY, dtype=np.int8)
     for d in (2, 1, 0):
-        ok = (height >= MIN_HEIGHT[d]) & (occluded <= MAX_OCCLUSION[d]) & (truncated <= MAX_TRUNCATION[d])
+        ok = (height > MIN_HEIGHT[d]) & (occluded <= MAX_OCCLUSION[d]) & (truncated <= MAX_TRUNCATION[d])
         level[ok] = d
     return level
 

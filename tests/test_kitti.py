@@ -115,8 +115,9 @@ def test_difficulty_hand_worked(kitti_root):
     assert levels("000142")[0] == -1
 
 
-def test_difficulty_boundaries_are_inclusive():
-    bbox = np.array([[0, 0, 10, 40.0], [0, 0, 10, 39.99], [0, 0, 10, 25.0], [0, 0, 10, 24.99], [0, 0, 10, 50]])
+def test_difficulty_boundaries_follow_the_devkit():
+    # The devkit ignores height <= MIN_HEIGHT: exactly 40 px is moderate, exactly 25 px is in no difficulty.
+    bbox = np.array([[0, 0, 10, 40.01], [0, 0, 10, 40.0], [0, 0, 10, 25.01], [0, 0, 10, 25.0], [0, 0, 10, 50]])
     level = kitti.difficulty(bbox, np.zeros(5, int), np.zeros(5))
     assert level.tolist() == [0, 1, 1, -1, 0]
     trunc = np.array([0.15, 0.16, 0.3, 0.31, 0.5, 0.51])
