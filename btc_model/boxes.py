@@ -18,8 +18,8 @@ from torch import Tensor
 
 # Pairs evaluated at once by the clipping routine.
 _PAIR_CHUNK = 1 << 16
-# Rows of the bounding-rectangle test evaluated at once: bounds the (rows x M) boolean temporaries.
-_MASK_ELEMENTS = 1 << 23
+# Candidate pairs of the bounding-rectangle sweep tested at once (bounds its temporaries).
+_MASK_ELEMENTS = 1 << 22
 
 
 @dataclass
@@ -61,30 +61,57 @@ def _half_extents(boxes: Tensor) -> tuple[Tensor, Tensor]:
 def overlapping_pairs(boxes_a: Tensor, boxes_b: Tensor, upper_only: bool = False) -> tuple[Tensor, Tensor]:
     """Index pairs (i, j) whose axis-aligned BEV bounding rectangles overlap with positive area.
 
-    upper_only keeps only j > i (for a set against itself). A small margin keeps float round-off from
-    dropping pairs that touch; such pairs just evaluate to a zero intersection.
+    upper_only (for a set against itself, boxes_a is boxes_b) returns each unordered pair once, as i < j. A small margin keeps float round-off from
+    dropping pairs that touch; such pairs just evaluate to a zero intersection. A sweep along x: with
+    boxes_b sorted by centre x, the only candidates for box i form one contiguous run (centres within
+    i's x half-extent plus the largest x half-extent in boxes_b), found by binary search.
     """
     n, m = boxes_a.shape[0], boxes_b.shape[0]
     dev = boxes_a.device
+    empty = torch.zeros(0, dtype=torch.long, device=dev)
     if n == 0 or m == 0:
-        empty = torch.zeros(0, dtype=torch.long, device=dev)
         return empty, empty
     ea_x, ea_y = _half_extents(boxes_a)
     eb_x, eb_y = _half_extents(boxes_b)
     margin = 1e-5 if boxes_a.dtype == torch.float32 else 1e-9
-    rows = max(1, _MASK_ELEMENTS // m)
+    xb, order = torch.sort(boxes_b[:, 0].contiguous())
+    reach = ea_x + eb_x.max() + margin
+    lo = torch.searchsorted(xb, (boxes_a[:, 0] - reach).contiguous())
+    hi = torch.searchsorted(xb, (boxes_a[:, 0] + reach).contiguous(), right=True)
+    if upper_only:
+        # A set against itself: visit each unordered pair once, from the earlier box in x order.
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(m, device=dev)
+        lo = torch.maximum(lo, rank + 1)
+    lens = (hi - lo).clamp(min=0)
+    ends = torch.cumsum(lens, 0)
+    # Contiguous 1-D columns (boxes_b's in x order) make the gathers below cheap.
+    xa, ya = boxes_a[:, 0].contiguous(), boxes_a[:, 1].contiguous()
+    exa, eya = ea_x + margin / 2, ea_y + margin / 2
+    yb, exb, eyb = boxes_b[order, 1], eb_x[order] + margin / 2, eb_y[order] + margin / 2
+    ends_cpu = ends.cpu()
     out_i, out_j = [], []
-    for start in range(0, n, rows):
-        sl = slice(start, min(n, start + rows))
-        dx = (boxes_a[sl, 0, None] - boxes_b[None, :, 0]).abs()
-        dy = (boxes_a[sl, 1, None] - boxes_b[None, :, 1]).abs()
-        mask = (dx < ea_x[sl, None] + eb_x[None] + margin) & (dy < ea_y[sl, None] + eb_y[None] + margin)
-        if upper_only:
-            ii = torch.arange(sl.start, sl.stop, device=dev)[:, None]
-            mask &= torch.arange(m, device=dev)[None] > ii
-        i, j = mask.nonzero(as_tuple=True)
-        out_i.append(i + start)
-        out_j.append(j)
+    r0 = 0
+    while r0 < n:
+        before = int(ends_cpu[r0 - 1]) if r0 > 0 else 0
+        r1 = int(torch.searchsorted(ends_cpu, torch.tensor(before + _MASK_ELEMENTS), right=True))
+        r1 = min(n, max(r1, r0 + 1))
+        rows = torch.arange(r0, r1, device=dev)
+        seg = lens[r0:r1]
+        total = int(ends_cpu[r1 - 1]) - before
+        if total > 0:
+            i = torch.repeat_interleave(rows, seg)
+            first = ends[r0:r1] - seg - before  # where each row's run starts in the flat list
+            q = torch.repeat_interleave(lo[r0:r1] - first, seg) + torch.arange(total, device=dev)  # sorted pos.
+            keep = ((xa[i] - xb[q]).abs() < exa[i] + exb[q]) & ((ya[i] - yb[q]).abs() < eya[i] + eyb[q])
+            i, j = i[keep], order[q[keep]]
+            if upper_only:
+                i, j = torch.minimum(i, j), torch.maximum(i, j)
+            out_i.append(i)
+            out_j.append(j)
+        r0 = r1
+    if not out_i:
+        return empty, empty
     return torch.cat(out_i), torch.cat(out_j)
 
 
@@ -264,23 +291,42 @@ def rotated_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, pre_max: in
         return order
     cand = boxes[order]
     i, j = overlapping_pairs(cand, cand, upper_only=True)
-    iou = _iou_from(paired_bev_intersection(cand[i], cand[j]), cand[i, 3] * cand[i, 4], cand[j, 3] * cand[j, 4])
-    hit = iou > iou_threshold
-    i, j = i[hit], j[hit]
-    # The greedy pass is sequential; run it on the CPU over a CSR list of the suppressed pairs.
+    # CSR of the candidate pairs (rows in score order) on the CPU, where the sequential greedy pass runs.
     perm = torch.argsort(i, stable=True)
     i_np, j_np = i[perm].cpu().numpy(), j[perm].cpu().numpy()
     starts = np.searchsorted(i_np, np.arange(k + 1))
+    area = cand[:, 3] * cand[:, 4]
     limit = k if post_max is None else post_max
     alive = np.ones(k, dtype=bool)
     kept: list[int] = []
-    for idx in range(k):
-        if not alive[idx]:
-            continue
-        kept.append(idx)
-        if len(kept) >= limit:
+    pos, block_size = 0, 32
+    # Exact IoUs are computed lazily, for blocks of still-alive boxes against still-alive later boxes, so
+    # rows of boxes suppressed before their turn (most of them, in dense proposal clusters) cost nothing.
+    while pos < k and len(kept) < limit:
+        block = np.flatnonzero(alive[pos:])[:block_size] + pos
+        if block.size == 0:
             break
-        alive[j_np[starts[idx]:starts[idx + 1]]] = False
+        pos = int(block[-1]) + 1
+        block_size = min(block_size * 2, 4096)
+        lens = starts[block + 1] - starts[block]
+        offs = np.repeat(starts[block] - np.cumsum(lens) + lens, lens) + np.arange(int(lens.sum()))
+        rows, cols = np.repeat(block, lens), j_np[offs]
+        live = alive[cols]
+        rows, cols = rows[live], cols[live]
+        ti = torch.from_numpy(rows).to(cand.device)
+        tj = torch.from_numpy(cols).to(cand.device)
+        iou = _iou_from(paired_bev_intersection(cand[ti], cand[tj]), area[ti], area[tj])
+        hit = (iou > iou_threshold).cpu().numpy()
+        rows, cols = rows[hit], cols[hit]
+        row_starts = np.searchsorted(rows, block)
+        row_ends = np.searchsorted(rows, block, side="right")
+        for b, lo, hi in zip(block.tolist(), row_starts.tolist(), row_ends.tolist()):
+            if not alive[b]:
+                continue
+            kept.append(b)
+            if len(kept) >= limit:
+                break
+            alive[cols[lo:hi]] = False
     return order[torch.as_tensor(kept, dtype=torch.long, device=order.device)]
 
 
