@@ -98,8 +98,10 @@ def _make_spconv_module(layer: nn.Module) -> nn.Module:
         mod = sp.SparseConv3d(*args, stride=layer.stride, padding=layer.padding, bias=False,
                               indice_key=layer.indice_key)
     elif isinstance(layer, SparseConvTranspose3d):
-        mod = sp.SparseConvTranspose3d(*args, stride=layer.stride, padding=layer.padding,
-                                       output_padding=layer.output_padding, bias=False, indice_key=layer.indice_key)
+        if layer.output_padding != (0, 0, 0):  # spconv 2.x's SparseConvTranspose3d takes no output_padding
+            raise NotImplementedError("backend='spconv' supports SparseConvTranspose3d with output_padding 0 only")
+        mod = sp.SparseConvTranspose3d(*args, stride=layer.stride, padding=layer.padding, bias=False,
+                                       indice_key=layer.indice_key)
     elif isinstance(layer, SparseInverseConv3d):
         mod = sp.SparseInverseConv3d(*args, indice_key=layer.indice_key, bias=False)
     else:
