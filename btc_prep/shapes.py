@@ -21,7 +21,7 @@ import json
 import multiprocessing
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,21 +49,27 @@ _SLICE_GROWTH = 2
 _TIE_SLACK = 1e-9
 
 
+# (alpha, beta) per class: the ratios of the terms' spreads measured on the real KITTI sample (docs/shapes.md).
+# Classes not listed use the Car values.
+CLASS_WEIGHTS = {"Car": (400.0, 5500.0), "Cyclist": (900.0, 4500.0), "Pedestrian": (25.0, 55.0)}
+
+
 @dataclass(frozen=True)
 class ShapeConfig:
     """Parameters of the paper heuristic (defaults and their reasoning: docs/shapes.md).
 
-    alpha: weight of the size-IoU term. beta: numerator of the new-voxel term. voxel_size: edge (m) of the 3-D
+    alpha: weight of the size-IoU term. beta: numerator of the new-voxel term; None = the class's value in
+    CLASS_WEIGHTS (PaperHeuristic fills them in per class). voxel_size: edge (m) of the 3-D
     cubic voxels of Vox(.). topk: candidates kept per target by size IoU (None = no prefilter, exhaustive).
     min_points: a source needs at least this many LiDAR points of its own. num_sources: k of the top-k.
-    fit: "clip" drops borrowed points outside A's box and counts only those in the new-voxel term; "none"
-    borrows B's points wherever they are. chamfer_reduce: "sum" (paper) or "mean" over A's points.
+    fit: "clip" considers (for the new-voxel term and for borrowing) only B's voxels whose centre lies in A's
+    box; "none" takes B's voxels wherever they are. chamfer_reduce: "sum" (paper) or "mean" over A's points.
     ground_clearance: points with z < -h/2 + clearance are left out of matching and borrowing (A's own points
     always stay in S-bar).
     """
 
-    alpha: float = 60.0
-    beta: float = 300.0
+    alpha: float | None = None
+    beta: float | None = None
     voxel_size: float = 0.1
     topk: int | None = 256
     min_points: int = 20
@@ -83,6 +89,12 @@ class ShapeConfig:
             raise ValueError(f"topk must be >= 1 or None, got {self.topk}")
         if self.num_sources < 1 or self.min_points < 0:
             raise ValueError("num_sources must be >= 1 and min_points >= 0")
+
+    def for_class(self, cls: str) -> "ShapeConfig":
+        """This config with alpha / beta left as None filled in from CLASS_WEIGHTS."""
+        alpha, beta = CLASS_WEIGHTS.get(cls, CLASS_WEIGHTS["Car"])
+        return replace(self, alpha=alpha if self.alpha is None else self.alpha,
+                       beta=beta if self.beta is None else self.beta)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -252,7 +264,18 @@ class SourcePool:
         self.cloud = np.ascontiguousarray(np.concatenate(clouds) if clouds else np.zeros((0, 3)))
         self.keys = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
         sizes = np.diff(self.offsets)
-        self.num_voxels = np.array([len(np.unique(k)) for k in keys], dtype=np.int64)
+        # Voxel level: each source's distinct voxels (sorted), their centres, and where their points start.
+        starts = np.ones(len(self.keys), dtype=bool)
+        starts[1:] = self.keys[1:] != self.keys[:-1]
+        starts[self.offsets[:-1][sizes > 0]] = True
+        self.vstart = np.append(np.flatnonzero(starts), len(self.keys))
+        self.vkeys = self.keys[self.vstart[:-1]]
+        self.voffsets = np.searchsorted(self.vstart[:-1], self.offsets)
+        self.num_voxels = np.diff(self.voffsets)
+        ijk = np.floor(self.cloud[self.vstart[:-1]] / voxel_size)
+        if bev:
+            ijk[:, 2] = 0
+        self.vcentre = (ijk + 0.5) * voxel_size
         self.valid = (objects.num_points >= min_points) & (sizes > 0)
         self.trees: list[cKDTree | None] = [
             cKDTree(self.cloud[self.offsets[i]:self.offsets[i + 1]]) if self.valid[i] else None for i in range(n)]
@@ -271,19 +294,23 @@ class SourcePool:
 
 def new_voxels(pool: SourcePool, cand: np.ndarray, occupied: np.ndarray, clip_dims: np.ndarray | None
                ) -> np.ndarray:
-    """For each candidate: distinct voxels of its cloud (clipped to clip_dims if given) not in `occupied`.
+    """For each candidate: its voxels not in `occupied` (sorted keys), if clip_dims: only voxels whose centre
+    lies in the centred box of that size."""
+    lens = pool.voffsets[cand + 1] - pool.voffsets[cand]
+    idx = _ranges(pool.voffsets[cand], lens)
+    fresh = _not_in(pool.vkeys[idx], occupied)
+    if clip_dims is not None:
+        fresh &= in_box(pool.vcentre[idx], clip_dims)
+    return np.bincount(np.repeat(np.arange(len(cand)), lens)[fresh], minlength=len(cand)).astype(np.int64)
 
-    occupied: sorted unique keys (A's voxels, or the released variant's growing union).
-    """
+
+def new_voxels_clipped_points(pool: SourcePool, cand: np.ndarray, occupied: np.ndarray, dims: np.ndarray
+                              ) -> np.ndarray:
+    """For each candidate: distinct voxels of its points inside the centred box `dims`, not in `occupied`."""
     lens = pool.offsets[cand + 1] - pool.offsets[cand]
     idx = _ranges(pool.offsets[cand], lens)
     keys = pool.keys[idx]
-    fresh = np.ones(len(keys), dtype=bool)
-    if len(occupied):
-        pos = np.minimum(np.searchsorted(occupied, keys), len(occupied) - 1)
-        fresh = occupied[pos] != keys
-    if clip_dims is not None:
-        fresh &= in_box(pool.cloud[idx], clip_dims)
+    fresh = _not_in(keys, occupied) & in_box(pool.cloud[idx], dims)
     seg = np.repeat(np.arange(len(cand)), lens)
     kk, ss = keys[fresh], seg[fresh]
     if len(kk) == 0:
@@ -292,6 +319,13 @@ def new_voxels(pool: SourcePool, cand: np.ndarray, occupied: np.ndarray, clip_di
     start = np.ones(len(kk), dtype=bool)
     start[1:] = (kk[1:] != kk[:-1]) | (ss[1:] != ss[:-1])
     return np.bincount(ss[start], minlength=len(cand)).astype(np.int64)
+
+
+def _not_in(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    if len(sorted_keys) == 0:
+        return np.ones(len(keys), dtype=bool)
+    pos = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    return sorted_keys[pos] != keys
 
 
 def top_k_desc(scores: np.ndarray, k: int) -> np.ndarray:
@@ -344,6 +378,8 @@ def candidates(target: Target, pool: SourcePool, config: ShapeConfig, exclude: i
 
 def select_sources(target: Target, pool: SourcePool, config: ShapeConfig, exclude: int = -1) -> Selection:
     """The top-k sources by (H, pool index) among the prefiltered candidates; exact for that candidate set."""
+    if config.alpha is None or config.beta is None:
+        raise ValueError("alpha and beta must be set: use ShapeConfig.for_class(cls)")
     cand = candidates(target, pool, config, exclude)
     iou = size_iou(target.dims, pool.dims[cand])
     extra = new_voxels(pool, cand, target.vox, target.dims if config.fit == "clip" else None)
@@ -395,13 +431,15 @@ def select_sources(target: Target, pool: SourcePool, config: ShapeConfig, exclud
                      extra[pos].astype(np.float64), np.array([e[0] for e in best]), len(cand), num_full)
 
 
-def borrowed_points(target: Target, source_cloud: np.ndarray, config: ShapeConfig) -> np.ndarray:
-    """The points of a source that fill A's shape miss: in voxels A does not occupy (and in A's box if clip)."""
-    keys = voxel_keys(source_cloud, config.voxel_size)
-    fresh = ~np.isin(keys, target.vox)
+def borrowed_points(target: Target, pool: SourcePool, source: int, config: ShapeConfig) -> np.ndarray:
+    """The points of a source that fill A's shape miss: those in its voxels that A does not occupy (with clip:
+    only voxels whose centre lies in A's box, so no borrowed point is more than voxel_size / 2 outside it)."""
+    v = np.arange(pool.voffsets[source], pool.voffsets[source + 1])
+    fresh = _not_in(pool.vkeys[v], target.vox)
     if config.fit == "clip":
-        fresh &= in_box(source_cloud, target.dims)
-    return source_cloud[fresh]
+        fresh &= in_box(pool.vcentre[v], target.dims)
+    v = v[fresh]
+    return pool.cloud[_ranges(pool.vstart[v], pool.vstart[v + 1] - pool.vstart[v])]
 
 
 @dataclass(frozen=True)
@@ -420,7 +458,7 @@ def assemble(own: np.ndarray, mirrored: np.ndarray, target: Target, pool: Source
     parts = [own_xyz, mir_xyz]
     counts = []
     for s in selection.sources:
-        pts = borrowed_points(target, pool.source_cloud(int(s)), config)
+        pts = borrowed_points(target, pool, int(s), config)
         parts.append(pts.astype(np.float32))
         counts.append(len(pts))
     return Assembly(np.concatenate(parts), len(own_xyz) + len(mir_xyz), np.asarray(counts, dtype=np.int32))
@@ -451,10 +489,10 @@ def brute_force_terms(a_cloud: np.ndarray, a_dims: np.ndarray, b_cloud: np.ndarr
     lo_b, hi_b = -np.asarray(b_dims) / 2, np.asarray(b_dims) / 2
     inter = float(np.prod(np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0, None)))
     iou = inter / (float(np.prod(a_dims)) + float(np.prod(b_dims)) - inter)
-    if config.fit == "clip":
-        b = b[(np.abs(b) <= hi_a).all(axis=1)]
     vox_a = {tuple(v) for v in np.floor(a / config.voxel_size).astype(int)}
     vox_b = {tuple(v) for v in np.floor(b / config.voxel_size).astype(int)}
+    if config.fit == "clip":
+        vox_b = {v for v in vox_b if all(abs((i + 0.5) * config.voxel_size) <= h for i, h in zip(v, hi_a))}
     extra = len(vox_b - vox_a)
     total = chamfer - config.alpha * iou + (config.beta / extra if extra else np.inf)
     return PairTerms(chamfer, iou, extra, total)
@@ -483,7 +521,10 @@ class PaperHeuristic:
         self.config = config
 
     def params(self) -> dict:
-        return {"heuristic": self.name, **{k: getattr(self.config, k) for k in self.config.__dataclass_fields__}}
+        fields = self.config.__dataclass_fields__
+        per_class = {c: [self.config.for_class(c).alpha, self.config.for_class(c).beta] for c in CLASS_WEIGHTS}
+        return {"heuristic": self.name, **{k: getattr(self.config, k) for k in fields},
+                "alpha_beta_per_class": per_class}
 
     def build_pool(self, cls: str, objects: ObjectSet) -> SourcePool:
         c = self.config
@@ -491,7 +532,7 @@ class PaperHeuristic:
 
     def process(self, cls: str, own: np.ndarray, mirrored: np.ndarray, dims: np.ndarray, pool: SourcePool,
                 exclude: int) -> tuple[Selection, Assembly]:
-        c = self.config
+        c = self.config.for_class(cls)
         target = make_target(own, mirrored, dims, c.voxel_size, c.ground_clearance)
         selection = select_sources(target, pool, c, exclude)
         return selection, assemble(own, mirrored, target, pool, selection, c)

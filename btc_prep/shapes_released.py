@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .shapes import (Assembly, ObjectSet, Selection, SourcePool, Target, _TIE_SLACK, in_box, make_target,
-                     new_voxels, size_iou, top_k_desc, voxel_keys)
+                     new_voxels_clipped_points, size_iou, top_k_desc, voxel_keys)
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ def select_released(target: Target, pool: SourcePool, config: ReleasedConfig, ex
     for _ in range(config.max_sources):
         if len(union) >= config.max_union_cells or not alive.any():
             break
-        extra = new_voxels(pool, cand, union, target.dims)
+        extra = new_voxels_clipped_points(pool, cand, union, target.dims)
         with np.errstate(divide="ignore"):
             cheap = np.where((extra > 0) & alive,
                              config.beta / np.maximum(extra, 1) + config.iou_penalty * (iou_all < config.iou_thresh)

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import click
 
-from btc_prep.shapes import DEFAULT_CLASSES, PaperHeuristic, ShapeConfig, assemble_shapes
+from btc_prep.shapes import CLASS_WEIGHTS, DEFAULT_CLASSES, PaperHeuristic, ShapeConfig, assemble_shapes
 from btc_prep.shapes_released import ReleasedHeuristic
 
 _D = ShapeConfig()
+_WEIGHTS = ", ".join(f"{c} alpha {a:g} beta {b:g}" for c, (a, b) in CLASS_WEIGHTS.items())
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -26,9 +27,11 @@ def _csv(text: str) -> tuple[str, ...]:
 @click.option("--classes", default=",".join(DEFAULT_CLASSES), show_default=True)
 @click.option("--heuristic", default="paper", show_default=True, type=click.Choice(["paper", "released"]),
               help="paper: summed half-Chamfer, size IoU, new voxels, top-3. released: the authors' code.")
-@click.option("--alpha", type=float, default=None, help=f"Weight of the size-IoU term (paper; {_D.alpha}).")
+@click.option("--alpha", type=float, default=None,
+              help="Weight of the size-IoU term, all classes (paper; default per class: " + _WEIGHTS + ").")
 @click.option("--beta", type=float, default=None,
-              help=f"Numerator of the new-voxel term (paper: {_D.beta}; released: per class 50/5/5).")
+              help="Numerator of the new-voxel term, all classes (paper: per class as for --alpha; "
+                   "released: 50/5/5).")
 @click.option("--voxel-size", type=click.FloatRange(min=0, min_open=True), default=None,
               help=f"Voxel edge in metres (paper: 3-D, {_D.voxel_size}; released: BEV cell, 0.16).")
 @click.option("--topk", type=click.IntRange(min=1), default=None,
@@ -56,7 +59,7 @@ def assemble_shapes_cmd(gtdb_dir, out_dir, targets, classes, heuristic, alpha, b
         raise click.UsageError("--topk and --no-prefilter exclude each other")
     if heuristic == "paper":
         config = ShapeConfig(
-            alpha=_D.alpha if alpha is None else alpha, beta=_D.beta if beta is None else beta,
+            alpha=alpha, beta=beta,
             voxel_size=voxel_size or _D.voxel_size, topk=None if no_prefilter else (topk or _D.topk),
             min_points=_D.min_points if min_points is None else min_points, num_sources=num_sources,
             fit=fit or _D.fit, chamfer_reduce=chamfer_reduce,

@@ -79,8 +79,8 @@ def test_size_iou_closed_form_and_against_sampling():
 
 def test_heuristic_terms_on_hand_made_sets():
     cfg = S.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="none", topk=None, min_points=0)
-    a = np.array([[0.2, 0.2, 0.2], [1.2, 0.2, 0.2]])                  # voxels (0,0,0), (1,0,0)
-    b = np.array([[0.2, 0.2, 0.7], [2.5, 0.5, 0.5], [2.7, 0.5, 0.5], [0.2, 0.2, -0.9]])
+    a = np.array([[0.2, 0.2, 0.2], [1.2, 0.2, 0.2]]).astype(np.float32)  # voxels (0,0,0), (1,0,0)
+    b = np.array([[0.2, 0.2, 0.7], [2.5, 0.5, 0.5], [2.7, 0.5, 0.5], [0.2, 0.2, -0.9]]).astype(np.float32)
     # nearest B point: 0.5 for the first A point, |(1.2,.2,.2)-(.2,.2,.7)| = sqrt(1.25) for the second
     chamfer = 0.5 + np.sqrt(1.25)
     # B voxels (0,0,0), (2,0,0), (2,0,0), (0,0,-1): new ones are (2,0,0) and (0,0,-1)
@@ -100,13 +100,12 @@ def test_heuristic_terms_on_hand_made_sets():
     np.testing.assert_allclose([sel.chamfer[0], sel.iou[0], sel.extra[0], sel.total[0]],
                                [chamfer, iou, 2, terms.total])
 
-    # clip: A's box is x in [-2, 2]; B's points at x = 2.5, 2.7 fall outside, only (0,0,-1) is new
+    # clip: A's box is x in [-2, 2]; voxel (2,0,0) has its centre at x = 2.5, outside; only (0,0,-1) counts
     clip = S.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="clip", topk=None, min_points=0)
     assert S.brute_force_terms(a, dims_a, b, dims_b, clip).extra == 1
     assert S.select_sources(target, pool_of(objs, clip), clip).extra.tolist() == [1]
-    borrowed = S.borrowed_points(target, b, clip)
-    np.testing.assert_array_equal(borrowed, b[[3]])
-    np.testing.assert_array_equal(S.borrowed_points(target, b, cfg), b[[1, 2, 3]])
+    np.testing.assert_array_equal(S.borrowed_points(target, pool_of(objs, clip), 0, clip), b[[3]])
+    np.testing.assert_array_equal(np.sort(S.borrowed_points(target, pool, 0, cfg), axis=0), np.sort(b[[1, 2, 3]], axis=0))
 
     # mean reduction divides the chamfer term by |P_A|
     mean = S.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="none", topk=None, min_points=0,
@@ -136,14 +135,14 @@ def test_edge_cases_no_new_voxel_empty_target_few_sources():
     np.testing.assert_allclose(sel.extra, [4, 3])
     np.testing.assert_allclose(sel.total, [-1 + 4 / 4, -1 + 4 / 3])
     # no valid source at all
-    none = S.ShapeConfig(min_points=100)
+    none = S.ShapeConfig(min_points=100).for_class("Car")
     assert S.select_sources(target, pool_of(objs, none), none).sources.tolist() == []
 
 
 @pytest.mark.parametrize("cfg", [
-    S.ShapeConfig(topk=None, min_points=0),
+    S.ShapeConfig(topk=None, min_points=0).for_class("Car"),
     S.ShapeConfig(topk=None, min_points=30, fit="none", chamfer_reduce="mean", alpha=1.0, beta=3.0),
-    S.ShapeConfig(topk=12, voxel_size=0.2, ground_clearance=0.1, num_sources=4),
+    S.ShapeConfig(topk=12, voxel_size=0.2, ground_clearance=0.1, num_sources=4).for_class("Pedestrian"),
 ])
 def test_top_k_equals_dense_brute_force(cfg):
     objs = random_objects(seed=7, n=32)
@@ -166,7 +165,7 @@ def test_prefilter_keeps_the_largest_size_iou_and_breaks_ties_by_index():
     # identical sources tie on H: the lower pool index wins, in both fast and brute force
     objs = random_objects(seed=2, n=6)
     dup = objs.take(np.array([0, 1, 1, 2, 3, 4, 5, 1]))
-    cfg = S.ShapeConfig(topk=None, min_points=0)
+    cfg = S.ShapeConfig(topk=None, min_points=0).for_class("Car")
     pool = pool_of(dup, cfg)
     target = target_of(dup, 1, cfg)
     fast = S.select_sources(target, pool, cfg, exclude=1)
@@ -188,7 +187,7 @@ def test_assembly_keeps_all_own_points_and_borrows_only_new_voxels():
         assert len(borrowed) == shape.borrowed_counts.sum() and len(sel.sources) == len(shape.borrowed_counts)
         vox_a = set(S.voxel_keys(own, cfg.voxel_size).tolist())
         assert not vox_a & set(S.voxel_keys(borrowed, cfg.voxel_size).tolist())
-        assert S.in_box(borrowed, objs.dims[i] + 1e-6).all()
+        assert S.in_box(borrowed, objs.dims[i] + cfg.voxel_size).all()
         # every borrowed point is a point of the chosen sources
         srcs = np.concatenate([pool.source_cloud(int(s)) for s in sel.sources]) if len(sel.sources) else own
         assert cKDTree(srcs).query(borrowed)[0].max(initial=0) < 1e-6
