@@ -30,8 +30,9 @@ from .gtdb import GTDB_SCHEMA
 from .kitti import read_velodyne
 from .parquet_io import METADATA_KEY, flat_list_column, list_column, read_table
 
-from .spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, Regions, SphericalGrid, _box_index_bounds,
-                        _centre_in_box, _height_filter, _surface_band, _voxel_of, regions_from_indices,
+from .spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, Regions, SphericalGrid,
+                        _NO_OUT, _NO_VALUES, _box_voxel_op, _height_filter, _surface_band, _voxel_of, centre_tables,
+                        regions_from_indices,
                         voxel_indices)
 
 SHAPES_SCHEMA = "btcdet.shapes/1"  # written by assemble-shapes (read here by its schema, docs/data_formats.md)
@@ -138,7 +139,6 @@ def label_and_weight(flags: np.ndarray, config: LabelConfig) -> tuple[np.ndarray
 @numba.njit(cache=True)
 def _mark_objects(points: np.ndarray, idx: np.ndarray, boxes: np.ndarray, shape_pts: np.ndarray,
                   offsets: np.ndarray, num_own: np.ndarray, params, flags: np.ndarray) -> None:
-    n_phi = params[7]
     n_boxes = boxes.shape[0]
     cos_yaw = np.cos(boxes[:, 6])
     sin_yaw = np.sin(boxes[:, 6])
@@ -172,39 +172,26 @@ def _mark_objects(points: np.ndarray, idx: np.ndarray, boxes: np.ndarray, shape_
             if ir < 0:
                 continue
             flags[ir, ip, it] |= 16 if k - offsets[j] < num_own[j] else 32
-    # voxel centres inside boxes
-    for b in range(n_boxes):
-        box = boxes[b]
-        c, s = cos_yaw[b], sin_yaw[b]
-        r_lo, r_hi, p_lo, p_hi, t_lo, t_hi = _box_index_bounds(box, params)
-        for ir in range(r_lo, r_hi + 1):
-            for pp in range(p_lo, p_hi + 1):
-                ip = pp % n_phi
-                for it in range(t_lo, t_hi + 1):
-                    if _centre_in_box(ir, ip, it, box, c, s, params):
-                        flags[ir, ip, it] |= 8
-
-
 @numba.njit(cache=True)
 def _collect(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Listed voxels in linear-key order: occupied, or in the region with any of IN_BOX..OBSERVED."""
     n_r, n_phi, n_theta = flags.shape
     flat = flags.reshape(-1)
-    count = 0
-    for i in range(flat.size):
-        f = flat[i]
-        if (f & 4) or ((f & 3) and (f & 120)):
-            count += 1
-    coords = np.empty((count, 3), dtype=np.int16)
-    out = np.empty(count, dtype=np.uint8)
+    found = np.empty(flat.size, dtype=np.int32)  # uninitialised scratch; only the first k entries are used
     k = 0
     for i in range(flat.size):
         f = flat[i]
-        if (f & 4) or ((f & 3) and (f & 120)):
-            coords[k, 0] = i // (n_phi * n_theta)
-            coords[k, 1] = (i // n_theta) % n_phi
-            coords[k, 2] = i % n_theta
-            out[k] = f
+        if (f & 4) or ((f & 3) and f >= 8):
+            found[k] = i
             k += 1
+    coords = np.empty((k, 3), dtype=np.int16)
+    out = np.empty(k, dtype=np.uint8)
+    for j in range(k):
+        i = found[j]
+        coords[j, 0] = i // (n_phi * n_theta)
+        coords[j, 1] = (i // n_theta) % n_phi
+        coords[j, 2] = i % n_theta
+        out[j] = flat[i]
     return coords, out
 
 
@@ -254,6 +241,7 @@ def compute_labels(points: np.ndarray, boxes: np.ndarray, shapes: Sequence[np.nd
     flags = regions.flags.copy()
     if len(boxes):
         _mark_objects(points, idx, boxes, shape_pts, offsets, own, grid.params, flags)
+        _box_voxel_op(boxes, grid.params, centre_tables(grid), flags, IN_BOX, _NO_VALUES, _NO_OUT)
     coords, vflags = _collect(flags)
     label, weight = label_and_weight(vflags, config)
     return OccupancyLabels(grid=grid, config=config, coords=coords, flags=vflags, label=label, weight=weight,
@@ -316,13 +304,11 @@ def compute_labels_numpy(points: np.ndarray, boxes: np.ndarray, shapes: Sequence
         for sel, bit in ((sok & is_own, OWN), (sok & ~is_own, BORROWED)):
             flags[sidx[sel, 0], sidx[sel, 1], sidx[sel, 2]] |= bit
     # voxel centres in boxes, over the whole grid
-    ir, ip, it = np.meshgrid(np.arange(n_r), np.arange(n_phi), np.arange(n_theta), indexing="ij")
-    r = r0 + (ir + 0.5) * dr
-    phi = p0 + (ip + 0.5) * dp
-    theta = t0 + (it + 0.5) * dt
-    cx = r * np.cos(theta) * np.cos(phi)
-    cy = r * np.cos(theta) * np.sin(phi)
-    cz = r * np.sin(theta)
+    r, cos_p, sin_p, cos_t, sin_t = centre_tables(grid)
+    rc = r[:, None, None] * cos_t[None, None, :]
+    cx = rc * cos_p[None, :, None]
+    cy = rc * sin_p[None, :, None]
+    cz = np.broadcast_to(r[:, None, None] * sin_t[None, None, :], grid.shape)
     for box in boxes:
         x, y, z = cx - box[0], cy - box[1], cz - box[2]
         c, s = math.cos(box[6]), math.sin(box[6])

@@ -7,6 +7,7 @@ Ranges are half-open [min, max) on every axis; points outside the grid are ignor
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -461,51 +462,57 @@ def _box_index_bounds(box: np.ndarray, params) -> tuple[int, int, int, int, int,
     return r_lo, r_hi, p_lo, p_hi, t_lo, t_hi
 
 
-@numba.njit(cache=True, inline="always")
-def _centre_in_box(ir: int, ip: int, it: int, box: np.ndarray, c: float, s: float, params) -> bool:
-    r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, wraps = params
-    r = r0 + (ir + 0.5) * dr
-    phi = p0 + (ip + 0.5) * dp
-    theta = t0 + (it + 0.5) * dt
-    x = r * math.cos(theta) * math.cos(phi) - box[0]
-    y = r * math.cos(theta) * math.sin(phi) - box[1]
-    z = r * math.sin(theta) - box[2]
-    if abs(z) > box[5] / 2:
-        return False
-    return abs(x * c + y * s) <= box[3] / 2 and abs(-x * s + y * c) <= box[4] / 2
+@functools.lru_cache(maxsize=16)
+def centre_tables(grid: SphericalGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel-centre r, cos / sin of the centre phi and theta per bin: centre = (r cos(theta) cos(phi),
+    r cos(theta) sin(phi), r sin(theta)), evaluated in that order everywhere so all paths agree bit for bit."""
+    r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, _ = grid.params
+    r = r0 + (np.arange(n_r) + 0.5) * dr
+    phi = p0 + (np.arange(n_phi) + 0.5) * dp
+    theta = t0 + (np.arange(n_theta) + 0.5) * dt
+    tables = (r, np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta))
+    for t in tables:
+        t.setflags(write=False)
+    return tables
 
 
 @numba.njit(cache=True)
-def _mark_box_voxels(boxes: np.ndarray, params, flags: np.ndarray, bit: np.uint8) -> None:
+def _box_voxel_op(boxes: np.ndarray, params, tables, flags: np.ndarray, bit: np.uint8, values: np.ndarray,
+                  out: np.ndarray) -> None:
+    """For every voxel whose centre is in box b (faces inclusive): flags |= bit, and out[b] = max of values
+    (values / out may be empty to skip that part)."""
+    r_c, cos_p, sin_p, cos_t, sin_t = tables
     n_phi = params[7]
+    do_flags = flags.size > 0
+    do_max = out.size > 0
     for b in range(boxes.shape[0]):
         box = boxes[b]
         c, s = math.cos(box[6]), math.sin(box[6])
-        r_lo, r_hi, p_lo, p_hi, t_lo, t_hi = _box_index_bounds(box, params)
-        for ir in range(r_lo, r_hi + 1):
-            for pp in range(p_lo, p_hi + 1):
-                ip = pp % n_phi
-                for it in range(t_lo, t_hi + 1):
-                    if _centre_in_box(ir, ip, it, box, c, s, params):
-                        flags[ir, ip, it] |= bit
-
-
-@numba.njit(cache=True)
-def _box_max(values: np.ndarray, boxes: np.ndarray, params, out: np.ndarray) -> None:
-    n_phi = params[7]
-    for b in range(boxes.shape[0]):
-        box = boxes[b]
-        c, s = math.cos(box[6]), math.sin(box[6])
+        hl, hw, hh = box[3] / 2, box[4] / 2, box[5] / 2
         r_lo, r_hi, p_lo, p_hi, t_lo, t_hi = _box_index_bounds(box, params)
         best = -math.inf
         for ir in range(r_lo, r_hi + 1):
-            for pp in range(p_lo, p_hi + 1):
-                ip = pp % n_phi
-                for it in range(t_lo, t_hi + 1):
-                    v = values[ir, ip, it]
-                    if v > best and _centre_in_box(ir, ip, it, box, c, s, params):
-                        best = v
-        out[b] = best
+            r = r_c[ir]
+            for it in range(t_lo, t_hi + 1):
+                if abs(r * sin_t[it] - box[2]) > hh:
+                    continue
+                rc = r * cos_t[it]
+                for pp in range(p_lo, p_hi + 1):
+                    ip = pp % n_phi
+                    x = rc * cos_p[ip] - box[0]
+                    y = rc * sin_p[ip] - box[1]
+                    if abs(x * c + y * s) <= hl and abs(-x * s + y * c) <= hw:
+                        if do_flags:
+                            flags[ir, ip, it] |= bit
+                        if do_max and values[ir, ip, it] > best:
+                            best = values[ir, ip, it]
+        if do_max:
+            out[b] = best
+
+
+_NO_FLAGS = np.zeros((0, 0, 0), dtype=np.uint8)
+_NO_VALUES = np.zeros((0, 0, 0), dtype=np.float64)
+_NO_OUT = np.zeros(0, dtype=np.float64)
 
 
 def box_voxel_mask(boxes: np.ndarray, grid: SphericalGrid) -> np.ndarray:
@@ -513,7 +520,7 @@ def box_voxel_mask(boxes: np.ndarray, grid: SphericalGrid) -> np.ndarray:
     flags = np.zeros(grid.shape, dtype=np.uint8)
     boxes = np.ascontiguousarray(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
     if len(boxes):
-        _mark_box_voxels(boxes, grid.params, flags, np.uint8(1))
+        _box_voxel_op(boxes, grid.params, centre_tables(grid), flags, np.uint8(1), _NO_VALUES, _NO_OUT)
     return flags != 0
 
 
@@ -523,7 +530,8 @@ def box_voxel_max(values: np.ndarray, boxes: np.ndarray, grid: SphericalGrid) ->
     boxes = np.ascontiguousarray(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
     out = np.full(len(boxes), -np.inf)
     if len(boxes):
-        _box_max(np.ascontiguousarray(values, dtype=np.float64), boxes, grid.params, out)
+        _box_voxel_op(boxes, grid.params, centre_tables(grid), _NO_FLAGS,
+                      np.uint8(0), np.ascontiguousarray(values, dtype=np.float64), out)
     return out
 
 
