@@ -106,6 +106,15 @@ class OccupancyConfig:
     # The paper says only "end-to-end optimized" and never whether the detection loss reaches Omega;
     # the released code detaches P(O_S) (PASS_GRAD False), so Omega learns from L_shape alone.
     detach: bool = True
+    # Omega's up-sampling layers: "transpose" convs create sites around the observed voxels, so empty occluded
+    # voxels get predictions (paper Fig. 4, released SparseConvTranspose3d); "inverse" restores the
+    # down-sampling layers' sites (cheaper, predicts only near the first conv's dilated sites).
+    up_mode: str = field(default="transpose", metadata=_choices("transpose", "inverse"))
+    # Spherical voxels fused into Psi: P >= fusion_min_probability (released OCC_THRESH 0.3; lower values add
+    # mostly near-zero voxels that cost sites), at most max_fused_voxels per sample, most probable first
+    # (released keeps 40000 at test time).
+    fusion_min_probability: float = 0.3
+    max_fused_voxels: int = 40000
     delta: float = 0.2  # paper Sec. 4: weight w_v of shape-miss voxels in L_shape
     focal_gamma: float = 2.0  # paper Sec. 4: gamma of the shape focal loss
     loss_weight: float = 0.3  # paper Sec. 3.4: L_total = 0.3 L_shape + L_rpn + L_pr
@@ -440,6 +449,8 @@ def validate(config: BtcDetConfig) -> None:
         _check(not occ.fusion_layers and not occ.fuse_fgeo, "model.occupancy.source",
                "'none' fuses nothing: fusion_layers must be empty and fuse_fgeo false")
     _check(0.0 < occ.hard_threshold < 1.0, "model.occupancy.hard_threshold", "must be in (0, 1)")
+    _check(0.0 <= occ.fusion_min_probability <= 1.0, "model.occupancy.fusion_min_probability", "must be in [0, 1]")
+    _check(occ.max_fused_voxels > 0, "model.occupancy.max_fused_voxels", "must be > 0")
     _check(len(occ.channels) == 5, "model.occupancy.channels", "Omega has five layers (App. D)")
     bev = model.bev
     n = len(bev.layer_nums)

@@ -34,7 +34,7 @@ class SynthConfig:
     elevation_max_deg: float = 2.0
     elevation_min_deg: float = -24.8
     beam_layout: str = "hdl64"  # "hdl64": two blocks (upper half to -8.33 deg, lower from -8.83); "linear"
-    azimuth_step_deg: float = 0.08  # HDL-64E at 10 Hz fires every ~0.08-0.09 deg
+    azimuth_step_deg: float = 0.167  # real KITTI scans: at most ~2150 returns per ring, one every ~0.167 deg
     fov_deg: float = 90.0  # 90: front quarter (x forward, azimuth in [-45, 45) deg); 360: full turn
     max_range: float = 80.0
     # returns

@@ -380,7 +380,7 @@ def test_config_validation():
     assert len(elev) == 64 and elev[0] == pytest.approx(2.0) and elev[-1] == pytest.approx(-24.8)
     assert np.all(np.diff(elev) < 0)
     _, step, az = azimuth_grid(SynthConfig())
-    assert len(az) == 1125 and np.degrees(az[0] - step / 2) == pytest.approx(-45.0)
+    assert len(az) == 539 and np.degrees(az[0] - step / 2) == pytest.approx(-45.0)  # 90 deg / 0.167 deg
 
 
 def test_empty_scene_has_ground_only_and_no_labels(tmp_path):
