@@ -1,0 +1,132 @@
+"""Figure for docs/occupancy.md: R_OC, R_SM and the occupancy labels of one real KITTI frame, in range view and
+in a bird's-eye slice.
+
+    .venv/bin/python benchmarks/figure_occupancy.py [--kitti ROOT] [--frame 000008] [--out docs/figures]
+
+S-bar here is each object's own + mirrored points (the fallback of bake-labels without a shapes table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+
+from btc_prep.geometry import box_corners, camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical
+from btc_prep.kitti import read_calib, read_label, read_velodyne
+from btc_prep.labels import compute_labels
+from btc_prep.png import draw_line, draw_points, draw_text, new_image, write_png
+from btc_prep.spherical import OCCLUDED, OCCUPIED, SIGNAL_MISS, SphericalGrid, voxel_indices
+
+BLACK, GREY, BLUE, RED, ORANGE, WHITE, GREEN = (0, 0, 0), (90, 90, 90), (40, 90, 255), (230, 30, 30), \
+    (255, 170, 0), (255, 255, 255), (40, 220, 40)
+SLICE_Z = -0.8  # metres (LiDAR frame): mid-height of a car on KITTI's ground (about -1.73 m)
+
+
+def scene(root: Path, fid: str):
+    base = root / "training"
+    points = read_velodyne(base / "velodyne" / f"{fid}.bin")
+    calib = read_calib(base / "calib" / f"{fid}.txt")
+    lab = read_label(base / "label_2" / f"{fid}.txt")
+    lab = lab.select(np.flatnonzero(np.array([n != "DontCare" for n in lab.names])))
+    boxes = camera_to_lidar_boxes(lab.location, lab.dimensions, lab.rotation_y, calib)
+    inside = points_in_boxes(points, boxes)
+    shapes = []
+    for j, box in enumerate(boxes):
+        own = to_canonical(points[inside[:, j]], box)
+        mir = mirror_canonical(own) if lab.names[j] in ("Car", "Cyclist") else own[:0]
+        shapes.append(np.concatenate([own, mir])[:, :3])
+    return points, boxes, shapes
+
+
+def colour(flags: np.ndarray, label: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Per-voxel colour: positive (w = 1 red, w = delta orange) > occupied white > R_SM blue > R_OC grey."""
+    out = np.zeros(flags.shape + (3,), dtype=np.uint8)
+    out[(flags & OCCLUDED) != 0] = GREY
+    out[(flags & SIGNAL_MISS) != 0] = BLUE
+    out[(flags & OCCUPIED) != 0] = WHITE
+    out[(label == 1) & (weight < 1)] = ORANGE
+    out[(label == 1) & (weight == 1)] = RED
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--kitti", type=Path, default=Path(os.environ.get(
+        "BTCDET_KITTI_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "kitti_sample")))
+    ap.add_argument("--frame", default="000008")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "figures")
+    args = ap.parse_args()
+    grid = SphericalGrid.kitti()
+    points, boxes, shapes = scene(args.kitti, args.frame)
+    labels = compute_labels(points, boxes, shapes, [len(s) for s in shapes], grid)
+    mask, label, weight = labels.dense()
+    flags = labels.region().flags.copy()
+    c = labels.coords.astype(int)
+    flags[c[:, 0], c[:, 1], c[:, 2]] = labels.flags
+    n_r, n_phi, n_theta = grid.shape
+
+    # range view: one pixel block per (phi, theta) ray. Rays with a return (R_OC from the first hit on) are grey,
+    # brighter when nearer; R_SM rays blue; rays holding positive voxels red (some w = 1) or orange (w = delta only)
+    first = labels.region().first_hit
+    depth = grid.r_range[0] + first * grid.bin_size[0]
+    rv = np.zeros((n_phi, n_theta, 3), dtype=np.uint8)
+    hit = first < n_r
+    shade = (230 - 170 * np.clip(depth / 60.0, 0, 1)).astype(np.uint8)
+    rv[hit] = np.stack([shade[hit]] * 3, axis=1)
+    rv[labels.region().signal_miss] = BLUE
+    pos = label == 1
+    rv[(pos & (weight < 1)).any(axis=0)] = ORANGE
+    rv[(pos & (weight == 1)).any(axis=0)] = RED
+    rv = rv.transpose(1, 0, 2)[::-1, ::-1]          # rows: theta high -> low; columns: phi left (+) -> right (-)
+    scale = 5
+    rv = np.repeat(np.repeat(rv, scale, axis=0), scale, axis=1)
+
+    # bird's-eye slice at z = SLICE_Z: x 0..X_MAX m up, y +Y_MAX..-Y_MAX m left to right
+    res, x_max, y_max = 0.05, 40.0, 20.0
+    xs = x_max - (np.arange(int(x_max / res)) + 0.5) * res
+    ys = y_max - (np.arange(int(2 * y_max / res)) + 0.5) * res
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    probe = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, SLICE_Z)], axis=1)
+    idx = voxel_indices(probe, grid)
+    ok = idx[:, 0] >= 0
+    bev = np.zeros((gx.size, 3), dtype=np.uint8)
+    vox = colour(flags, label, weight)
+    bev[ok] = vox[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+    bev = bev.reshape(len(xs), len(ys), 3)
+    near = points[np.abs(points[:, 2] - SLICE_Z) < 0.25]
+    draw_points(bev, (y_max - near[:, 1]) / res, (x_max - near[:, 0]) / res, WHITE, radius=0)
+    for corners in box_corners(boxes):
+        cx, cy = (y_max - corners[:4, 1]) / res, (x_max - corners[:4, 0]) / res
+        for a in range(4):
+            draw_line(bev, cx[a], cy[a], cx[(a + 1) % 4], cy[(a + 1) % 4], GREEN)
+
+    width = max(rv.shape[1], bev.shape[1]) + 20
+    img = new_image(rv.shape[0] + bev.shape[0] + 110, width, (255, 255, 255))
+    draw_text(img, 10, 8, f"KITTI {args.frame}: RANGE VIEW (PHI +40.7 LEFT .. -40.7 RIGHT, THETA +4 TOP .. -16.6 BOTTOM), "
+              "GREY: RAY WITH A RETURN (BRIGHTER = NEARER)",
+              BLACK)
+    img[25:25 + rv.shape[0], 10:10 + rv.shape[1]] = rv
+    y0 = 25 + rv.shape[0] + 20
+    draw_text(img, 10, y0, f"BIRD-EYE SLICE AT Z = {SLICE_Z} M (X 0..{x_max:.0f} M UP, Y +{y_max:.0f}..-{y_max:.0f} M), "
+              "GT BOXES GREEN, SCAN POINTS NEAR THE SLICE WHITE", BLACK)
+    img[y0 + 17:y0 + 17 + bev.shape[0], 10:10 + bev.shape[1]] = bev
+    y1 = y0 + 17 + bev.shape[0] + 12
+    x = 10
+    for name, col in (("R_OC", GREY), ("R_SM", BLUE), ("OCCUPIED", WHITE), ("LABEL 1, W = 1", RED),
+                      ("LABEL 1, W = DELTA", ORANGE), ("OUTSIDE R_OC+R_SM", BLACK)):
+        img[y1 - 1:y1 + 13, x - 1:x + 13] = BLACK  # outline, so the white swatch shows
+        img[y1:y1 + 12, x:x + 12] = col
+        draw_text(img, x + 16, y1 + 2, name, BLACK)
+        x += 16 + 8 * len(name) + 20
+    out = args.out / f"occupancy_{args.frame}.png"
+    write_png(out, img)
+    regions = labels.region()
+    print(f"{out}: |R_OC| {regions.num_occluded}, |R_SM| {regions.num_signal_miss}, "
+          f"positives {int(labels.label.sum())}, delta-weighted {int(((labels.weight < 1) & (labels.weight > 0)).sum())}")
+
+
+if __name__ == "__main__":
+    main()
