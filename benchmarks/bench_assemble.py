@@ -20,6 +20,7 @@ for a subset of targets the fraction whose default (prefiltered) top-3 equals th
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import tempfile
 import time
@@ -207,7 +208,8 @@ def run_benchmark(args: argparse.Namespace) -> None:
     cfg = ShapeConfig(topk=args.topk) if args.topk else ShapeConfig()
     classes = [c for c in ("Car", "Pedestrian", "Cyclist") if c in args.classes.split(",")]
     print(f"config: {cfg}")
-    print(f"scale {args.scale}, workers {args.workers}, chunk size {args.chunk_size}")
+    print(f"scale {args.scale}, workers {args.workers}, chunk size {args.chunk_size}, "
+          f"load average at start {os.getloadavg()[0]:.1f}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         gtdb, out = Path(tmp) / "gtdb", Path(tmp) / "out"
@@ -219,25 +221,30 @@ def run_benchmark(args: argparse.Namespace) -> None:
         for c in classes:
             print(f"  {c}: {len(pools[c])} objects, {cloud_stats(pools[c])}")
         for c in classes:
+            cpu0 = os.times()
             t0 = time.perf_counter()
             [summary] = assemble_shapes(gtdb, out / c, PaperHeuristic(cfg), targets=("train",), classes=(c,),
                                         workers=args.workers, chunk_size=args.chunk_size, progress=args.progress)
             wall = time.perf_counter() - t0
+            cpu1 = os.times()
+            cpu = sum(cpu1[:4]) - sum(cpu0[:4])          # user + system, this process and its workers
             table = pq.read_table(summary.path, columns=["num_borrowed"])
             n = len(pools[c])
             pairs = n * min(cfg.topk or n, n - 1)
-            rows.append((c, n, wall, pairs / wall, summary.with_sources, int(table.column("num_borrowed")
-                                                                              .to_numpy().sum())))
+            rows.append((c, n, wall, cpu, pairs / wall, summary.with_sources,
+                         int(table.column("num_borrowed").to_numpy().sum())))
         own_mib, kid_mib = peak_mib()
 
         # baselines and agreement on subsets, in this process (single core)
         objs = objects_from_table(read_objects(gtdb / "objects_train.parquet"), ("Car",)) if "Car" in classes \
             else None
     print()
-    print("| class | targets | wall s | pairs/s | targets with sources | borrowed points |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for c, n, wall, pps, ws, bp in rows:
-        print(f"| {c} | {n} | {wall:.1f} | {pps:,.0f} | {ws} | {bp:,} |")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} (2 cores; > 2 means other jobs shared them)")
+    print("| class | targets | wall s | CPU s (all processes) | CPU s / workers | pairs/s (wall) | "
+          "targets with sources | borrowed points |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for c, n, wall, cpu, pps, ws, bp in rows:
+        print(f"| {c} | {n} | {wall:.1f} | {cpu:.1f} | {cpu / args.workers:.1f} | {pps:,.0f} | {ws} | {bp:,} |")
     print(f"\npeak RSS: parent {own_mib:,.0f} MiB, largest worker {kid_mib:,.0f} MiB")
     if objs is None:
         return
