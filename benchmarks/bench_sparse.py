@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -217,8 +216,9 @@ class Row:
 
 
 def peak_rss_mb(case: str, engine: str, frames: str, batch: int) -> float | None:
-    """Peak RSS growth (MB) of one fwd+bwd, measured in a fresh process (ru_maxrss only ever grows)."""
-    cmd = [sys.executable, __file__, "--_memory", f"{case},{engine},{batch}", "--frames", frames]
+    """Peak RSS growth (MB) over one fwd+bwd (first call: rulebooks included), in a fresh process."""
+    cmd = [sys.executable, __file__, "--_memory", f"{case},{engine},{batch}", "--frames", frames,
+           "--threads", str(OUR_THREADS)]
     res = subprocess.run(cmd, capture_output=True, text=True)
     for line in res.stdout.splitlines():
         if line.startswith("PEAK_MB "):
@@ -236,9 +236,22 @@ def memory_probe(spec: str, frames: list[str]) -> None:
     net = backbone(lib) if case == "backbone" else single(lib, case)
     if case != "backbone":
         feats = torch.randn(len(coords), 16, generator=torch.Generator().manual_seed(0))
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = _reset_peak_rss_kb()
     run_once(net, engine, sp, coords, feats, batch, True)
-    print(f"PEAK_MB {(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024:.1f}")
+    print(f"PEAK_MB {(_status_kb('VmHWM') - base) / 1024:.1f}")
+
+
+def _status_kb(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def _reset_peak_rss_kb() -> int:
+    """Reset the kernel's peak-RSS mark (Linux clear_refs 5) and return the current RSS in kB."""
+    Path("/proc/self/clear_refs").write_text("5")
+    return _status_kb("VmRSS")
 
 
 _FRAME_CACHE: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -304,9 +317,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--frames", default="000000,000001", help="two KITTI frame ids (batch 1 uses the first)")
     ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads for our engine (spconv always 1)")
+    ap.add_argument("--no-synth", action="store_true")
     ap.add_argument("--_memory", help=argparse.SUPPRESS)
     args = ap.parse_args()
     frames = args.frames.split(",")
+    global OUR_THREADS
+    OUR_THREADS = args.threads
     if args._memory:
         memory_probe(args._memory, frames)
         return
@@ -322,7 +339,9 @@ def main() -> None:
     rows = bench_rows(f"kitti {frames[0]}", frames, sp, args.repeats, not args.no_memory)
     synth_note = ""
     try:
-        if synth_frame(0) is not None:
+        if args.no_synth:
+            synth_note = "synthetic frame skipped (--no-synth)"
+        elif synth_frame(0) is not None:
             rows += bench_rows("synth 0", ["synth:0", "synth:1"], sp, args.repeats, False)
         else:
             synth_note = "btc_prep.synth not present: no synthetic frame"
@@ -342,7 +361,7 @@ def main() -> None:
               f"{fmt(r.sp_fwd):>10} | {fmt(r.sp_fb):>10} | {fmt(ratio, '.2f'):>9} | {agree[0]:>8} | "
               f"{agree[1]:>32} | {mem:>21} |")
     print()
-    print("| rulebook (ours, 2 threads) | B | SubM k3 ms | SparseConv k3 s2 ms |")
+    print(f"| rulebook (ours, {OUR_THREADS} threads) | B | SubM k3 ms | SparseConv k3 s2 ms |")
     print("|---|---|---|---|")
     for fid, batch, subm, conv in rulebook_times(frames, args.repeats):
         print(f"| kitti {fid} | {batch} | {subm:.2f} | {conv:.2f} |")

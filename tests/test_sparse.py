@@ -342,3 +342,27 @@ def test_from_voxels_rejects_bad_coordinates():
         SparseTensor.from_voxels(torch.ones(1, 1), torch.tensor([[0, 5, 0, 0]]), SHAPE)
     with pytest.raises(ValueError, match="rows"):
         SparseTensor(torch.ones(2, 1), torch.zeros(1, 4, dtype=torch.int32), SHAPE, 1)
+
+
+def test_two_thread_split_equals_single_pass(monkeypatch):
+    """The CPU path that splits the offsets over two threads gives the dense results and the unsplit ones."""
+    import btc_model.sparse.conv as conv_module
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = random_sparse(30, batch=2, per_sample=60, channels=3)
+        for layer, op in (
+            (init_layer(SubMConv3d(3, 4, 3, bias=True), 31),
+             lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1)),
+            (init_layer(SparseConv3d(3, 4, 3, 2, 1, bias=True), 32),
+             lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=2, padding=1)),
+        ):
+            whole = layer(x).features.detach()
+            monkeypatch.setattr(conv_module, "_MIN_PAIRS_TO_SPLIT", 0)
+            split = check_against_dense(x, layer, op).features.detach()
+            monkeypatch.setattr(conv_module, "_MIN_PAIRS_TO_SPLIT", 10**12)
+            torch.testing.assert_close(split, whole, rtol=1e-6, atol=1e-6)
+            assert torch.get_num_threads() == 2 and conv_module._helper is not None  # restored; helper ran
+    finally:
+        torch.set_num_threads(threads)

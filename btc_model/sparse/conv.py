@@ -10,6 +10,8 @@ the (Cin, Cout) matrix of kernel offset k. The dense equivalents are
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from typing import Callable
 
 import torch
@@ -40,6 +42,59 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
     return segs
 
 
+# CPU parallelism: the offsets are split into two halves run by the calling thread and one helper thread,
+# each with a single intra-op thread. Per-op OpenMP parallelism (torch's default) pays a barrier per op,
+# ~80 small ops per layer; on a machine whose other core is busy each barrier can wait a scheduler
+# time-slice, which measured 5-10x slower than one thread. Two coarse halves join once per layer instead.
+_MIN_PAIRS_TO_SPLIT = 20000
+_helper: ThreadPoolExecutor | None = None
+
+
+def _helper_pool() -> ThreadPoolExecutor:
+    global _helper
+    if _helper is None:
+        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="btc-sparse",
+                                     initializer=torch.set_num_threads, initargs=(1,))
+    return _helper
+
+
+@contextmanager
+def single_intra_op_thread():
+    """Run the enclosed torch CPU ops on one intra-op thread (this thread's setting only), then restore."""
+    previous = torch.get_num_threads()
+    if previous == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _split_run(work: Callable[[list[tuple[int, int, int]], bool], object], segs: list[tuple[int, int, int]],
+               device: torch.device) -> tuple[object, object | None]:
+    """work(first_half, True), work(second_half, False) -> both results, in parallel on CPU when worth it;
+    else work(all, True), None."""
+    total = segs[-1][2] if segs else 0
+    if device.type != "cpu":
+        return work(segs, True), None
+    if torch.get_num_threads() < 2 or total < _MIN_PAIRS_TO_SPLIT:
+        with single_intra_op_thread():
+            return work(segs, True), None
+    cut = next(i for i, (_, _, end) in enumerate(segs) if 2 * end >= total) + 1
+
+    def helper_work() -> object:
+        with torch.no_grad():  # grad mode is per thread; the helper must not record a graph
+            return work(segs[cut:], False)
+
+    future = _helper_pool().submit(helper_work)
+    with single_intra_op_thread():
+        mine = work(segs[:cut], True)
+        theirs = future.result()
+    return mine, theirs
+
+
 class _PairConv(torch.autograd.Function):
     """out[o] = bias + sum over pairs (i, o, k) of x[i] @ W[k]; the backward runs the same pairs transposed.
 
@@ -50,12 +105,20 @@ class _PairConv(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features, weight, bias, pair_in, pair_out, counts, num_out, identity):
         features = features.contiguous()
-        if identity is not None:
-            out = features @ weight[identity]  # the centre offset of a submanifold conv pairs every site with itself
-        else:
-            out = features.new_zeros(num_out, weight.shape[2])
-        for k, start, end in _segments(counts):
-            out.index_add_(0, pair_out[start:end], features.index_select(0, pair_in[start:end]) @ weight[k])
+
+        def accumulate(part: list[tuple[int, int, int]], first: bool) -> torch.Tensor:
+            # The first half starts from the centre offset's dense product; the other from zeros.
+            if first and identity is not None:
+                out = features @ weight[identity]
+            else:
+                out = features.new_zeros(num_out, weight.shape[2])
+            for k, start, end in part:
+                out.index_add_(0, pair_out[start:end], features.index_select(0, pair_in[start:end]) @ weight[k])
+            return out
+
+        out, other = _split_run(accumulate, _segments(counts), features.device)
+        if other is not None:
+            out += other
         if bias is not None:
             out += bias
         ctx.save_for_backward(features, weight, pair_in, pair_out)
@@ -71,20 +134,29 @@ class _PairConv(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_x = grad_w = grad_b = None
-        if need_x:
-            grad_x = grad_out @ weight[identity].t() if identity is not None else features.new_zeros(features.shape)
         if need_w:
             grad_w = torch.zeros_like(weight)
             if identity is not None:
                 torch.mm(features.t(), grad_out, out=grad_w[identity])
-        if need_x or need_w:
-            for k, start, end in _segments(ctx.counts):
+
+        def accumulate(part: list[tuple[int, int, int]], first: bool) -> torch.Tensor | None:
+            gx = features.new_zeros(features.shape) if need_x else None
+            for k, start, end in part:
                 rows_in, rows_out = pair_in[start:end], pair_out[start:end]
                 g = grad_out.index_select(0, rows_out)
                 if need_x:
-                    grad_x.index_add_(0, rows_in, g @ weight[k].t())
-                if need_w:
+                    gx.index_add_(0, rows_in, g @ weight[k].t())
+                if need_w:  # offsets are disjoint between the halves, so their weight rows are too
                     torch.mm(features.index_select(0, rows_in).t(), g, out=grad_w[k])
+            return gx
+
+        if need_x or need_w:
+            grad_x, other = _split_run(accumulate, _segments(ctx.counts), features.device)
+            if need_x:
+                if other is not None:
+                    grad_x += other
+                if identity is not None:
+                    grad_x += grad_out @ weight[identity].t()
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = grad_out.sum(0)
         return grad_x, grad_w, grad_b, None, None, None, None, None
@@ -128,7 +200,11 @@ def cached_rulebook(
             f"{rb.stride}, padding {rb.padding}, {rb.in_indices.shape[0]} input sites) that does not fit this "
             f"{kind} layer (kernel {kernel_size}, stride {stride}, padding {padding}, {x.num_sites} sites)"
         )
-    rb = build()
+    if x.indices.device.type == "cpu":
+        with single_intra_op_thread():  # many small ops: per-op threading costs more than it gains
+            rb = build()
+    else:
+        rb = build()
     if indice_key is not None:
         x.indice_dict[indice_key] = rb
     return rb
@@ -304,12 +380,19 @@ class SparseInverseConv3d(_SparseConvBase):
 
 
 class SparseSequential(nn.Sequential):
-    """Runs SparseModules on the tensor and any other module (BatchNorm1d, ReLU, ...) on its features."""
+    """Runs SparseModules on the tensor and any other module (BatchNorm1d, ReLU, ...) on its features.
+
+    On CPU the feature modules run on one intra-op thread: an (N, C) BatchNorm or ReLU is a few hundred
+    microseconds of work, and its per-op thread barrier measured up to 60 ms each when the other core was busy.
+    """
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         for module in self:
             if isinstance(module, SparseModule):
                 x = module(x)
+            elif x.features.device.type == "cpu":
+                with single_intra_op_thread():
+                    x = x.replace_feature(module(x.features))
             else:
                 x = x.replace_feature(module(x.features))
         return x
