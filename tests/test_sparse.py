@@ -366,3 +366,31 @@ def test_two_thread_split_equals_single_pass(monkeypatch):
             assert torch.get_num_threads() == 2 and conv_module._helper is not None  # restored; helper ran
     finally:
         torch.set_num_threads(threads)
+
+
+def test_forked_child_gets_its_own_helper_thread(monkeypatch):
+    """After fork the parent's helper thread does not exist in the child; the child must make a new one."""
+    import os
+    import signal
+
+    import btc_model.sparse.conv as conv_module
+
+    monkeypatch.setattr(conv_module, "_MIN_PAIRS_TO_SPLIT", 0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = random_sparse(40, batch=1, per_sample=40, channels=2)
+        layer = SubMConv3d(2, 2, 3)
+        expected = layer(x).features.detach()  # creates the helper in this process
+        pid = os.fork()
+        if pid == 0:  # child: exit code 0 only if the split path ran and matched
+            signal.alarm(30)  # a child waiting on a helper thread that was not forked dies instead of hanging
+            code = 1
+            try:
+                code = 0 if torch.allclose(layer(x).features.detach(), expected) else 1
+            finally:
+                os._exit(code)
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 0
+    finally:
+        torch.set_num_threads(threads)

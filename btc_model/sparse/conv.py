@@ -10,6 +10,7 @@ the (Cin, Cout) matrix of kernel offset k. The dense equivalents are
 from __future__ import annotations
 
 import math
+import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Callable
@@ -48,6 +49,14 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
 # time-slice, which measured 5-10x slower than one thread. Two coarse halves join once per layer instead.
 _MIN_PAIRS_TO_SPLIT = 20000
 _helper: ThreadPoolExecutor | None = None
+
+
+def _forget_helper() -> None:
+    global _helper
+    _helper = None  # a forked child (a DataLoader worker, say) has no copy of the helper thread
+
+
+os.register_at_fork(after_in_child=_forget_helper)
 
 
 def _helper_pool() -> ThreadPoolExecutor:
