@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from typing import Callable
 
 import torch
@@ -20,6 +19,7 @@ from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
 from .tensor import Shape3, SparseTensor
+from .threads import single_intra_op_thread
 
 BACKENDS = ("torch", "spconv", "auto")
 
@@ -67,30 +67,13 @@ def _helper_pool() -> ThreadPoolExecutor:
     return _helper
 
 
-@contextmanager
-def single_intra_op_thread():
-    """Run the enclosed torch CPU ops on one intra-op thread (this thread's setting only), then restore."""
-    previous = torch.get_num_threads()
-    if previous == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def _split_run(work: Callable[[list[tuple[int, int, int]], bool], object], segs: list[tuple[int, int, int]],
-               device: torch.device) -> tuple[object, object | None]:
-    """work(first_half, True), work(second_half, False) -> both results, in parallel on CPU when worth it;
-    else work(all, True), None."""
+               device: torch.device, threads: int) -> tuple[object, object | None]:
+    """work(first_half, True), work(second_half, False) -> both results, in parallel on CPU when the caller
+    allowed `threads` >= 2 and there is enough work; else work(all, True), None."""
     total = segs[-1][2] if segs else 0
-    if device.type != "cpu":
+    if device.type != "cpu" or threads < 2 or total < _MIN_PAIRS_TO_SPLIT:
         return work(segs, True), None
-    if torch.get_num_threads() < 2 or total < _MIN_PAIRS_TO_SPLIT:
-        with single_intra_op_thread():
-            return work(segs, True), None
     cut = next(i for i, (_, _, end) in enumerate(segs) if 2 * end >= total) + 1
 
     def helper_work() -> object:
@@ -98,10 +81,8 @@ def _split_run(work: Callable[[list[tuple[int, int, int]], bool], object], segs:
             return work(segs[cut:], False)
 
     future = _helper_pool().submit(helper_work)
-    with single_intra_op_thread():
-        mine = work(segs[:cut], True)
-        theirs = future.result()
-    return mine, theirs
+    mine = work(segs[:cut], True)
+    return mine, future.result()
 
 
 class _PairConv(torch.autograd.Function):
@@ -113,6 +94,17 @@ class _PairConv(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features, weight, bias, pair_in, pair_out, counts, num_out, identity):
+        threads = torch.get_num_threads()
+        with single_intra_op_thread(features.device):
+            out = _PairConv._forward(features, weight, bias, pair_in, pair_out, counts, num_out, identity, threads)
+        ctx.save_for_backward(features.contiguous(), weight, pair_in, pair_out)
+        ctx.counts = counts
+        ctx.identity = identity
+        ctx.has_bias = bias is not None
+        return out
+
+    @staticmethod
+    def _forward(features, weight, bias, pair_in, pair_out, counts, num_out, identity, threads):
         features = features.contiguous()
 
         def accumulate(part: list[tuple[int, int, int]], first: bool) -> torch.Tensor:
@@ -125,19 +117,21 @@ class _PairConv(torch.autograd.Function):
                 out.index_add_(0, pair_out[start:end], features.index_select(0, pair_in[start:end]) @ weight[k])
             return out
 
-        out, other = _split_run(accumulate, _segments(counts), features.device)
+        out, other = _split_run(accumulate, _segments(counts), features.device, threads)
         if other is not None:
             out += other
         if bias is not None:
             out += bias
-        ctx.save_for_backward(features, weight, pair_in, pair_out)
-        ctx.counts = counts
-        ctx.identity = identity
-        ctx.has_bias = bias is not None
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
+        threads = torch.get_num_threads()
+        with single_intra_op_thread(grad_out.device):
+            return _PairConv._backward(ctx, grad_out, threads)
+
+    @staticmethod
+    def _backward(ctx, grad_out, threads):
         features, weight, pair_in, pair_out = ctx.saved_tensors
         identity = ctx.identity
         grad_out = grad_out.contiguous()
@@ -160,7 +154,7 @@ class _PairConv(torch.autograd.Function):
             return gx
 
         if need_x or need_w:
-            grad_x, other = _split_run(accumulate, _segments(ctx.counts), features.device)
+            grad_x, other = _split_run(accumulate, _segments(ctx.counts), features.device, threads)
             if need_x:
                 if other is not None:
                     grad_x += other
@@ -209,11 +203,7 @@ def cached_rulebook(
             f"{rb.stride}, padding {rb.padding}, {rb.in_indices.shape[0]} input sites) that does not fit this "
             f"{kind} layer (kernel {kernel_size}, stride {stride}, padding {padding}, {x.num_sites} sites)"
         )
-    if x.indices.device.type == "cpu":
-        with single_intra_op_thread():  # many small ops: per-op threading costs more than it gains
-            rb = build()
-    else:
-        rb = build()
+    rb = build()
     if indice_key is not None:
         x.indice_dict[indice_key] = rb
     return rb
@@ -399,9 +389,7 @@ class SparseSequential(nn.Sequential):
         for module in self:
             if isinstance(module, SparseModule):
                 x = module(x)
-            elif x.features.device.type == "cpu":
-                with single_intra_op_thread():
-                    x = x.replace_feature(module(x.features))
             else:
-                x = x.replace_feature(module(x.features))
+                with single_intra_op_thread(x.features.device):
+                    x = x.replace_feature(module(x.features))
         return x

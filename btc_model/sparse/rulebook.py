@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from .tensor import Shape3, flat_keys
+from .threads import single_intra_op_thread
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,6 +83,12 @@ def _empty_pairs(device: torch.device) -> torch.Tensor:
 
 def build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3) -> Rulebook:
     """Submanifold rulebook: output sites = input sites; neighbour i of o at o + (k - kernel_size // 2)."""
+    # Dozens of small ops: on CPU one thread each beats per-op thread barriers (see conv.py).
+    with single_intra_op_thread(indices.device):
+        return _build_subm(indices, spatial_shape, kernel_size)
+
+
+def _build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3) -> Rulebook:
     if any(k % 2 == 0 for k in kernel_size):
         raise ValueError(f"submanifold kernels must be odd, got {kernel_size}")
     device = indices.device
@@ -209,7 +216,8 @@ def _build_strided(
 def build_conv(indices: torch.Tensor, in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3) -> Rulebook:
     """Regular (strided) sparse conv: an output site is active iff its dense receptive field holds an active site."""
     out_shape = conv_output_shape(in_shape, kernel_size, stride, padding)
-    return _build_strided("conv", indices, in_shape, out_shape, kernel_size, stride, padding)
+    with single_intra_op_thread(indices.device):
+        return _build_strided("conv", indices, in_shape, out_shape, kernel_size, stride, padding)
 
 
 def build_transpose(
@@ -222,4 +230,5 @@ def build_transpose(
 ) -> Rulebook:
     """Transposed sparse conv: every in-grid site that some active input reaches through the kernel is active."""
     out_shape = transpose_output_shape(in_shape, kernel_size, stride, padding, output_padding)
-    return _build_strided("transpose", indices, in_shape, out_shape, kernel_size, stride, padding)
+    with single_intra_op_thread(indices.device):
+        return _build_strided("transpose", indices, in_shape, out_shape, kernel_size, stride, padding)
