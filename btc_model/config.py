@@ -216,6 +216,9 @@ class ModelConfig:
     bev: BevConfig = field(default_factory=BevConfig)
     rpn: RpnConfig = field(default_factory=RpnConfig)
     roi: RoiConfig = field(default_factory=RoiConfig)
+    # Momentum of every BatchNorm's running statistics (released: 0.01). Short runs need more (tiny config
+    # 0.1): after n steps the running averages hold only 1 - (1 - momentum)^n of the recent statistics.
+    bn_momentum: float = 0.01
 
 
 # ------------------------------------------------------------------------------------------ optimiser
@@ -451,6 +454,7 @@ def validate(config: BtcDetConfig) -> None:
     _check(0.0 < occ.hard_threshold < 1.0, "model.occupancy.hard_threshold", "must be in (0, 1)")
     _check(0.0 <= occ.fusion_min_probability <= 1.0, "model.occupancy.fusion_min_probability", "must be in [0, 1]")
     _check(occ.max_fused_voxels > 0, "model.occupancy.max_fused_voxels", "must be > 0")
+    _check(0.0 < model.bn_momentum <= 1.0, "model.bn_momentum", "must be in (0, 1]")
     _check(len(occ.channels) == 5, "model.occupancy.channels", "Omega has five layers (App. D)")
     bev = model.bev
     n = len(bev.layer_nums)

@@ -47,8 +47,13 @@ class SphericalGrid:
                              theta_range=(-33.80, 6.00), name="waymo")
 
     @staticmethod
+    def kitti_coarse() -> "SphericalGrid":
+        """The KITTI extent at twice the bin size on every axis (1/8 of the voxels): for CPU smoke runs."""
+        return SphericalGrid(voxel_size=(0.64, 1.04, 0.84), name="kitti_coarse")
+
+    @staticmethod
     def named(name: str) -> "SphericalGrid":
-        presets = {"kitti": SphericalGrid.kitti, "waymo": SphericalGrid.waymo}
+        presets = {"kitti": SphericalGrid.kitti, "waymo": SphericalGrid.waymo, "kitti_coarse": SphericalGrid.kitti_coarse}
         if name not in presets:
             raise ValueError(f"unknown grid {name!r}; expected one of {sorted(presets)}")
         return presets[name]()

@@ -69,7 +69,7 @@ def test_shipped_configs_load():
     three = load_config(REPO / "configs" / "kitti_3class.toml")
     assert [a.name for a in anchor_classes(three)] == ["Car", "Pedestrian", "Cyclist"]
     tiny = load_config(REPO / "configs" / "synth_tiny.toml")
-    assert tiny.data.grid_size == (256, 256, 40) and tiny.data.bev_feature_shape == (32, 32)
+    assert tiny.data.grid_size == (256, 400, 40) and tiny.data.bev_feature_shape == (50, 32)
     assert tiny.optim.epochs <= 2
     # A partial [model.rpn.nms_train] table keeps the other fields' defaults.
     assert tiny.model.rpn.nms_train.iou_threshold == BtcDetConfig().model.rpn.nms_train.iou_threshold

@@ -1,0 +1,154 @@
+"""BtcDet: wires the stages (Omega -> P(O_S)_perp -> Psi -> BEV -> RPN) and returns outputs and a loss dict.
+
+Stage by stage (paper Sec. 3):
+1. Omega on the spherical voxels of the scan predicts P(O_S) logits; only sites in R_OC u R_SM count.
+2. The sites with P >= fusion_min_probability (at most max_fused_voxels per sample, the most probable)
+   are mapped to Cartesian voxels by their centres, max-pooled per voxel (Eq. 9): P(O_S)_perp.
+3. Psi takes the Cartesian point voxels and concatenates P(O_S)_perp at the configured layers (Eq. 10).
+4. Height compression, the 2-D BEV network and the anchor head give proposals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from btc_prep.spherical import SphericalGrid
+
+from .backbone import BackboneOutput, SparseBackbone
+from .bev import BEVBackbone, HeightCompression
+from .boxes import Boxes
+from .config import BtcDetConfig
+from .data.collate import Batch
+from .data.voxelize import VoxelGrid
+from .fusion import spherical_to_cartesian_max
+from .occupancy_net import OccupancyNet, occupancy_focal_loss, spherical_input
+from .rpn import AnchorHead, RPNOutput
+from .sparse import SparseTensor
+
+
+@dataclass
+class DetectorOutput:
+    rpn: RPNOutput
+    backbone: BackboneOutput
+    occupancy_logits: SparseTensor | None  # Omega's output at its sites inside R_OC u R_SM (spherical)
+    occupancy_cartesian: SparseTensor | None  # P(O_S)_perp: (probability, has-value) on Cartesian sites
+
+
+def _keep_region_sites(logits: SparseTensor, regions: torch.Tensor) -> SparseTensor:
+    idx = logits.indices.long()
+    inside = regions[idx[:, 0], idx[:, 3], idx[:, 2], idx[:, 1]]
+    return SparseTensor(logits.features[inside], logits.indices[inside], logits.spatial_shape, logits.batch_size)
+
+
+def _top_sites(prob: torch.Tensor, batch_index: torch.Tensor, min_probability: float, max_per_sample: int,
+               batch_size: int) -> torch.Tensor:
+    """Indices of the sites fused into Psi: P >= min_probability, at most max_per_sample per sample."""
+    keep = torch.nonzero(prob >= min_probability).squeeze(1)
+    chosen = []
+    for b in range(batch_size):
+        mine = keep[batch_index[keep] == b]
+        if mine.numel() > max_per_sample:
+            mine = mine[torch.topk(prob[mine], max_per_sample, sorted=False).indices]
+        chosen.append(torch.sort(mine).values)
+    return torch.cat(chosen) if chosen else keep
+
+
+class BtcDet(nn.Module):
+    """The detector up to the RPN. `forward(batch)` gives a DetectorOutput; `loss(output, batch)` the
+    loss dict (shape, rpn terms and their weighted total)."""
+
+    def __init__(self, config: BtcDetConfig):
+        super().__init__()
+        self.config = config
+        data, model = config.data, config.model
+        occ = model.occupancy
+        if occ.coords != "spherical":
+            raise ValueError("model.occupancy.coords = 'cartesian' (BtcDet_3) is not implemented yet: "
+                             "Omega runs on the spherical grid only")
+        self.voxel_grid = VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size))
+        self.spherical_grid = SphericalGrid.named(occ.grid)
+        self.occupancy_net = (OccupancyNet(self.spherical_grid, 4, tuple(occ.channels), occ.up_mode)
+                              if occ.source == "learned" else None)
+        channels = tuple(model.backbone.channels)
+        self.backbone = SparseBackbone(self.voxel_grid, 4, channels[:4], channels[4],
+                                       tuple(occ.fusion_layers) if occ.source != "none" else ())
+        depth = self._bev_depth()
+        self.height_compression = HeightCompression()
+        self.bev = BEVBackbone.from_config(channels[4] * depth, model.bev)
+        self.rpn = AnchorHead.from_config(config, self.bev.out_channels)
+        for module in self.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.momentum = model.bn_momentum
+
+    def _bev_depth(self) -> int:
+        z = self.voxel_grid.spatial_shape[0]
+        for pad in (1, 1, 0):  # strided convs of stages 2-4 (kernel 3, stride 2)
+            z = (z + 2 * pad - 3) // 2 + 1
+        depth = (z - 3) // 2 + 1  # output conv: kernel 3, stride 2, no padding along z
+        if depth < 1:
+            raise ValueError(f"the voxel grid has {self.voxel_grid.spatial_shape[0]} height cells; Psi needs at "
+                             "least 25 (8x down-sampling plus the height-reducing output conv)")
+        return depth
+
+    # ---------------------------------------------------------------------------------------- stages
+    def occupancy(self, batch: Batch) -> tuple[SparseTensor | None, SparseTensor | None]:
+        """(Omega logits inside the region, P(O_S)_perp) for the configured occupancy source."""
+        occ = self.config.model.occupancy
+        if occ.source == "none":
+            return None, None
+        if occ.source == "learned":
+            x = spherical_input(batch.spherical_coords, batch.spherical_features, self.spherical_grid,
+                                batch.batch_size)
+            logits = _keep_region_sites(self.occupancy_net(x), batch.regions)
+            prob = torch.sigmoid(logits.features[:, 0])
+            sites = logits.indices
+        else:  # region_map (BtcDet_2): the binary R_OC u R_SM map in place of P(O_S)
+            logits = None
+            region = torch.nonzero(batch.regions)  # (b, i_r, i_phi, i_theta)
+            sites = torch.stack([region[:, 0], region[:, 3], region[:, 2], region[:, 1]], dim=1)
+            prob = torch.ones(len(sites), device=batch.regions.device)
+        if occ.detach:
+            prob = prob.detach()
+        chosen = _top_sites(prob, sites[:, 0], occ.fusion_min_probability, occ.max_fused_voxels, batch.batch_size)
+        prob, sites = prob[chosen], sites[chosen]
+        if occ.integration == "hard":
+            prob = (prob >= occ.hard_threshold).to(prob.dtype)
+        cartesian = spherical_to_cartesian_max(prob, sites, self.spherical_grid, batch.rotation, self.voxel_grid,
+                                               batch.batch_size)
+        return logits, cartesian
+
+    def forward(self, batch: Batch) -> DetectorOutput:
+        logits, cartesian = self.occupancy(batch)
+        voxels = SparseTensor(batch.voxel_features, batch.voxel_coords.to(torch.int32), self.voxel_grid.spatial_shape,
+                              batch.batch_size)
+        features = self.backbone(voxels, cartesian if self.backbone.fuse_layers else None)
+        bev = self.bev(self.height_compression(features.out.dense()))
+        return DetectorOutput(self.rpn(bev), features, logits, cartesian)
+
+    def loss(self, output: DetectorOutput, batch: Batch) -> dict[str, torch.Tensor]:
+        """Loss terms and 'total' = occupancy.loss_weight * L_shape + L_rpn (Eq. 18 without L_pr)."""
+        terms = self.rpn.loss(output.rpn, batch.gt_boxes, batch.gt_labels)
+        total = terms["rpn"]
+        if output.occupancy_logits is not None:
+            if batch.occupancy_targets is None:
+                raise ValueError("Omega is trained with occupancy labels: build the dataset with with_labels=True")
+            occ = self.config.model.occupancy
+            terms["shape"] = occupancy_focal_loss(output.occupancy_logits, batch.occupancy_targets, occ.focal_gamma)
+            total = total + occ.loss_weight * terms["shape"]
+        terms["total"] = total
+        return terms
+
+    @torch.no_grad()
+    def proposals(self, output: DetectorOutput) -> list[Boxes]:
+        nms = self.config.model.rpn.nms_train if self.training else self.config.model.rpn.nms_test
+        return self.rpn.proposals(output.rpn, nms)
+
+    @torch.no_grad()
+    def detect(self, output: DetectorOutput) -> list[Boxes]:
+        """Final boxes per sample: the proposals scoring at least model.roi.score_threshold (a low default,
+        because R11 AP is very sensitive to a high cut: notes §5)."""
+        threshold = self.config.model.roi.score_threshold
+        return [p.select(p.scores >= threshold) for p in self.proposals(output)]

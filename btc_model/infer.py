@@ -1,0 +1,123 @@
+"""Inference over a split: detections as KITTI label files, proposal recall, occupancy metrics, KITTI AP."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from btc_prep.geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
+from btc_prep.kitti import Calib, KittiLayout, Labels, read_label, write_label
+from btc_prep.occupancy_metrics import OccupancyEvaluator, OccupancyMetrics
+
+from .boxes import Boxes, iou3d
+from .data.collate import collate
+from .data.dataset import BtcDataset
+from .detector import BtcDet
+from .evaluation import EvalResult, evaluate
+
+RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
+
+
+def detections_to_labels(detections: Boxes, classes: tuple[str, ...], calib: Calib,
+                         image_size: tuple[int, int]) -> Labels:
+    """KITTI prediction lines: camera box from the LiDAR box, alpha from the box's viewing angle, and a 2D box
+    from projecting the 3D corners into the image (clipped). Truncation and occlusion are unknown (-1)."""
+    boxes = detections.boxes.detach().cpu().double().numpy()
+    n = len(boxes)
+    if n == 0:
+        return Labels.empty(with_score=True)
+    location, dims, rotation_y = lidar_to_camera_boxes(boxes, calib)
+    return Labels(
+        names=[classes[int(c) - 1] for c in detections.labels.cpu()],
+        truncated=np.full(n, -1.0), occluded=np.full(n, -1, np.int64), alpha=alpha_from_box(boxes, calib),
+        bbox=project_boxes_to_image(boxes, calib, image_size), dimensions=dims, location=location,
+        rotation_y=rotation_y, score=detections.scores.detach().cpu().double().numpy())
+
+
+@dataclass
+class InferenceResult:
+    frame_ids: list[str]
+    predictions: list[Labels]
+    recall: dict[float, float]  # IoU threshold -> share of GT boxes matched by a detection (3D IoU)
+    num_gt: int
+    occupancy: list[OccupancyMetrics] = field(default_factory=list)
+
+
+def _image_size(dataset: BtcDataset, index: int) -> tuple[int, int]:
+    f = dataset.frames[index]
+    return f["image_width"], f["image_height"]
+
+
+@torch.no_grad()
+def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch_size: int = 1,
+                  out_dir: str | Path | None = None, progress: bool = False) -> InferenceResult:
+    """Detect on every frame of the dataset (which must not augment); optionally write OUT/<frame>.txt."""
+    if dataset.training:
+        raise ValueError("run_inference needs a dataset built with training=False (no augmentation)")
+    model.eval()
+    classes = tuple(model.config.data.classes)
+    evaluator = OccupancyEvaluator(dataset.spherical_grid) if model.occupancy_net is not None and \
+        dataset.with_labels else None
+    predictions, ids, hits, num_gt = [], [], {t: 0 for t in RECALL_THRESHOLDS}, 0
+    indices = list(range(len(dataset)))
+    for start in tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress):
+        samples = [dataset[i] for i in indices[start:start + batch_size]]
+        batch = collate(samples).to(device)
+        output = model(batch)
+        detections = model.detect(output)
+        for k, (sample, det) in enumerate(zip(samples, detections)):
+            index = indices[start + k]
+            labels = detections_to_labels(det, classes, sample.calib, _image_size(dataset, index))
+            predictions.append(labels)
+            ids.append(sample.frame_id)
+            if out_dir is not None:
+                write_label(Path(out_dir) / f"{sample.frame_id}.txt", labels)
+            gt = batch.gt_boxes[k]
+            num_gt += len(gt)
+            if len(gt) and len(det):
+                best = iou3d(gt.double(), det.boxes.double()).max(dim=1).values
+                for t in RECALL_THRESHOLDS:
+                    hits[t] += int((best >= t).sum())
+        if evaluator is not None:
+            _add_occupancy(evaluator, output, batch, samples)
+    recall = {t: hits[t] / num_gt if num_gt else float("nan") for t in RECALL_THRESHOLDS}
+    return InferenceResult(ids, predictions, recall, num_gt, evaluator.result() if evaluator else [])
+
+
+def _add_occupancy(evaluator: OccupancyEvaluator, output, batch, samples) -> None:
+    """Per frame: dense P(O_S) (0 where Omega has no site), region and labels, for App. E's metrics."""
+    logits = output.occupancy_logits
+    prob = torch.sigmoid(logits.features[:, 0]).cpu().numpy()
+    idx = logits.indices.long().cpu().numpy()
+    targets = batch.occupancy_targets
+    for b, sample in enumerate(samples):
+        dense = np.zeros(evaluator.grid.shape, np.float32)
+        mine = idx[:, 0] == b
+        dense[idx[mine, 3], idx[mine, 2], idx[mine, 1]] = prob[mine]
+        evaluator.add(dense, targets.region[b].cpu().numpy(), targets.label[b].cpu().numpy(), sample.boxes)
+
+
+def ground_truth_labels(dataset: BtcDataset, frame_ids: list[str]) -> list[Labels]:
+    """The label_2 files of the frames (all classes, DontCare included), as the evaluator wants them."""
+    layout = KittiLayout(dataset.sources.data_root)
+    return [read_label(layout.label(fid), with_score=False) for fid in frame_ids]
+
+
+def evaluate_model(model: BtcDet, dataset: BtcDataset, device: str = "cpu", out_dir: str | Path | None = None,
+                   progress: bool = False) -> tuple[EvalResult, InferenceResult]:
+    """Run inference, then the KITTI protocol on the dataset's classes; occupancy metrics ride along."""
+    inference = run_inference(model, dataset, device=device, out_dir=out_dir, progress=progress)
+    gt = ground_truth_labels(dataset, inference.frame_ids)
+    classes = tuple(c for c in model.config.data.classes if c in ("Car", "Pedestrian", "Cyclist"))
+    result = evaluate(gt, inference.predictions, classes=classes, frame_ids=inference.frame_ids)
+    extra = {f"recall@{t}": v for t, v in inference.recall.items()}
+    result = result.with_extra("proposal recall (3D IoU)", extra)
+    for m in inference.occupancy:
+        result = result.with_extra(f"occupancy t={m.threshold}", {
+            "precision": m.precision, "recall": m.recall, "f1": m.f1, "accuracy": m.accuracy,
+            "object_coverage": m.object_coverage})
+    return result, inference

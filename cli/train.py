@@ -1,0 +1,50 @@
+"""`btc-train`: train BtcDet from a TOML config. Argument parsing only; the loop is btc_model.train."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+import torch
+
+from btc_model.config import load_config
+from btc_model.data.dataset import DataSources
+from btc_model.train import train
+from btc_prep.errors import InputError
+
+
+@click.command()
+@click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="TOML config file.")
+@click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--gtdb", "gtdb_dir", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Directory with frames_/objects_<split>.parquet from btc-prep build-gtdb.")
+@click.option("--shapes", "shapes_dir", default=None, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Directory with shapes_<split>.parquet from btc-prep assemble-shapes (default: own + mirrored points).")
+@click.option("--split", default="train", show_default=True)
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Directory for checkpoints and log.jsonl.")
+@click.option("--resume", is_flag=True, help="Continue from OUT/latest.pt exactly where it stopped.")
+@click.option("--device", default="cuda" if torch.cuda.is_available() else "cpu", show_default=True)
+@click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader processes.")
+@click.option("--threads", default=None, type=click.IntRange(min=1),
+              help="torch CPU threads (default: torch's choice; 1 is fastest on a machine shared with other jobs).")
+@click.option("--max-steps", default=None, type=click.IntRange(min=1), help="Stop after this many optimizer steps.")
+def main(config_path, data_root, gtdb_dir, shapes_dir, split, out_dir, resume, device, workers, threads, max_steps):
+    """Train BtcDet (under torchrun for several processes: DistributedDataParallel)."""
+    try:
+        if threads:
+            torch.set_num_threads(threads)
+        config = load_config(config_path)
+        result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
+                       device=device, workers=workers, max_steps=max_steps)
+    except InputError as err:
+        click.echo(f"error: {err}", err=True)
+        sys.exit(1)
+    losses = ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.last_losses.items()))
+    click.echo(f"trained {result.state.step} steps ({result.state.epoch} epochs); last losses: {losses}")
+    click.echo(f"checkpoint {result.checkpoint}, log {result.log}")
+
+
+if __name__ == "__main__":
+    main()

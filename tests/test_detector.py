@@ -1,0 +1,157 @@
+"""The detector end to end on small synthetic scenes: every stage, training, resume, DDP, variants."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import socket
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from btc_model.config import VARIANTS, config_from_dict, config_to_dict, load_config
+from btc_model.data.collate import collate
+from btc_model.data.dataset import DataSources
+from btc_model.detector import BtcDet
+from btc_model.infer import run_inference
+from btc_model.train import dataset_from_config, model_from_checkpoint, train
+from btc_prep.gtdb import build_gtdb
+from btc_prep.synth import write_dataset
+from btc_prep.synth_scene import SynthConfig
+
+REPO = Path(__file__).resolve().parents[1]
+NO_AUGMENT = {"gt_sampling": False, "flip_probability": 0.0, "rotation_range": [0.0, 0.0], "scale_range": [1.0, 1.0]}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # One intra-op thread: deterministic sums and no spinning when the machine's cores are shared.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> DataSources:
+    root = tmp_path_factory.mktemp("synth")
+    config = dataclasses.replace(SynthConfig(), frames=2, seed=5, train_fraction=1.0, distance_range=(6.0, 36.0))
+    write_dataset(root, config, progress=False)
+    build_gtdb(root, "train", root / "gtdb")
+    return DataSources(root, root / "gtdb", "train")
+
+
+def tiny(**overrides) -> dict:
+    """The raw tables of configs/synth_tiny.toml with dotted-key overrides (a variant then fills the rest)."""
+    data = tomllib.loads((REPO / "configs" / "synth_tiny.toml").read_text())
+    for dotted, value in overrides.items():
+        node = data
+        *path, last = dotted.split(".")
+        for key in path:
+            node = node.setdefault(key, {})
+        node[last] = value
+    return data
+
+
+def _config(**overrides):
+    return config_from_dict(tiny(**overrides))
+
+
+def test_every_stage_has_gradients(scenes):
+    config = _config(**{"data.augment": NO_AUGMENT})
+    dataset = dataset_from_config(config, scenes, training=True)
+    batch = collate([dataset[0], dataset[1]])
+    torch.manual_seed(0)
+    model = BtcDet(config).train()
+    output = model(batch)
+    n_anchors = 50 * 32 * 2
+    assert output.rpn.cls_logits.shape == (2, n_anchors, 1) and output.rpn.box_codes.shape == (2, n_anchors, 7)
+    assert output.occupancy_logits.num_sites > 0 and output.occupancy_cartesian.features.shape[1] == 2
+    losses = model.loss(output, batch)
+    assert set(losses) == {"rpn_cls", "rpn_loc", "rpn_dir", "rpn", "shape", "total"}
+    expected = losses["rpn"] + 0.3 * losses["shape"]
+    assert math.isclose(losses["total"].item(), expected.item(), rel_tol=1e-6)
+    losses["total"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing
+
+
+def _log(out_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (out_dir / "log.jsonl").read_text().splitlines()]
+
+
+def test_overfits_two_frames(scenes, tmp_path):
+    """Loss falls steadily and the proposals recover the boxes (RPN recall at 3D IoU 0.5 >= 0.9)."""
+    config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 40, "optim.batch_size": 1})  # 80 steps
+    train(config, scenes, tmp_path, progress=False)
+    losses = [r["total"] for r in _log(tmp_path)]
+    assert np.mean(losses[-10:]) < 0.25 * np.mean(losses[:10])
+    assert np.mean(losses[40:60]) < np.mean(losses[10:30])
+    model = model_from_checkpoint(tmp_path / "latest.pt")
+    result = run_inference(model, dataset_from_config(config, scenes, training=False))
+    assert result.num_gt > 10 and result.recall[0.5] >= 0.9, result.recall
+
+
+def test_resume_gives_the_same_next_step(scenes, tmp_path):
+    config = _config(**{"optim.epochs": 3, "optim.batch_size": 1})  # 2 steps per epoch, augmentation on
+    train(config, scenes, tmp_path / "full", progress=False)
+    train(config, scenes, tmp_path / "cut", max_steps=3, progress=False)  # stops inside epoch 2
+    train(config, scenes, tmp_path / "cut", resume=True, progress=False)
+    full, cut = _log(tmp_path / "full"), _log(tmp_path / "cut")
+    assert [r["step"] for r in cut] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(full, cut):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-5, abs=1e-7), (a, b)
+    ckpt = torch.load(tmp_path / "cut" / "latest.pt", weights_only=False)
+    assert ckpt["epoch"] == 3 and ckpt["step"] == 6 and config_from_dict(ckpt["config"]) == config
+
+
+def test_resume_refuses_another_config(scenes, tmp_path):
+    config = _config(**{"optim.epochs": 1, "optim.batch_size": 2})
+    train(config, scenes, tmp_path, progress=False)
+    other = _config(**{"optim.epochs": 2, "optim.batch_size": 2})
+    with pytest.raises(Exception, match="different config"):
+        train(other, scenes, tmp_path, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_variants_build_and_train_one_step(scenes, tmp_path, variant):
+    if VARIANTS[variant]["coords"] == "cartesian":
+        with pytest.raises(ValueError, match="not implemented"):
+            BtcDet(_config(variant=variant))
+        return
+    config = _config(variant=variant, **{"data.augment": NO_AUGMENT})
+    result = train(dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=1)), scenes,
+                   tmp_path, progress=False)
+    assert math.isfinite(result.last_losses["total"])
+    assert ("shape" in result.last_losses) == (config.model.occupancy.source == "learned")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, config_dict: dict, sources: DataSources, out: str) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    result = train(config_from_dict(config_dict), sources, Path(out) / "run", max_steps=2, progress=False)
+    torch.save(result.model.state_dict(), Path(out) / f"rank{rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes_gloo(scenes, tmp_path):
+    config = config_to_dict(_config(**{"data.augment": NO_AUGMENT, "optim.batch_size": 2}))
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), config, scenes, str(tmp_path)), nprocs=2)
+    log = _log(tmp_path / "run")
+    assert [r["step"] for r in log] == [1, 2]  # 2 frames / (2 ranks x 1 each): one step per epoch; rank 0 logs
+    a, b = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    # Each rank saw a different frame, but DDP averaged the gradients: the weights stay identical.
+    weights = [k for k in a if "running" not in k and "num_batches" not in k]
+    assert all(torch.equal(a[k], b[k]) for k in weights)
+    assert any(not torch.equal(a[k], b[k]) for k in a if "running_mean" in k)  # BN statistics stay per rank
