@@ -723,19 +723,38 @@ def assemble_shapes(gtdb_dir: str | Path, out_dir: str | Path, heuristic: PaperH
             _JOB = None
         if stop:
             return summaries
-        table = pa.concat_tables([pq.read_table(_chunk_path(work_dir, i)) for i in range(n_chunks)]) \
-            if n_chunks else SHAPES_ARROW_SCHEMA.empty_table()
-        table = table.combine_chunks()
         final = out_dir / f"shapes_{split}.parquet"
-        write_table_atomic(with_metadata(table, {**params, "table": "shapes", "inputs": key}), final)
+        with_sources, borrowed = _write_final(work_dir, n_chunks, final, {**params, "table": "shapes", "inputs": key})
         shutil.rmtree(work_dir)
-        num_src = pc.list_value_length(table.column("source_frame_ids")).to_numpy(zero_copy_only=False)
-        summaries.append(SplitSummary(split, final, len(target_set), n_chunks, len(done),
-                                      int((num_src > 0).sum()), int(pc.sum(table.column("num_borrowed")).as_py() or 0)))
+        summaries.append(SplitSummary(split, final, len(target_set), n_chunks, len(done), with_sources, borrowed))
     work_root = out_dir / ".shapes_work"
     if work_root.is_dir() and not any(work_root.iterdir()):
         work_root.rmdir()
     return summaries
+
+
+def _write_final(work_dir: Path, n_chunks: int, path: Path, meta: dict) -> tuple[int, int]:
+    """Stream the chunk files, in order, into one Parquet file (one row group per chunk), atomically.
+
+    Streaming keeps memory at one chunk; the bytes depend only on the chunk files. Returns the number of
+    targets with a source and the number of borrowed points.
+    """
+    schema = with_metadata(SHAPES_ARROW_SCHEMA.empty_table(), meta).schema
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with_sources = borrowed = 0
+    try:
+        with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=False, write_statistics=True) as out:
+            for i in range(n_chunks):
+                table = pq.read_table(_chunk_path(work_dir, i), schema=SHAPES_ARROW_SCHEMA)
+                out.write_table(table.replace_schema_metadata(schema.metadata))
+                n_src = pc.list_value_length(table.column("source_frame_ids")).to_numpy(zero_copy_only=False)
+                with_sources += int((n_src > 0).sum())
+                borrowed += int(table.column("num_borrowed").to_numpy().sum())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return with_sources, borrowed
 
 
 def _map_chunks(todo: list[int], workers: int):
