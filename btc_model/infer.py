@@ -14,10 +14,12 @@ from btc_prep.kitti import Calib, KittiLayout, Labels, read_label, write_label
 from btc_prep.occupancy_metrics import OccupancyEvaluator, OccupancyMetrics
 
 from .boxes import Boxes, iou3d
+from .config import load_config
 from .data.collate import collate
-from .data.dataset import BtcDataset
+from .data.dataset import BtcDataset, DataSources
 from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
+from .train import dataset_from_config, model_from_checkpoint
 
 RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
 
@@ -108,16 +110,36 @@ def ground_truth_labels(dataset: BtcDataset, frame_ids: list[str]) -> list[Label
 
 
 def evaluate_model(model: BtcDet, dataset: BtcDataset, device: str = "cpu", out_dir: str | Path | None = None,
+                   classes: tuple[str, ...] | None = None, overlap_sets: tuple[str, ...] = ("strict",),
                    progress: bool = False) -> tuple[EvalResult, InferenceResult]:
-    """Run inference, then the KITTI protocol on the dataset's classes; occupancy metrics ride along."""
+    """Run inference, then the KITTI protocol on the model's classes; recall and occupancy metrics ride along."""
     inference = run_inference(model, dataset, device=device, out_dir=out_dir, progress=progress)
     gt = ground_truth_labels(dataset, inference.frame_ids)
-    classes = tuple(c for c in model.config.data.classes if c in ("Car", "Pedestrian", "Cyclist"))
-    result = evaluate(gt, inference.predictions, classes=classes, frame_ids=inference.frame_ids)
-    extra = {f"recall@{t}": v for t, v in inference.recall.items()}
-    result = result.with_extra("proposal recall (3D IoU)", extra)
+    if classes is None:
+        classes = tuple(model.config.data.classes)
+    classes = tuple(c for c in classes if c in model.config.data.classes and c in ("Car", "Pedestrian", "Cyclist"))
+    result = evaluate(gt, inference.predictions, classes=classes, overlap_sets=overlap_sets,
+                      frame_ids=inference.frame_ids)
+    result = result.with_extra("proposal recall (3D IoU)",
+                               {f"recall@{t}": v for t, v in inference.recall.items()})
     for m in inference.occupancy:
         result = result.with_extra(f"occupancy t={m.threshold}", {
             "precision": m.precision, "recall": m.recall, "f1": m.f1, "accuracy": m.accuracy,
             "object_coverage": m.object_coverage})
     return result, inference
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir: str | Path, split: str,
+                        shapes_dir: str | Path | None = None, config_path: str | Path | None = None,
+                        out_dir: str | Path | None = None, device: str = "cpu",
+                        classes: tuple[str, ...] | None = None, overlap_sets: tuple[str, ...] = ("strict",),
+                        progress: bool = False) -> EvalResult:
+    """btc-eval --checkpoint: the checkpoint's model over a split, predictions to out_dir (default
+    <checkpoint dir>/predictions_<split>), then evaluate_model."""
+    model = model_from_checkpoint(checkpoint, device, load_config(config_path) if config_path else None)
+    sources = DataSources(Path(data_root), Path(gtdb_dir), split, Path(shapes_dir) if shapes_dir else None)
+    dataset = dataset_from_config(model.config, sources, training=False)
+    out_dir = Path(out_dir) if out_dir else Path(checkpoint).parent / f"predictions_{split}"
+    result, _ = evaluate_model(model, dataset, device=device, out_dir=out_dir, classes=classes,
+                               overlap_sets=overlap_sets, progress=progress)
+    return result

@@ -123,11 +123,16 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> BtcDet:
-    """The model of a checkpoint, built from the config saved inside it, in eval mode."""
+def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
+                          config: BtcDetConfig | None = None) -> BtcDet:
+    """The model of a checkpoint, built from the config saved inside it (or `config`, whose model part must
+    fit the weights), in eval mode."""
     ckpt = load_checkpoint(path, map_location)
-    model = BtcDet(config_from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
+    model = BtcDet(config or config_from_dict(ckpt["config"])).to(map_location)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise InputError(path, f"weights do not fit the config: {str(err).splitlines()[0]}") from None
     return model.eval()
 
 

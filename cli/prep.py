@@ -9,6 +9,9 @@ import click
 
 from btc_prep.errors import InputError
 from btc_prep.gtdb import GtdbConfig, build_gtdb
+from cli.labels_cmd import bake_labels_cmd, recover_shapes_cmd
+from cli.shapes_cmd import assemble_shapes_cmd
+from cli.synth_cmd import synth
 
 
 class _Group(click.Group):
@@ -59,16 +62,8 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-from cli.synth_cmd import synth  # noqa: E402
-
-main.add_command(synth)
-from cli.shapes_cmd import assemble_shapes_cmd  # noqa: E402
-
-main.add_command(assemble_shapes_cmd)
-from cli.labels_cmd import bake_labels_cmd, recover_shapes_cmd  # noqa: E402
-
-main.add_command(bake_labels_cmd)
-main.add_command(recover_shapes_cmd)
+for command in (synth, assemble_shapes_cmd, bake_labels_cmd, recover_shapes_cmd):
+    main.add_command(command)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,74 @@
+"""The end-to-end job on generated data: synth -> build-gtdb -> assemble-shapes -> bake-labels -> train ->
+evaluate. `./run.sh demo` runs it; every stage is the same library call the CLI commands make."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from btc_prep.gtdb import build_gtdb
+from btc_prep.labels import LabelConfig, bake_labels
+from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
+from btc_prep.spherical import SphericalGrid
+from btc_prep.synth import write_dataset
+from btc_prep.synth_scene import SynthConfig
+
+from .config import BtcDetConfig, load_config
+from .data.dataset import DataSources
+from .evaluation import EvalResult, format_table
+from .infer import evaluate_model
+from .train import dataset_from_config, train
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synth_tiny.toml"
+
+
+@dataclass
+class DemoResult:
+    out_dir: Path
+    result: EvalResult
+    seconds: dict[str, float]
+
+    def format(self) -> str:
+        stages = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
+        return f"{format_table(self.result)}\nstage times: {stages}\noutputs under {self.out_dir}\n"
+
+
+def run_demo(out_dir: str | Path, frames: int = 96, seed: int = 0, epochs: int | None = None,
+             config: BtcDetConfig | None = None, progress: bool = True, log=print) -> DemoResult:
+    """Generate `frames` synthetic frames (half train, half val; objects within the tiny config's range),
+    prepare them, train the tiny config and evaluate on the val half."""
+    out_dir = Path(out_dir)
+    config = config or load_config(DEFAULT_CONFIG)
+    if epochs is not None:
+        config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=epochs))
+    data, gtdb, shapes, labels = out_dir / "data", out_dir / "gtdb", out_dir / "shapes", out_dir / "labels"
+    seconds: dict[str, float] = {}
+
+    def stage(name: str, fn):
+        log(f"== {name}")
+        t0 = time.perf_counter()
+        value = fn()
+        seconds[name] = time.perf_counter() - t0
+        return value
+
+    x_max = config.data.point_cloud_range[3]
+    synth = dataclasses.replace(SynthConfig(), frames=frames, seed=seed, distance_range=(5.0, 0.95 * x_max))
+    log(stage("synth", lambda: write_dataset(data, synth, progress=progress, workers=2)).format())
+    for split in ("train", "val"):
+        log(stage(f"build-gtdb {split}", lambda: build_gtdb(data, split, gtdb, progress=progress)).format())
+    classes = tuple(config.data.classes)
+    stage("assemble-shapes", lambda: assemble_shapes(gtdb, shapes, PaperHeuristic(ShapeConfig()), classes=classes,
+                                                     progress=progress))
+    grid = SphericalGrid.named(config.model.occupancy.grid)
+    baked = stage("bake-labels", lambda: bake_labels(data, gtdb, "train", labels, shapes, grid,
+                                                     LabelConfig(delta=config.model.occupancy.delta), classes,
+                                                     progress=progress))
+    log(baked.format())
+    sources = DataSources(data, gtdb, "train", shapes)
+    run = stage("train", lambda: train(config, sources, out_dir / "run", progress=progress))
+    val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
+    result, _ = stage("evaluate", lambda: evaluate_model(run.model.eval(), val, out_dir=out_dir / "predictions_val",
+                                                         progress=progress))
+    return DemoResult(out_dir, result, seconds)

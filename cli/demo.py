@@ -1,0 +1,36 @@
+"""`python -m cli.demo` (what `./run.sh demo` runs): the end-to-end job on generated data."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from btc_model.config import load_config
+from btc_model.demo import DEFAULT_CONFIG, run_demo
+from btc_prep.errors import InputError
+
+
+@click.command()
+@click.option("--out", "out_dir", default="demo_out", show_default=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Everything the job writes goes here (data, tables, checkpoints, predictions).")
+@click.option("--frames", default=96, show_default=True, type=click.IntRange(min=4),
+              help="Synthetic frames to generate (half train, half val).")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0))
+@click.option("--epochs", default=None, type=click.IntRange(min=1), help="Override the config's epochs.")
+@click.option("--config", "config_path", default=str(DEFAULT_CONFIG), show_default=True,
+              type=click.Path(dir_okay=False, path_type=Path))
+def main(out_dir: Path, frames: int, seed: int, epochs: int | None, config_path: Path) -> None:
+    """synth -> build-gtdb -> assemble-shapes -> bake-labels -> btc-train -> evaluation, then the AP table."""
+    try:
+        result = run_demo(out_dir, frames=frames, seed=seed, epochs=epochs, config=load_config(config_path),
+                          log=click.echo)
+    except InputError as err:
+        click.echo(f"error: {err}", err=True)
+        sys.exit(1)
+    click.echo(result.format(), nl=False)
+
+
+if __name__ == "__main__":
+    main()
