@@ -281,10 +281,10 @@ def run_benchmark(args: argparse.Namespace) -> None:
         print(f"| {k}{mark} | {same:.1%} | {same_set:.1%} | {best:.1%} | {dt:.4f} |")
     if args.scale < 1:
         full = KITTI_COUNTS["Car"]
-        # per target the work grows with K (fixed) and the pool-wide prefilter (linear): extrapolate linearly
-        print(f"\nextrapolation to {full} cars: about {per_target * full * (1 + 0.1 * (full / n - 1)):.0f} s "
-              f"(per-target cost {per_target:.4f} s scaled by the number of targets, plus 10% per pool doubling "
-              f"for the pool-wide prefilter; rerun with --scale 1 to measure)")
+        cpu_per_target = rows[0][3] / n
+        print(f"\nextrapolation to {full} cars: {cpu_per_target:.4f} CPU-s per target x {full} / {args.workers} "
+              f"workers = about {cpu_per_target * full / args.workers:.0f} s on idle cores (the pool-wide prefilter "
+              f"grows with the pool, so this is a lower bound; rerun with --scale 1 to measure)")
 
 
 # ---------------------------------------------------------------------------------------------- real gtdb
