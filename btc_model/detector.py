@@ -27,6 +27,7 @@ from .fusion import spherical_to_cartesian_max
 from .occupancy_net import OccupancyNet, occupancy_focal_loss, spherical_input
 from .rpn import AnchorHead, RPNOutput
 from .sparse import SparseTensor
+from .timing import no_timer
 
 
 @dataclass
@@ -94,15 +95,16 @@ class BtcDet(nn.Module):
         return depth
 
     # ---------------------------------------------------------------------------------------- stages
-    def occupancy(self, batch: Batch) -> tuple[SparseTensor | None, SparseTensor | None]:
+    def occupancy(self, batch: Batch, timer=no_timer) -> tuple[SparseTensor | None, SparseTensor | None]:
         """(Omega logits inside the region, P(O_S)_perp) for the configured occupancy source."""
         occ = self.config.model.occupancy
         if occ.source == "none":
             return None, None
         if occ.source == "learned":
-            x = spherical_input(batch.spherical_coords, batch.spherical_features, self.spherical_grid,
-                                batch.batch_size)
-            logits = _keep_region_sites(self.occupancy_net(x), batch.regions)
+            with timer("omega"):
+                x = spherical_input(batch.spherical_coords, batch.spherical_features, self.spherical_grid,
+                                    batch.batch_size)
+                logits = _keep_region_sites(self.occupancy_net(x, batch.regions), batch.regions)
             prob = torch.sigmoid(logits.features[:, 0])
             sites = logits.indices
         else:  # region_map (BtcDet_2): the binary R_OC u R_SM map in place of P(O_S)
@@ -110,23 +112,30 @@ class BtcDet(nn.Module):
             region = torch.nonzero(batch.regions)  # (b, i_r, i_phi, i_theta)
             sites = torch.stack([region[:, 0], region[:, 3], region[:, 2], region[:, 1]], dim=1)
             prob = torch.ones(len(sites), device=batch.regions.device)
-        if occ.detach:
-            prob = prob.detach()
-        chosen = _top_sites(prob, sites[:, 0], occ.fusion_min_probability, occ.max_fused_voxels, batch.batch_size)
-        prob, sites = prob[chosen], sites[chosen]
-        if occ.integration == "hard":
-            prob = (prob >= occ.hard_threshold).to(prob.dtype)
-        cartesian = spherical_to_cartesian_max(prob, sites, self.spherical_grid, batch.rotation, self.voxel_grid,
-                                               batch.batch_size)
+        with timer("fusion"):
+            if occ.detach:
+                prob = prob.detach()
+            chosen = _top_sites(prob, sites[:, 0], occ.fusion_min_probability, occ.max_fused_voxels,
+                                batch.batch_size)
+            prob, sites = prob[chosen], sites[chosen]
+            if occ.integration == "hard":
+                prob = (prob >= occ.hard_threshold).to(prob.dtype)
+            cartesian = spherical_to_cartesian_max(prob, sites, self.spherical_grid, batch.rotation,
+                                                   self.voxel_grid, batch.batch_size)
         return logits, cartesian
 
-    def forward(self, batch: Batch) -> DetectorOutput:
-        logits, cartesian = self.occupancy(batch)
-        voxels = SparseTensor(batch.voxel_features, batch.voxel_coords.to(torch.int32), self.voxel_grid.spatial_shape,
-                              batch.batch_size)
-        features = self.backbone(voxels, cartesian if self.backbone.fuse_layers else None)
-        bev = self.bev(self.height_compression(features.out.dense()))
-        return DetectorOutput(self.rpn(bev), features, logits, cartesian)
+    def forward(self, batch: Batch, timer=no_timer) -> DetectorOutput:
+        """All stages; `timer` (e.g. a StageTimer) is entered around each one for benchmarks."""
+        logits, cartesian = self.occupancy(batch, timer)
+        with timer("psi"):
+            voxels = SparseTensor(batch.voxel_features, batch.voxel_coords.to(torch.int32),
+                                  self.voxel_grid.spatial_shape, batch.batch_size)
+            features = self.backbone(voxels, cartesian if self.backbone.fuse_layers else None)
+        with timer("bev"):
+            bev = self.bev(self.height_compression(features.out.dense()))
+        with timer("rpn"):
+            rpn = self.rpn(bev)
+        return DetectorOutput(rpn, features, logits, cartesian)
 
     def loss(self, output: DetectorOutput, batch: Batch) -> dict[str, torch.Tensor]:
         """Loss terms and 'total' = occupancy.loss_weight * L_shape + L_rpn (Eq. 18 without L_pr)."""

@@ -54,6 +54,7 @@ class OccupancyNet(nn.Module):
         if up_mode not in UP_MODES:
             raise ValueError(f"up_mode must be one of {UP_MODES}, got {up_mode!r}")
         c0, c1, c2, c3, c4 = channels
+        self.up_mode = up_mode
         s0 = spherical_sparse_shape(grid)
         s1 = conv_output_shape(s0, (3, 3, 3), (2, 2, 2), (1, 1, 1))
         s2 = conv_output_shape(s1, (3, 3, 3), (2, 2, 2), (1, 1, 1))
@@ -73,17 +74,40 @@ class OccupancyNet(nn.Module):
         self.down2 = SparseSequential(SparseConv3d(c1, c2, 3, stride=2, padding=1, bias=False, indice_key="occ_down2"),
                                       *_bn_relu(c2), SubMConv3d(c2, c2, 3, bias=False, indice_key="occ_subm2"),
                                       *_bn_relu(c2))
-        self.up1 = SparseSequential(up(c2, c3, s2, s1, "occ_down2"), *_bn_relu(c3),
-                                    SubMConv3d(c3, c3, 3, bias=False), *_bn_relu(c3))
-        self.up2 = SparseSequential(up(c3, c4, s1, s0, "occ_down1"), *_bn_relu(c4),
-                                    SubMConv3d(c4, c4, 3, bias=False), *_bn_relu(c4))
+        self.up1 = SparseSequential(up(c2, c3, s2, s1, "occ_down2"), *_bn_relu(c3))
+        self.refine1 = SparseSequential(SubMConv3d(c3, c3, 3, bias=False), *_bn_relu(c3))
+        self.up2 = SparseSequential(up(c3, c4, s1, s0, "occ_down1"), *_bn_relu(c4))
+        self.refine2 = SparseSequential(SubMConv3d(c4, c4, 3, bias=False), *_bn_relu(c4))
         self.head = SubMConv3d(c4, 1, 3, bias=True)
         nn.init.constant_(self.head.bias, -2.0)  # start near P = 0.12: most region voxels are empty
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        """1-channel logits of P(O_S) at the output sites."""
-        x = self.up2(self.up1(self.down2(self.down1(self.conv0(x)))))
+    def forward(self, x: SparseTensor, region: torch.Tensor | None = None) -> SparseTensor:
+        """1-channel logits of P(O_S) at the output sites.
+
+        region: optional dense (B, n_r, n_phi, n_theta) bool R_OC u R_SM. The sites an up-sampling layer
+        creates outside it are dropped before the layers after it (at the half-resolution level: sites whose
+        2x footprint misses the region), since P(O_S) is only defined there; on KITTI this removes about 40 %
+        of the full-resolution sites, and with them most of Omega's time.
+        """
+        x = self.down2(self.down1(self.conv0(x)))
+        fine = coarse = None
+        if region is not None:
+            fine = region.permute(0, 3, 2, 1)  # sparse index order (b, theta, phi, r)
+            if self.up_mode == "transpose":  # an inverse conv needs its forward conv's exact output sites
+                coarse = F.max_pool3d(fine[:, None].float(), 3, stride=2, padding=1)[:, 0] > 0
+        x = self.refine1(_keep(self.up1(x), coarse))
+        x = self.refine2(_keep(self.up2(x), fine))
         return self.head(x)
+
+
+def _keep(x: SparseTensor, mask: torch.Tensor | None) -> SparseTensor:
+    """The sites of x where the dense (B, Z, Y, X) mask is set (all when mask is None). The index set
+    changes, so rulebooks of later layers are built for the kept sites."""
+    if mask is None:
+        return x
+    idx = x.indices.long()
+    inside = mask[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]
+    return SparseTensor(x.features[inside], x.indices[inside], x.spatial_shape, x.batch_size)
 
 
 @dataclass

@@ -113,6 +113,15 @@ def test_occupancy_net_predicts_at_new_sites_and_backpropagates():
         assert inp <= sites and len(sites) > len(inp)  # dilation: empty voxels get predictions
         out.features.sum().backward()
         assert all(p.grad is not None for p in net.parameters())
+        # With the region given, the output has exactly the unpruned output's sites inside the region
+        n_r, n_phi, n_theta = SMALL.shape
+        region = torch.from_numpy(np.random.default_rng(5).uniform(size=(2, n_r, n_phi, n_theta)) < 0.5)
+        pruned = net(x, region)
+        i = out.indices.long()
+        expected = {tuple(r) for r, keep in zip(out.indices.tolist(), region[i[:, 0], i[:, 3], i[:, 2], i[:, 1]])
+                    if keep}
+        # (half-resolution pruning only drops sites whose up-sampled footprint misses the region)
+        assert {tuple(r) for r in pruned.indices.tolist()} == expected and len(expected) < len(out.indices)
 
 
 def test_focal_loss_hand_computed():
