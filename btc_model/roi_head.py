@@ -1,0 +1,367 @@
+"""Occlusion-aware proposal refinement (paper Sec. 3.3, App. C.2 Eq. 14-17, App. D): f_geo, shifted local
+grids with trilinear pooling, the aggregation network, proposal sampling, targets, L_pr and post-processing.
+
+f_geo (LocalGeometry) lives on Psi's stride-8 grid (the released `x_combine`; KITTI 5 x 200 x 176 cells of
+0.4 x 0.4 x 0.8 m): stage 2 goes through two stride-2 sparse convs, stage 3 through one, with the
+backbone's own conv geometry and indice keys ("spconv3", "spconv4"), so both land on exactly stage 4's sites;
+they are concatenated with stage 4 and, when fusing occupancy, with P(O_S)_perp max-pooled through the same
+three stride-2 windows; the sites are then the union of stage 4's and the pooled occupancy's (an empty but
+likely occupied cell keeps its occupancy channels). Two SubM convs give C channels.
+
+Residuals (Eq. 15-16) are taken in the proposal's frame, as in the released ConvHead / PV-RCNN: the centre
+offset is rotated by -yaw_p before dividing by d_p (the pooled features are in that frame too), and the
+heading residual is folded into [-pi/2, pi/2): a GT facing the opposite way counts as turned by pi, so the
+refinement never flips a proposal's direction (the RPN's direction bins decide it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .backbone import STAGE_PADDING, BackboneOutput
+from .boxes import Boxes, classwise_nms, iou3d
+from .config import BtcDetConfig, RoiConfig
+from .data.voxelize import VoxelGrid
+from .fusion import gather_at, max_pool_occupancy
+from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
+from .rpn import smooth_l1, wrap_angle
+from .sparse import SparseConv3d, SparseSequential, SparseTensor, SubMConv3d
+
+# Paddings of the three stride-2 windows between Psi's input grid and its stage-4 (f_geo) grid.
+FGEO_PADDINGS = [STAGE_PADDING[i] for i in (2, 3, 4)]
+
+
+def _bn_relu(channels: int) -> list[nn.Module]:
+    return [nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01), nn.ReLU()]
+
+
+# ------------------------------------------------------------------------------------------------ f_geo
+
+
+class LocalGeometry(nn.Module):
+    """f_geo: Psi's stages 2-4 (and P(O_S)_perp) fused on the stage-4 grid, `out_channels` channels."""
+
+    def __init__(self, stage_channels: tuple[int, int, int, int], out_channels: int = 128,
+                 fuse_occupancy: bool = True, occupancy_channels: int = 2):
+        super().__init__()
+        _, c2, c3, c4 = stage_channels
+        self.fuse_occupancy = fuse_occupancy
+        # Released x_combine: down2 32 -> 32 -> 64, down3 64 -> 64 (here c2 -> c2 -> c3 and c3 -> c3).
+        self.down2 = SparseSequential(
+            SparseConv3d(c2, c2, 3, stride=2, padding=STAGE_PADDING[3], bias=False, indice_key="spconv3"),
+            *_bn_relu(c2),
+            SparseConv3d(c2, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
+            *_bn_relu(c3))
+        self.down3 = SparseSequential(
+            SparseConv3d(c3, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
+            *_bn_relu(c3))
+        cin = 2 * c3 + c4 + (occupancy_channels if fuse_occupancy else 0)
+        self.fuse = SparseSequential(
+            SubMConv3d(cin, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels),
+            SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels))
+        self.in_channels = cin
+        self.out_channels = out_channels
+
+    def combine(self, stages: Sequence[SparseTensor], occupancy: SparseTensor | None) -> SparseTensor:
+        """The concatenation [down2(stage 2), down3(stage 3), stage 4, (pooled occupancy)] before the SubM convs."""
+        if len(stages) != 4:
+            raise ValueError(f"expected Psi's 4 stage outputs, got {len(stages)}")
+        stage4 = stages[3]
+        parts = [self.down2(stages[1]), self.down3(stages[2]), stage4]
+        sites = stage4.indices
+        if self.fuse_occupancy:
+            if occupancy is None:
+                raise ValueError("this f_geo fuses P(O_S)_perp (fuse_fgeo): pass the occupancy map")
+            pooled = max_pool_occupancy(occupancy, FGEO_PADDINGS)
+            parts.append(pooled)
+            sites = torch.unique(torch.cat([sites.long(), pooled.indices.long()]), dim=0)  # canonical order
+        for part in parts:
+            if part.spatial_shape != stage4.spatial_shape:
+                raise ValueError(f"f_geo parts on different grids: {part.spatial_shape} vs stage 4's "
+                                 f"{stage4.spatial_shape} (are the stages Psi's, with its STAGE_PADDING?)")
+        features = torch.cat([gather_at(sites, part) for part in parts], dim=1)
+        return SparseTensor(features, sites.to(torch.int32).contiguous(), stage4.spatial_shape, stage4.batch_size)
+
+    def forward(self, stages: Sequence[SparseTensor], occupancy: SparseTensor | None) -> SparseTensor:
+        return self.fuse(self.combine(stages, occupancy))
+
+
+# ----------------------------------------------------------------------------------------- box coding
+
+
+def fold_heading(angle: Tensor) -> Tensor:
+    """Angle modulo pi, in [-pi/2, pi/2): the heading residual of a box that may face either way."""
+    return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
+
+
+def encode_residuals(gt: Tensor, rois: Tensor) -> Tensor:
+    """Eq. 15-16 in the RoI's frame: ((dx, dy) rotated by -yaw_p) / d_p, dz / h_p, log size ratios and the
+    folded heading residual. (K, 7), (K, 7) -> (K, 7)."""
+    dx, dy, dz = (gt[:, :3] - rois[:, :3]).unbind(-1)
+    c, s = torch.cos(rois[:, 6]), torch.sin(rois[:, 6])
+    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
+    return torch.stack([(c * dx + s * dy) / diag, (-s * dx + c * dy) / diag, dz / rois[:, 5],
+                        torch.log(gt[:, 3] / rois[:, 3]), torch.log(gt[:, 4] / rois[:, 4]),
+                        torch.log(gt[:, 5] / rois[:, 5]), fold_heading(gt[:, 6] - rois[:, 6])], dim=-1)
+
+
+def decode_residuals(residuals: Tensor, rois: Tensor) -> Tensor:
+    """Inverse of encode_residuals (yaw wrapped to [-pi, pi)); equals the GT up to a turn by pi."""
+    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
+    lx, ly = residuals[:, 0] * diag, residuals[:, 1] * diag
+    c, s = torch.cos(rois[:, 6]), torch.sin(rois[:, 6])
+    return torch.stack([rois[:, 0] + c * lx - s * ly, rois[:, 1] + s * lx + c * ly,
+                        rois[:, 2] + residuals[:, 2] * rois[:, 5], rois[:, 3] * torch.exp(residuals[:, 3]),
+                        rois[:, 4] * torch.exp(residuals[:, 4]), rois[:, 5] * torch.exp(residuals[:, 5]),
+                        wrap_angle(rois[:, 6] + residuals[:, 6])], dim=-1)
+
+
+def confidence_target(iou: Tensor, bg_threshold: float, fg_threshold: float) -> Tensor:
+    """Eq. 14: 1 above fg_threshold, 0 at or below bg_threshold, linear between (2 IoU - 0.5 for 0.25 / 0.75)."""
+    return ((iou - bg_threshold) / (fg_threshold - bg_threshold)).clamp(0.0, 1.0)
+
+
+# ------------------------------------------------------------------------------------------- sampling
+
+
+def _pick(n: int, count: int, replace: bool, generator: torch.Generator | None) -> Tensor:
+    if replace:
+        return torch.randint(0, n, (count,), generator=generator)
+    return torch.randperm(n, generator=generator)[:count]
+
+
+def subsample_rois(max_iou: Tensor, settings: RoiConfig, generator: torch.Generator | None = None) -> Tensor:
+    """Indices of the RoIs kept for training one frame (OpenPCDet's PV-RCNN sampler).
+
+    fg: IoU >= min(reg_fg, cls_fg) threshold, at most round(fg_ratio * rois_per_image), without replacement.
+    bg fills the rest: hard bg IoU in [bg_low_threshold, fg threshold), easy bg below bg_low_threshold,
+    hard_bg_ratio of them hard (as many as exist), drawn with replacement. With no bg at all the fg are drawn
+    with replacement up to rois_per_image. Always rois_per_image indices unless there is no RoI.
+    """
+    total = settings.rois_per_image
+    fg_threshold = min(settings.reg_fg_threshold, settings.cls_fg_threshold)
+    cpu = max_iou.detach().cpu()
+    fg = torch.nonzero(cpu >= fg_threshold).view(-1)
+    easy = torch.nonzero(cpu < settings.bg_low_threshold).view(-1)
+    hard = torch.nonzero((cpu < fg_threshold) & (cpu >= settings.bg_low_threshold)).view(-1)
+    n_bg = hard.numel() + easy.numel()
+    if fg.numel() and n_bg:
+        fg = fg[_pick(fg.numel(), min(int(round(settings.fg_ratio * total)), fg.numel()), False, generator)]
+    elif fg.numel():
+        fg = fg[_pick(fg.numel(), total, True, generator)]
+    bg_count = total - fg.numel()
+    if bg_count and hard.numel() and easy.numel():
+        n_hard = min(int(bg_count * settings.hard_bg_ratio), hard.numel())
+        bg = torch.cat([hard[_pick(hard.numel(), n_hard, True, generator)],
+                        easy[_pick(easy.numel(), bg_count - n_hard, True, generator)]])
+    elif bg_count and n_bg:
+        pool = hard if hard.numel() else easy
+        bg = pool[_pick(pool.numel(), bg_count, True, generator)]
+    else:
+        bg = fg[:0]
+    return torch.cat([fg, bg]).to(max_iou.device)
+
+
+def match_rois(rois: Tensor, roi_labels: Tensor, gt: Tensor, gt_labels: Tensor) -> tuple[Tensor, Tensor]:
+    """(best 3-D IoU with a GT of the RoI's class (R,), that GT's index (R,), 0 where there is none)."""
+    if gt.shape[0] == 0 or rois.shape[0] == 0:
+        zeros = rois.new_zeros(rois.shape[0])
+        return zeros, torch.zeros(rois.shape[0], dtype=torch.long, device=rois.device)
+    iou = iou3d(rois, gt.to(rois.dtype))
+    iou = torch.where(roi_labels[:, None] == gt_labels[None, :].to(roi_labels.device), iou, torch.zeros_like(iou))
+    return iou.max(dim=1)
+
+
+# --------------------------------------------------------------------------------------------- outputs
+
+
+@dataclass
+class RoiOutput:
+    """Head outputs for all RoIs of a batch, concatenated sample by sample (R rows)."""
+
+    rois: Tensor  # (R, 7) the proposals refined
+    roi_labels: Tensor  # (R,) 1-based class labels of the proposals
+    roi_scores: Tensor  # (R,) proposal (RPN) scores
+    batch_index: Tensor  # (R,) int64 sample of each RoI
+    confidence: Tensor  # (R,) confidence logits (sigmoid = predicted IoU-based score)
+    residuals: Tensor  # (R, 7) predicted Eq. 15-16 residuals (decode_residuals)
+    batch_size: int
+
+
+@dataclass
+class RoiTargets:
+    """Training targets of sampled RoIs, row-aligned with the RoiOutput of the sampled proposals."""
+
+    ious: Tensor  # (R,) 3-D IoU with the matched GT of the same class (0 if none)
+    gt_boxes: Tensor  # (R, 7) the matched GT (the RoI itself where the frame has no GT)
+    confidence: Tensor  # (R,) y_g of Eq. 14
+    residuals: Tensor  # (R, 7) encode_residuals(gt_boxes, rois)
+    reg_mask: Tensor  # (R,) bool: IoU >= reg_fg_threshold
+
+
+def _conv_out(n: int, kernel: int, stride: int, padding: int) -> int:
+    return (n + 2 * padding - kernel) // stride + 1
+
+
+# ------------------------------------------------------------------------------------------------ head
+
+
+class RoiHead(nn.Module):
+    """Proposal refinement: f_geo -> 27 shifted local grids per RoI -> 3-D conv aggregation -> shared FC ->
+    confidence (1 logit) and residuals (7).
+
+    voxel_grid: Psi's input grid (the stage-4 cell positions follow from it and STAGE_PADDING).
+    stage_channels: channels of Psi's stages 1-4. fuse_occupancy: P(O_S)_perp enters f_geo (fuse_fgeo).
+    settings: grid, sampling, target and post-processing values (RoiConfig). channels: f_geo and
+    aggregation width (released 128). shared_fc / branch_fc / dropout: the FC layers (released 256, 128 /
+    64 / 0.3). add_gt_boxes: the frame's GT boxes join the proposals before sampling (training).
+    smooth_l1_beta: of the residual loss (OpenPCDet's 1/9).
+    """
+
+    def __init__(self, voxel_grid: VoxelGrid, stage_channels: tuple[int, int, int, int], fuse_occupancy: bool = True,
+                 settings: RoiConfig = RoiConfig(), channels: int = 128, shared_fc: tuple[int, ...] = (256, 128),
+                 branch_fc: tuple[int, ...] = (64,), dropout: float = 0.3, add_gt_boxes: bool = True,
+                 smooth_l1_beta: float = 1.0 / 9.0):
+        super().__init__()
+        self.settings = settings
+        self.add_gt_boxes = add_gt_boxes
+        self.smooth_l1_beta = smooth_l1_beta
+        self.geometry = LocalGeometry(tuple(stage_channels), channels, fuse_occupancy)
+        self.frame = MapFrame.after_convs(voxel_grid, FGEO_PADDINGS)
+        gx, gy, gz = settings.grid_size
+        # App. D: strides (1,1,2), (1,2,2) with zero padding, then a window covering what is left, unpadded.
+        y2 = _conv_out(_conv_out(gy, 3, 1, 1), 3, 2, 1)
+        x2 = _conv_out(_conv_out(gx, 3, 2, 1), 3, 2, 1)
+        rest = (gz, y2, x2)
+        self.aggregate = nn.Sequential(
+            nn.Conv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False),
+            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+            nn.Conv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False),
+            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+            nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
+            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU())
+        self.shared = self._fc(len(GRID_SHIFTS) * channels, shared_fc, dropout)
+        width = shared_fc[-1] if shared_fc else len(GRID_SHIFTS) * channels
+        self.cls_branch = nn.Sequential(self._fc(width, branch_fc, dropout),
+                                        nn.Linear(branch_fc[-1] if branch_fc else width, 1))
+        self.reg_branch = nn.Sequential(self._fc(width, branch_fc, dropout),
+                                        nn.Linear(branch_fc[-1] if branch_fc else width, 7))
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_normal_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        nn.init.normal_(self.reg_branch[-1].weight, mean=0.0, std=0.001)  # released: start at the proposals
+        self.channels = channels
+
+    @staticmethod
+    def _fc(cin: int, widths: tuple[int, ...], dropout: float) -> nn.Sequential:
+        layers: list[nn.Module] = []
+        for width in widths:
+            layers += [nn.Linear(cin, width, bias=False), nn.BatchNorm1d(width, eps=1e-3, momentum=0.01), nn.ReLU()]
+            if dropout > 0:
+                layers.append(nn.Dropout(dropout))
+            cin = width
+        return nn.Sequential(*layers)
+
+    @classmethod
+    def from_config(cls, config: BtcDetConfig, stage_channels: tuple[int, int, int, int]) -> "RoiHead":
+        grid = VoxelGrid(tuple(config.data.point_cloud_range), tuple(config.data.voxel_size))
+        return cls(grid, stage_channels, config.model.occupancy.fuse_fgeo, config.model.roi)
+
+    # ------------------------------------------------------------------------------------- forward
+    def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
+        """f_geo at the cells of the 27 local grids: (N, 7) -> (N * 27, C, gz, gy, gx)."""
+        gx, gy, gz = self.settings.grid_size
+        s = self.settings
+        points = local_grid_points(rois, s.grid_size, s.shift_lambda, s.size_factor)
+        per_roi = points[0].numel() // 3
+        batch = batch_index[:, None].expand(-1, per_roi).reshape(-1)
+        feats = trilinear_sample(fgeo, self.frame, points.reshape(-1, 3), batch)
+        return feats.view(-1, gz, gy, gx, feats.shape[1]).permute(0, 4, 1, 2, 3)
+
+    def forward(self, backbone: BackboneOutput, occupancy: SparseTensor | None, proposals: Sequence[Boxes]) -> RoiOutput:
+        batch_size = backbone.stages[3].batch_size
+        if len(proposals) != batch_size:
+            raise ValueError(f"batch of {batch_size} samples but {len(proposals)} proposal sets")
+        dev = backbone.stages[3].features.device
+        rois = torch.cat([p.boxes.detach() for p in proposals]).to(dev)
+        labels = torch.cat([p.labels for p in proposals]).to(dev).long()
+        scores = torch.cat([p.scores.detach() for p in proposals]).to(dev)
+        batch_index = torch.cat([torch.full((len(p),), b, dtype=torch.long) for b, p in enumerate(proposals)]).to(dev)
+        n = rois.shape[0]
+        if n == 0:
+            empty = backbone.stages[3].features.new_zeros(0)
+            return RoiOutput(rois, labels, scores, batch_index, empty, empty.view(0, 7), batch_size)
+        fgeo = self.geometry(backbone.stages, occupancy)
+        x = self.aggregate(self.pool(fgeo, rois.to(fgeo.features.dtype), batch_index))
+        x = self.shared(x.reshape(n, -1))
+        return RoiOutput(rois, labels, scores, batch_index, self.cls_branch(x).squeeze(1), self.reg_branch(x),
+                         batch_size)
+
+    # ----------------------------------------------------------------------------------- training
+    @torch.no_grad()
+    def sample(self, proposals: Sequence[Boxes], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
+               generator: torch.Generator | None = None) -> tuple[list[Boxes], RoiTargets]:
+        """Training RoIs per frame (GT boxes added first when add_gt_boxes) and their targets, concatenated in
+        sample order; pass the returned proposals to forward."""
+        if not (len(proposals) == len(gt_boxes) == len(gt_labels)):
+            raise ValueError(f"{len(proposals)} proposal sets, {len(gt_boxes)} GT box and {len(gt_labels)} label tensors")
+        s = self.settings
+        out: list[Boxes] = []
+        parts: list[tuple[Tensor, Tensor]] = []
+        for props, gt, lab in zip(proposals, gt_boxes, gt_labels):
+            rois, labels, scores = props.boxes.detach(), props.labels.long(), props.scores.detach()
+            gt = gt.to(device=rois.device, dtype=rois.dtype)
+            lab = lab.to(rois.device).long()
+            if gt.dim() != 2 or gt.shape[1] != 7 or lab.shape != gt.shape[:1]:
+                raise ValueError(f"GT boxes must be (G, 7) with labels (G,), got {tuple(gt.shape)}, {tuple(lab.shape)}")
+            if self.add_gt_boxes:
+                rois, labels = torch.cat([rois, gt]), torch.cat([labels, lab])
+                scores = torch.cat([scores, scores.new_ones(gt.shape[0])])
+            max_iou, assigned = match_rois(rois, labels, gt, lab)
+            keep = subsample_rois(max_iou, s, generator)
+            out.append(Boxes(rois[keep], scores[keep], labels[keep]))
+            matched = gt[assigned[keep]] if gt.shape[0] else rois[keep]
+            parts.append((max_iou[keep], matched))
+        ious = torch.cat([p[0] for p in parts])
+        matched = torch.cat([p[1] for p in parts])
+        rois = torch.cat([b.boxes for b in out])
+        targets = RoiTargets(ious, matched, confidence_target(ious, s.cls_bg_threshold, s.cls_fg_threshold),
+                             encode_residuals(matched, rois), ious >= s.reg_fg_threshold)
+        return out, targets
+
+    def loss(self, output: RoiOutput, targets: RoiTargets) -> dict[str, Tensor]:
+        """Eq. 17: (1 / N_p) sum over the N_p sampled RoIs of BCE(confidence, y_g) plus, where IoU >= 0.55,
+        the smooth-L1 of all 7 residuals (heading included). Returns roi_cls, roi_reg and their sum roi."""
+        n = output.rois.shape[0]
+        if targets.ious.shape[0] != n:
+            raise ValueError(f"{n} RoI outputs but {targets.ious.shape[0]} targets: forward the sampled proposals")
+        norm = max(n, 1)
+        conf = targets.confidence.to(output.confidence)
+        cls = F.binary_cross_entropy_with_logits(output.confidence, conf, reduction="sum") / norm
+        diff = output.residuals - targets.residuals.to(output.residuals)
+        reg = (smooth_l1(diff, self.smooth_l1_beta).sum(dim=1) * targets.reg_mask.to(diff.dtype)).sum() / norm
+        return {"roi_cls": cls, "roi_reg": reg, "roi": cls + reg}
+
+    # ------------------------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def detections(self, output: RoiOutput) -> list[Boxes]:
+        """Refined boxes per sample: score = sigmoid(confidence), kept at >= score_threshold, per-class rotated
+        NMS (nms_iou_threshold, nms_pre_max / nms_post_max per class), by decreasing score."""
+        s = self.settings
+        boxes = decode_residuals(output.residuals, output.rois.to(output.residuals.dtype))
+        scores = torch.sigmoid(output.confidence)
+        result = []
+        for b in range(output.batch_size):
+            idx = torch.nonzero((output.batch_index == b) & (scores >= s.score_threshold), as_tuple=True)[0]
+            keep = idx[classwise_nms(boxes[idx], scores[idx], output.roi_labels[idx], s.nms_iou_threshold,
+                                     s.nms_pre_max, s.nms_post_max)]
+            result.append(Boxes(boxes[keep], scores[keep], output.roi_labels[keep]))
+        return result

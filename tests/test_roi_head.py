@@ -1,0 +1,333 @@
+"""ROI head: local grid geometry, trilinear pooling, f_geo alignment, sampling / targets, losses, NMS, overfit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from btc_model.backbone import SparseBackbone
+from btc_model.boxes import Boxes, paired_iou3d
+from btc_model.config import RoiConfig
+from btc_model.data.voxelize import VoxelGrid, voxelize
+from btc_model.fusion import max_pool_occupancy
+from btc_model.roi_head import (FGEO_PADDINGS, LocalGeometry, RoiHead, RoiOutput, RoiTargets, confidence_target,
+                                decode_residuals, encode_residuals, match_rois, subsample_rois)
+from btc_model.roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
+from btc_model.rpn import smooth_l1, wrap_angle
+from btc_model.sparse import SparseTensor
+
+GRID = VoxelGrid((0.0, -6.4, -3.0, 12.8, 6.4, 1.0), (0.05, 0.05, 0.1))  # 40 x 256 x 256 voxels
+STAGES = (4, 8, 8, 8)
+GT = torch.tensor([[5.0, 1.2, -1.0, 3.9, 1.6, 1.5, 0.3], [9.0, -2.5, -1.1, 4.2, 1.7, 1.6, -1.2]])
+CENTRE = GRID_SHIFTS.index((0, 0, 0))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def box_points(boxes: torch.Tensor, per_box: int, generator: torch.Generator) -> torch.Tensor:
+    """Uniform points inside each box (x, y, z, intensity 1)."""
+    out = []
+    for b in boxes:
+        p = (torch.rand(per_box, 3, generator=generator) - 0.5) * b[3:6]
+        c, s = torch.cos(b[6]), torch.sin(b[6])
+        out.append(torch.stack([c * p[:, 0] - s * p[:, 1] + b[0], s * p[:, 0] + c * p[:, 1] + b[1],
+                                p[:, 2] + b[2], torch.ones(per_box)], dim=1))
+    return torch.cat(out)
+
+
+def scene_voxels(points: torch.Tensor) -> SparseTensor:
+    v = voxelize(points.numpy(), GRID)
+    coords = np.concatenate([np.zeros((len(v.coords), 1), np.int32), v.coords], axis=1)
+    return SparseTensor(torch.from_numpy(v.features), torch.from_numpy(coords), GRID.spatial_shape, 1)
+
+
+def occupancy_map(points: torch.Tensor, generator: torch.Generator) -> SparseTensor:
+    """A P(O_S)_perp-like (probability, 1) map at the voxels of `points`."""
+    v = voxelize(points.numpy(), GRID)
+    coords = np.concatenate([np.zeros((len(v.coords), 1), np.int32), v.coords], axis=1)
+    prob = torch.rand(len(coords), generator=generator)
+    return SparseTensor(torch.stack([prob, torch.ones_like(prob)], dim=1), torch.from_numpy(coords),
+                        GRID.spatial_shape, 1)
+
+
+def box_iou_for_shift(t: float) -> float:
+    """Shift along l of a 4 m box that gives 3-D IoU t with the original: (4 - d) / (4 + d) = t."""
+    return 4.0 * (1 - t) / (1 + t)
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+def test_local_grid_axis_aligned_hand_worked():
+    roi = torch.tensor([[10.0, 5.0, -1.0, 4.0, 2.0, 1.5, 0.0]], dtype=torch.float64)
+    pts = local_grid_points(roi, (12, 4, 2), 0.25, 1.05)
+    assert pts.shape == (1, 27, 2, 4, 12, 3)
+    centre = pts[0, CENTRE]
+    # Grid of 1.05 x (4, 2, 1.5) = 4.2 x 2.1 x 1.575 m: cells 0.35 x 0.525 x 0.7875 m.
+    torch.testing.assert_close(centre[0, 0, 0], torch.tensor([8.075, 4.2125, -1.39375], dtype=torch.float64))
+    torch.testing.assert_close(centre[1, 3, 11], torch.tensor([11.925, 5.7875, -0.60625], dtype=torch.float64))
+    torch.testing.assert_close(centre[0, 0, 1] - centre[0, 0, 0], torch.tensor([0.35, 0, 0], dtype=torch.float64))
+    # Outer corners of the grid: extreme cell centres -/+ half a cell = the 4.2 x 2.1 x 1.575 box.
+    half = torch.tensor([0.175, 0.2625, 0.39375], dtype=torch.float64)
+    torch.testing.assert_close(centre[0, 0, 0] - half, torch.tensor([7.9, 3.95, -1.7875], dtype=torch.float64))
+    torch.testing.assert_close(centre[1, 3, 11] + half, torch.tensor([12.1, 6.05, -0.2125], dtype=torch.float64))
+    # Shift (+1, -1, +1): centre moves by (+0.25 l, -0.25 w, +0.25 h) = (+1, -0.5, +0.375).
+    shifted = pts[0, GRID_SHIFTS.index((1, -1, 1))]
+    torch.testing.assert_close(shifted.reshape(-1, 3).mean(dim=0),
+                               torch.tensor([11.0, 4.5, -0.625], dtype=torch.float64))
+    torch.testing.assert_close(shifted - centre, torch.tensor([1.0, -0.5, 0.375], dtype=torch.float64).expand_as(centre))
+
+
+def test_local_grid_rotated_90_degrees():
+    roi = torch.tensor([[10.0, 5.0, -1.0, 4.0, 2.0, 1.5, math.pi / 2]], dtype=torch.float64)
+    pts = local_grid_points(roi, (12, 4, 2), 0.25, 1.05)[0]
+    # Local x (heading, length) is world +y; local y (width) is world -x.
+    torch.testing.assert_close(pts[CENTRE, 0, 0, 0], torch.tensor([10.7875, 3.075, -1.39375], dtype=torch.float64))
+    torch.testing.assert_close(pts[CENTRE, 0, 0, 11], torch.tensor([10.7875, 6.925, -1.39375], dtype=torch.float64))
+    torch.testing.assert_close(pts[CENTRE, 0, 3, 0], torch.tensor([9.2125, 3.075, -1.39375], dtype=torch.float64))
+    for shift, centre in (((1, 0, 0), (10.0, 6.0, -1.0)), ((0, 1, 0), (9.5, 5.0, -1.0)),
+                          ((-1, -1, -1), (10.5, 4.0, -1.375))):
+        grid = pts[GRID_SHIFTS.index(shift)].reshape(-1, 3)
+        torch.testing.assert_close(grid.mean(dim=0), torch.tensor(centre, dtype=torch.float64))
+
+
+def test_map_frame_after_psi_convs_hand_worked():
+    frame = MapFrame.after_convs(VoxelGrid((0.0, -40.0, -3.0, 70.4, 40.0, 1.0), (0.05, 0.05, 0.1)), FGEO_PADDINGS)
+    # x / y (padding 1 at every stage): stage-4 cell o is centred on voxel 8 o; z (paddings 1, 1, 0): cell 0
+    # reads stage-3 cells 0..2 -> stage-3 cell 1 -> stage-2 cell 2 -> voxel 4, centre 4.5 voxels up.
+    np.testing.assert_allclose(frame.origin, (0.025, -39.975, -2.55))
+    np.testing.assert_allclose(frame.step, (0.4, 0.4, 0.8))
+
+
+def test_trilinear_matches_dense_grid_sample():
+    g = torch.Generator().manual_seed(3)
+    shape, c = (4, 6, 5), 3
+    dense_mask = torch.rand(2, *shape, generator=g) < 0.4
+    idx = torch.nonzero(dense_mask).to(torch.int32)
+    feats = torch.randn(len(idx), c, generator=g, dtype=torch.float64)
+    source = SparseTensor(feats, idx, shape, 2)
+    frame = MapFrame((1.0, -2.0, 0.5), (0.4, 0.3, 0.8))
+    origin, step = torch.tensor(frame.origin, dtype=torch.float64), torch.tensor(frame.step, dtype=torch.float64)
+    size_xyz = torch.tensor([5.0, 6.0, 4.0], dtype=torch.float64)
+    u = torch.rand(400, 3, generator=g, dtype=torch.float64) * (size_xyz + 3) - 1.5  # incl. beyond the edges
+    u = torch.cat([u, torch.tensor([[2.0, 3.0, 1.0], [-5.0, 0.0, 0.0], [40.0, 2.0, 2.0]], dtype=torch.float64)])
+    points = origin + u * step
+    batch = torch.randint(0, 2, (len(points),), generator=g)
+    got = trilinear_sample(source, frame, points, batch)
+    dense = source.dense()
+    ref = torch.empty_like(got)
+    for b in range(2):
+        sel = batch == b
+        norm = 2 * u[sel] / (size_xyz - 1) - 1
+        ref[sel] = F.grid_sample(dense[b:b + 1], norm.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="zeros",
+                                 align_corners=True).view(c, -1).T
+    torch.testing.assert_close(got, ref)
+    # A cell centre reads that cell exactly; far outside reads zeros.
+    at = dense[batch[-3], :, 1, 3, 2]
+    torch.testing.assert_close(got[-3], at)
+    assert torch.all(got[-2:] == 0)
+    # Gradient in the features equals that of the dense reference.
+    torch.autograd.gradcheck(lambda f: trilinear_sample(SparseTensor(f, idx, shape, 2), frame, points[:40],
+                                                        batch[:40]), (feats.clone().requires_grad_(),))
+
+
+# --------------------------------------------------------------------------------------------- f_geo
+
+
+def test_fgeo_sites_line_up_with_gathered_dense_values():
+    g = torch.Generator().manual_seed(1)
+    torch.manual_seed(1)
+    points = box_points(GT, 800, g)
+    backbone = SparseBackbone(GRID, 4, STAGES, 16, ())
+    stages = backbone(scene_voxels(points)).stages
+    occ_points = box_points(torch.tensor([[7.0, 4.0, -1.0, 3.0, 1.5, 1.5, 0.0]]), 300, g)
+    occupancy = occupancy_map(torch.cat([points[::7], occ_points]), g)
+    geo = LocalGeometry(STAGES, 12, fuse_occupancy=True)
+    combined = geo.combine(stages, occupancy)
+    down2, down3 = geo.down2(stages[1]), geo.down3(stages[2])
+    # The strided branches reuse Psi's rulebooks: exactly stage 4's sites, in its order.
+    assert torch.equal(down2.indices, stages[3].indices) and torch.equal(down3.indices, stages[3].indices)
+    pooled = max_pool_occupancy(occupancy, FGEO_PADDINGS)
+    want_sites = {tuple(r) for r in stages[3].indices.tolist()} | {tuple(r) for r in pooled.indices.tolist()}
+    assert {tuple(r) for r in combined.indices.tolist()} == want_sites
+    assert len(want_sites) > stages[3].num_sites  # the occupancy-only box adds sites
+    idx = combined.indices.long()
+    blocks = torch.split(combined.features, [8, 8, 8, 2], dim=1)
+    for block, part in zip(blocks, (down2, down3, stages[3], pooled)):
+        dense = part.dense()
+        torch.testing.assert_close(block, dense[idx[:, 0], :, idx[:, 1], idx[:, 2], idx[:, 3]])
+    out = geo(stages, occupancy)
+    assert out.features.shape == (combined.num_sites, 12) and torch.equal(out.indices, combined.indices)
+    with pytest.raises(ValueError, match="occupancy"):
+        geo.combine(stages, None)
+
+
+# --------------------------------------------------------------------------------- targets, coding
+
+
+def _shifted(ts: list[float], label: int = 1) -> Boxes:
+    base = torch.tensor([0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0])
+    boxes = base.repeat(len(ts), 1)
+    boxes[:, 0] = torch.tensor([box_iou_for_shift(t) if t > 0 else 20.0 for t in ts])
+    return Boxes(boxes, torch.linspace(0.9, 0.1, len(ts)), torch.full((len(ts),), label, dtype=torch.long))
+
+
+def test_targets_on_hand_made_boxes():
+    gt = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    props = _shifted([0.8, 0.5, 0.2])
+    iou, assigned = match_rois(props.boxes, props.labels, gt, torch.tensor([1]))
+    torch.testing.assert_close(iou, torch.tensor([0.8, 0.5, 0.2]))
+    assert assigned.tolist() == [0, 0, 0]
+    torch.testing.assert_close(confidence_target(iou, 0.25, 0.75), torch.tensor([1.0, 0.5, 0.0]))
+    other_class = match_rois(props.boxes, torch.full((3,), 2), gt, torch.tensor([1]))[0]
+    assert torch.all(other_class == 0)
+    # 3 fg, 5 hard bg, 4 easy bg proposals, plus the GT added as a proposal (fg, IoU 1).
+    props = _shifted([0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.15, 0.05, 0.0, 0.0, 0.0])
+    settings = RoiConfig(rois_per_image=10, fg_ratio=0.5, hard_bg_ratio=0.8)
+    head = RoiHead(GRID, STAGES, False, settings, channels=4, shared_fc=(8,), branch_fc=(8,))
+    sampled, targets = head.sample([props], [gt], [torch.tensor([1])], torch.Generator().manual_seed(0))
+    ious = targets.ious
+    assert len(sampled[0]) == 10 and ious.shape == (10,)
+    assert int((ious >= 0.55).sum()) == 4  # min(round(0.5 * 10), 3 + 1)
+    assert int(((ious >= 0.1) & (ious < 0.55)).sum()) == 4  # min(int(6 * 0.8), 5)
+    assert int((ious < 0.1).sum()) == 2
+    assert torch.equal(targets.reg_mask, ious >= 0.55)
+    torch.testing.assert_close(targets.confidence, (2 * ious - 0.5).clamp(0, 1))
+    torch.testing.assert_close(targets.ious, paired_iou3d(sampled[0].boxes, targets.gt_boxes))
+    torch.testing.assert_close(decode_residuals(targets.residuals, sampled[0].boxes), targets.gt_boxes)
+    # Without the GT added: 3 fg, then 7 bg = all 5 hard (fewer than int(7 * 0.8)) + 2 easy.
+    head.add_gt_boxes = False
+    _, targets = head.sample([props], [gt], [torch.tensor([1])], torch.Generator().manual_seed(0))
+    assert [int((targets.ious >= 0.55).sum()), int(((targets.ious >= 0.1) & (targets.ious < 0.55)).sum()),
+            int((targets.ious < 0.1).sum())] == [3, 5, 2]
+    # Only foreground: drawn with replacement up to rois_per_image; a frame without GT: all background.
+    only_fg = subsample_rois(torch.tensor([0.9, 0.6]), settings, torch.Generator().manual_seed(0))
+    assert len(only_fg) == 10 and set(only_fg.tolist()) <= {0, 1}
+    _, targets = head.sample([props], [torch.zeros(0, 7)], [torch.zeros(0, dtype=torch.long)])
+    assert torch.all(targets.ious == 0) and not targets.reg_mask.any() and torch.all(targets.residuals == 0)
+
+
+def test_residual_round_trip_and_hand_value():
+    g = torch.Generator().manual_seed(5)
+    rois = torch.cat([torch.randn(50, 3, generator=g) * 10, torch.rand(50, 3, generator=g) * 3 + 0.5,
+                      (torch.rand(50, 1, generator=g) * 2 - 1) * math.pi], dim=1).double()
+    gt = rois + torch.cat([torch.randn(50, 3, generator=g), torch.randn(50, 3, generator=g) * 0.1,
+                           (torch.rand(50, 1, generator=g) * 2 - 1) * math.pi], dim=1).double()
+    back = decode_residuals(encode_residuals(gt, rois), rois)
+    torch.testing.assert_close(back[:, :6], gt[:, :6])
+    turn = wrap_angle(back[:, 6] - gt[:, 6]).abs()
+    same_way = wrap_angle(gt[:, 6] - rois[:, 6]).abs() < math.pi / 2
+    assert same_way.any() and (~same_way).any()
+    assert torch.all(turn[same_way] < 1e-9) and torch.all((turn[~same_way] - math.pi).abs() < 1e-9)
+    # RoI facing +y at the origin, GT 1 m further along +y, turned by pi + 0.1: x_r = 1 / d_p, heading 0.1.
+    roi = torch.tensor([[0.0, 0.0, 0.0, 4.0, 3.0, 2.0, math.pi / 2]], dtype=torch.float64)
+    target = torch.tensor([[0.0, 1.0, 0.5, 4.0, 3.0, 1.0, math.pi / 2 + math.pi + 0.1]], dtype=torch.float64)
+    code = encode_residuals(target, roi)[0]
+    torch.testing.assert_close(code, torch.tensor([0.2, 0.0, 0.25, 0.0, 0.0, math.log(0.5), 0.1], dtype=torch.float64))
+
+
+def test_loss_against_hand_computation():
+    head = RoiHead(GRID, STAGES, False, RoiConfig(), channels=4, shared_fc=(8,), branch_fc=(8,))
+    rois = torch.tensor([[0.0, 0, 0, 4, 2, 1.5, 0]] * 3)
+    output = RoiOutput(rois, torch.ones(3, dtype=torch.long), torch.ones(3), torch.zeros(3, dtype=torch.long),
+                       torch.tensor([0.5, -1.0, 2.0]), torch.tensor([[0.05, 0, 0, 0, 0, 0, 0.5]] * 3), 1)
+    targets = RoiTargets(torch.tensor([0.8, 0.5, 0.1]), rois.clone(), torch.tensor([1.0, 0.5, 0.0]),
+                         torch.zeros(3, 7), torch.tensor([True, False, False]))
+    terms = head.loss(output, targets)
+    sig = lambda v: 1 / (1 + math.exp(-v))  # noqa: E731
+    bce = -(math.log(sig(0.5)) + 0.5 * math.log(sig(-1.0)) + 0.5 * math.log(1 - sig(-1.0)) + math.log(1 - sig(2.0)))
+    beta = 1 / 9
+    reg = 0.5 * 0.05 ** 2 / beta + (0.5 - 0.5 * beta)  # only the first RoI regresses
+    assert terms["roi_cls"].item() == pytest.approx(bce / 3, rel=1e-6)
+    assert terms["roi_reg"].item() == pytest.approx(reg / 3, rel=1e-6)
+    assert terms["roi"].item() == pytest.approx((bce + reg) / 3, rel=1e-6)
+    assert smooth_l1(torch.tensor(0.05), beta).item() == pytest.approx(0.5 * 0.05 ** 2 / beta)
+
+
+def test_post_processing_keeps_best_per_class():
+    head = RoiHead(GRID, STAGES, False, RoiConfig(score_threshold=0.1, nms_iou_threshold=0.1),
+                   channels=4, shared_fc=(8,), branch_fc=(8,))
+    rois = torch.tensor([[0.0, 0, 0, 4, 2, 1.5, 0], [0.3, 0.1, 0, 4, 2, 1.5, 0.05], [0.1, 0, 0, 4, 2, 1.5, 0],
+                         [6.0, 0, 0, 4, 2, 1.5, 0], [0.0, 0, 0, 4, 2, 1.5, 0]])
+    labels = torch.tensor([1, 1, 2, 1, 1])
+    conf = torch.logit(torch.tensor([0.6, 0.9, 0.5, 0.3, 0.05]))
+    residuals = torch.zeros(5, 7)
+    residuals[3, 0] = 0.5 / math.sqrt(20.0)  # moves RoI 3 by +0.5 m along its heading
+    output = RoiOutput(rois, labels, torch.ones(5), torch.tensor([0, 0, 0, 0, 1]), conf, residuals, 2)
+    dets = head.detections(output)
+    assert len(dets) == 2 and len(dets[1]) == 0  # sample 1's only box is below the score threshold
+    torch.testing.assert_close(dets[0].scores, torch.tensor([0.9, 0.5, 0.3]))
+    assert dets[0].labels.tolist() == [1, 2, 1]
+    torch.testing.assert_close(dets[0].boxes[0], rois[1])
+    torch.testing.assert_close(dets[0].boxes[2], torch.tensor([6.5, 0, 0, 4, 2, 1.5, 0]))
+
+
+# ------------------------------------------------------------------------------------ end to end
+
+
+def test_gradients_reach_backbone_stages():
+    g = torch.Generator().manual_seed(2)
+    torch.manual_seed(2)
+    points = box_points(GT, 600, g)
+    occupancy = occupancy_map(points[::3], g)
+    backbone = SparseBackbone(GRID, 4, STAGES, 16, (1,))
+    features = backbone(scene_voxels(points), occupancy)
+    head = RoiHead(GRID, STAGES, True, RoiConfig(rois_per_image=16), channels=8, shared_fc=(16,), branch_fc=(8,))
+    props = [Boxes(GT + torch.randn(2, 7, generator=g) * 0.2, torch.ones(2), torch.ones(2, dtype=torch.long))]
+    sampled, targets = head.sample(props, [GT], [torch.ones(2, dtype=torch.long)], g)
+    output = head(features, occupancy, sampled)
+    assert output.confidence.shape == (16,) and output.residuals.shape == (16, 7)
+    terms = head.loss(output, targets)
+    assert terms["roi_reg"] > 0
+    terms["roi"].backward()
+    for name in ("layer1", "down", "blocks"):
+        grads = [p.grad for p in getattr(backbone, name).parameters()]
+        assert all(gr is not None and gr.abs().sum() > 0 for gr in grads), name
+    assert all(p.grad is not None for p in head.geometry.parameters())
+
+
+def test_overfit_refines_jittered_proposals():
+    """Fixed random stage features of a scene with 2 GT cars; the head trains on freshly jittered proposals
+    (centre and heading noise) and then refines unseen jittered proposals towards the GT."""
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    points = box_points(GT, 1500, g)
+    with torch.no_grad():
+        stages = SparseBackbone(GRID, 4, STAGES, 16, ())(scene_voxels(points))
+    head = RoiHead(GRID, STAGES, False, RoiConfig(rois_per_image=16, score_threshold=0.0), channels=16,
+                   shared_fc=(128,), branch_fc=(32,), dropout=0.0)
+    for m in head.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.momentum = 0.3  # running statistics must settle within the few steps
+    labels = torch.ones(2, dtype=torch.long)
+    sigma = torch.tensor([0.5, 0.3, 0.1, 0.0, 0.0, 0.0, 0.15])
+
+    def jitter(n: int) -> Boxes:
+        boxes = GT.repeat(n, 1) + torch.randn(2 * n, 7, generator=g) * sigma
+        return Boxes(boxes, torch.ones(2 * n), torch.ones(2 * n, dtype=torch.long))
+
+    optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
+    for _ in range(60):
+        sampled, targets = head.sample([jitter(8)], [GT], [labels], g)
+        loss = head.loss(head(stages, None, sampled), targets)["roi"]
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    head.eval()
+    test = jitter(20)
+    with torch.no_grad():
+        output = head(stages, None, [test])
+    matched = GT[torch.arange(40) % 2]
+    before = paired_iou3d(test.boxes, matched).mean().item()
+    after = paired_iou3d(decode_residuals(output.residuals, output.rois), matched).mean().item()
+    assert after > before + 0.05, (before, after)
