@@ -23,8 +23,9 @@ from .boxes import Boxes
 from .config import BtcDetConfig
 from .data.collate import Batch
 from .data.voxelize import VoxelGrid
-from .fusion import spherical_to_cartesian_max
-from .occupancy_net import OccupancyNet, occupancy_focal_loss, spherical_input
+from .fusion import CartesianRegionSites, spherical_index_of_sites, spherical_to_cartesian_max
+from .occupancy_net import (OccupancyNet, RegionSites, _keep, focal_loss_at_sites, occupancy_focal_loss,
+                            spherical_input, spherical_sparse_shape)
 from .rpn import AnchorHead, RPNOutput
 from .sparse import SparseTensor
 from .timing import no_timer
@@ -34,14 +35,8 @@ from .timing import no_timer
 class DetectorOutput:
     rpn: RPNOutput
     backbone: BackboneOutput
-    occupancy_logits: SparseTensor | None  # Omega's output at its sites inside R_OC u R_SM (spherical)
+    occupancy_logits: SparseTensor | None  # Omega's output at its sites inside R_OC u R_SM (spherical, or Cartesian for BtcDet_3)
     occupancy_cartesian: SparseTensor | None  # P(O_S)_perp: (probability, has-value) on Cartesian sites
-
-
-def _keep_region_sites(logits: SparseTensor, regions: torch.Tensor) -> SparseTensor:
-    idx = logits.indices.long()
-    inside = regions[idx[:, 0], idx[:, 3], idx[:, 2], idx[:, 1]]
-    return SparseTensor(logits.features[inside], logits.indices[inside], logits.spatial_shape, logits.batch_size)
 
 
 def _top_sites(prob: torch.Tensor, batch_index: torch.Tensor, min_probability: float, max_per_sample: int,
@@ -66,12 +61,13 @@ class BtcDet(nn.Module):
         self.config = config
         data, model = config.data, config.model
         occ = model.occupancy
-        if occ.coords != "spherical":
-            raise ValueError("model.occupancy.coords = 'cartesian' (BtcDet_3) is not implemented yet: "
-                             "Omega runs on the spherical grid only")
         self.voxel_grid = VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size))
         self.spherical_grid = SphericalGrid.named(occ.grid)
-        self.occupancy_net = (OccupancyNet(self.spherical_grid, 4, tuple(occ.channels), occ.up_mode)
+        # BtcDet_3 (coords "cartesian"): Omega runs on the detection voxels and predicts P(O_S)_perp directly.
+        self.cartesian_omega = occ.coords == "cartesian"
+        omega_shape = (self.voxel_grid.spatial_shape if self.cartesian_omega
+                       else spherical_sparse_shape(self.spherical_grid))
+        self.occupancy_net = (OccupancyNet(omega_shape, 4, tuple(occ.channels), occ.up_mode)
                               if occ.source == "learned" else None)
         channels = tuple(model.backbone.channels)
         self.backbone = SparseBackbone(self.voxel_grid, 4, channels[:4], channels[4],
@@ -100,11 +96,27 @@ class BtcDet(nn.Module):
         occ = self.config.model.occupancy
         if occ.source == "none":
             return None, None
+        if occ.source == "learned" and self.cartesian_omega:
+            with timer("omega"):
+                region = CartesianRegionSites(batch.regions, self.voxel_grid, self.spherical_grid, batch.rotation)
+                logits = _keep(self.occupancy_net(self._voxels(batch), region), region.fine)
+            with timer("fusion"):
+                prob = torch.sigmoid(logits.features[:, 0])
+                prob = prob.detach() if occ.detach else prob
+                chosen = _top_sites(prob, logits.indices[:, 0], occ.fusion_min_probability, occ.max_fused_voxels,
+                                    batch.batch_size)
+                prob = prob[chosen]
+                if occ.integration == "hard":
+                    prob = (prob >= occ.hard_threshold).to(prob.dtype)
+                cartesian = SparseTensor(torch.stack([prob, torch.ones_like(prob)], dim=1), logits.indices[chosen],
+                                         self.voxel_grid.spatial_shape, batch.batch_size)
+            return logits, cartesian
         if occ.source == "learned":
             with timer("omega"):
                 x = spherical_input(batch.spherical_coords, batch.spherical_features, self.spherical_grid,
                                     batch.batch_size)
-                logits = _keep_region_sites(self.occupancy_net(x, batch.regions), batch.regions)
+                region = RegionSites(batch.regions)
+                logits = _keep(self.occupancy_net(x, region), region.fine)
             prob = torch.sigmoid(logits.features[:, 0])
             sites = logits.indices
         else:  # region_map (BtcDet_2): the binary R_OC u R_SM map in place of P(O_S)
@@ -124,13 +136,15 @@ class BtcDet(nn.Module):
                                                    self.voxel_grid, batch.batch_size)
         return logits, cartesian
 
+    def _voxels(self, batch: Batch) -> SparseTensor:
+        return SparseTensor(batch.voxel_features, batch.voxel_coords.to(torch.int32), self.voxel_grid.spatial_shape,
+                            batch.batch_size)
+
     def forward(self, batch: Batch, timer=no_timer) -> DetectorOutput:
         """All stages; `timer` (e.g. a StageTimer) is entered around each one for benchmarks."""
         logits, cartesian = self.occupancy(batch, timer)
         with timer("psi"):
-            voxels = SparseTensor(batch.voxel_features, batch.voxel_coords.to(torch.int32),
-                                  self.voxel_grid.spatial_shape, batch.batch_size)
-            features = self.backbone(voxels, cartesian if self.backbone.fuse_layers else None)
+            features = self.backbone(self._voxels(batch), cartesian if self.backbone.fuse_layers else None)
         with timer("bev"):
             bev = self.bev(self.height_compression(features.out.dense()))
         with timer("rpn"):
@@ -145,10 +159,20 @@ class BtcDet(nn.Module):
             if batch.occupancy_targets is None:
                 raise ValueError("Omega is trained with occupancy labels: build the dataset with with_labels=True")
             occ = self.config.model.occupancy
-            terms["shape"] = occupancy_focal_loss(output.occupancy_logits, batch.occupancy_targets, occ.focal_gamma)
+            terms["shape"] = self._shape_loss(output.occupancy_logits, batch)
             total = total + occ.loss_weight * terms["shape"]
         terms["total"] = total
         return terms
+
+    def _shape_loss(self, logits: SparseTensor, batch: Batch) -> torch.Tensor:
+        occ, targets = self.config.model.occupancy, batch.occupancy_targets
+        if not self.cartesian_omega:
+            return occupancy_focal_loss(logits, targets, occ.focal_gamma)
+        # BtcDet_3: each Cartesian site takes the target of the spherical voxel holding its centre.
+        sph, valid = spherical_index_of_sites(logits.indices, self.voxel_grid, self.spherical_grid, batch.rotation)
+        b, r, p, t = sph.unbind(dim=1)
+        return focal_loss_at_sites(logits.features[:, 0], valid & targets.region[b, r, p, t], targets.label[b, r, p, t],
+                                   targets.weight[b, r, p, t], targets.region.sum(), occ.focal_gamma)
 
     @torch.no_grad()
     def proposals(self, output: DetectorOutput) -> list[Boxes]:

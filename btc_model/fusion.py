@@ -100,3 +100,42 @@ def max_pool_occupancy(occupancy: SparseTensor, paddings: list[tuple[int, int, i
     for padding in paddings:
         x = SparseMaxPool3d(3, 2, padding)(x)
     return x
+
+
+def spherical_index_of_sites(indices: torch.Tensor, voxel_grid: VoxelGrid, grid: SphericalGrid,
+                             rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spherical voxel (b, i_r, i_phi, i_theta) holding each Cartesian site's centre, taken back to the
+    pre-rotation sensor frame the spherical grid lives in; and whether that voxel is inside the grid."""
+    r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, _ = grid.params
+    idx = indices.long()
+    lo = torch.tensor(voxel_grid.point_range[:3], dtype=torch.float64, device=indices.device)
+    vs = torch.tensor(voxel_grid.voxel_size, dtype=torch.float64, device=indices.device)
+    centre = lo + (idx[:, [3, 2, 1]].to(torch.float64) + 0.5) * vs
+    angle = -rotation.to(torch.float64)[idx[:, 0]]
+    c, s = torch.cos(angle), torch.sin(angle)
+    x = c * centre[:, 0] - s * centre[:, 1]
+    y = s * centre[:, 0] + c * centre[:, 1]
+    rho = torch.hypot(x, y)
+    ir = torch.floor((torch.hypot(rho, centre[:, 2]) - r0) / dr).long()
+    ip = torch.floor((torch.atan2(y, x) - p0) / dp).long()
+    it = torch.floor((torch.atan2(centre[:, 2], rho) - t0) / dt).long()
+    valid = (ir >= 0) & (ir < n_r) & (ip >= 0) & (ip < n_phi) & (it >= 0) & (it < n_theta)
+    out = torch.stack([idx[:, 0], ir.clamp(0, n_r - 1), ip.clamp(0, n_phi - 1), it.clamp(0, n_theta - 1)], dim=1)
+    return out, valid
+
+
+class CartesianRegionSites:
+    """R_OC u R_SM seen from Cartesian sites (BtcDet_3's Omega): a site is in the region when its centre lies
+    in a spherical region voxel. No half-resolution pruning (coarse is None)."""
+
+    coarse = None
+
+    def __init__(self, regions: torch.Tensor, voxel_grid: VoxelGrid, grid: SphericalGrid, rotation: torch.Tensor):
+        self.regions, self.voxel_grid, self.grid, self.rotation = regions, voxel_grid, grid, rotation
+
+    def lookup(self, indices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return spherical_index_of_sites(indices, self.voxel_grid, self.grid, self.rotation)
+
+    def fine(self, indices: torch.Tensor) -> torch.Tensor:
+        sph, valid = self.lookup(indices)
+        return valid & self.regions[sph[:, 0], sph[:, 1], sph[:, 2], sph[:, 3]]

@@ -46,8 +46,8 @@ class OccupancyNet(nn.Module):
     instead (fewer sites, cheaper), as spconv's inverse convs do.
     """
 
-    def __init__(self, grid: SphericalGrid, in_channels: int = 4, channels: tuple[int, ...] = (16, 32, 64, 32, 32),
-                 up_mode: str = "transpose"):
+    def __init__(self, spatial_shape: tuple[int, int, int], in_channels: int = 4,
+                 channels: tuple[int, ...] = (16, 32, 64, 32, 32), up_mode: str = "transpose"):
         super().__init__()
         if len(channels) != 5:
             raise ValueError(f"OccupancyNet needs 5 channel counts, got {channels}")
@@ -55,7 +55,7 @@ class OccupancyNet(nn.Module):
             raise ValueError(f"up_mode must be one of {UP_MODES}, got {up_mode!r}")
         c0, c1, c2, c3, c4 = channels
         self.up_mode = up_mode
-        s0 = spherical_sparse_shape(grid)
+        s0 = tuple(int(v) for v in spatial_shape)
         s1 = conv_output_shape(s0, (3, 3, 3), (2, 2, 2), (1, 1, 1))
         s2 = conv_output_shape(s1, (3, 3, 3), (2, 2, 2), (1, 1, 1))
         self.spatial_shape = s0
@@ -81,32 +81,46 @@ class OccupancyNet(nn.Module):
         self.head = SubMConv3d(c4, 1, 3, bias=True)
         nn.init.constant_(self.head.bias, -2.0)  # start near P = 0.12: most region voxels are empty
 
-    def forward(self, x: SparseTensor, region: torch.Tensor | None = None) -> SparseTensor:
+    def forward(self, x: SparseTensor, region: "RegionSites | None" = None) -> SparseTensor:
         """1-channel logits of P(O_S) at the output sites.
 
-        region: optional dense (B, n_r, n_phi, n_theta) bool R_OC u R_SM. The sites an up-sampling layer
-        creates outside it are dropped before the layers after it (at the half-resolution level: sites whose
-        2x footprint misses the region), since P(O_S) is only defined there; on KITTI this removes about 40 %
-        of the full-resolution sites, and with them most of Omega's time.
+        region: where R_OC u R_SM lies in this network's index space. The sites an up-sampling layer creates
+        outside it are dropped before the layers after it, since P(O_S) is only defined there; on KITTI this
+        removes about 40 % of the full-resolution sites, and with them most of Omega's time.
         """
         x = self.down2(self.down1(self.conv0(x)))
-        fine = coarse = None
-        if region is not None:
-            fine = region.permute(0, 3, 2, 1)  # sparse index order (b, theta, phi, r)
-            if self.up_mode == "transpose":  # an inverse conv needs its forward conv's exact output sites
-                coarse = F.max_pool3d(fine[:, None].float(), 3, stride=2, padding=1)[:, 0] > 0
-        x = self.refine1(_keep(self.up1(x), coarse))
-        x = self.refine2(_keep(self.up2(x), fine))
+        if region is not None and self.up_mode == "transpose":  # an inverse conv needs its forward conv's sites
+            x = self.refine1(_keep(self.up1(x), region.coarse))
+        else:
+            x = self.refine1(self.up1(x))
+        x = self.refine2(_keep(self.up2(x), region.fine if region is not None else None))
         return self.head(x)
 
 
-def _keep(x: SparseTensor, mask: torch.Tensor | None) -> SparseTensor:
-    """The sites of x where the dense (B, Z, Y, X) mask is set (all when mask is None). The index set
-    changes, so rulebooks of later layers are built for the kept sites."""
-    if mask is None:
+class RegionSites:
+    """R_OC u R_SM for Omega on the spherical grid: a dense mask in sparse index order (b, theta, phi, r)
+    and its half-resolution footprint (a coarse site is kept when the fine sites its kernel-3, stride-2
+    up-sampling reaches include a region voxel, so pruning there loses no region site)."""
+
+    def __init__(self, region: torch.Tensor):
+        self.mask = region.permute(0, 3, 2, 1)
+        self.pooled = F.max_pool3d(self.mask[:, None].float(), 3, stride=2, padding=1)[:, 0] > 0
+
+    def fine(self, indices: torch.Tensor) -> torch.Tensor:
+        i = indices.long()
+        return self.mask[i[:, 0], i[:, 1], i[:, 2], i[:, 3]]
+
+    def coarse(self, indices: torch.Tensor) -> torch.Tensor:
+        i = indices.long()
+        return self.pooled[i[:, 0], i[:, 1], i[:, 2], i[:, 3]]
+
+
+def _keep(x: SparseTensor, test) -> SparseTensor:
+    """The sites of x for which test(indices) is True (all when test is None). The index set changes, so the
+    rulebooks of later layers are built for the kept sites."""
+    if test is None:
         return x
-    idx = x.indices.long()
-    inside = mask[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]
+    inside = test(x.indices)
     return SparseTensor(x.features[inside], x.indices[inside], x.spatial_shape, x.batch_size)
 
 
@@ -126,17 +140,19 @@ def gather_sites(targets: OccupancyTargets, logits: SparseTensor) -> tuple[torch
     return targets.region[b, r, p, t], targets.label[b, r, p, t], targets.weight[b, r, p, t]
 
 
-def occupancy_focal_loss(logits: SparseTensor, targets: OccupancyTargets, gamma: float = 2.0) -> torch.Tensor:
-    """Eq. 7-8: sum over region voxels of w_v * (1 - p_v)^gamma * -log(p_v), divided by |R_OC u R_SM|.
-
-    Region voxels that Omega has no site for contribute no gradient; they are counted in the normaliser,
-    as the paper's sum runs over the whole region.
-    """
-    in_region, label, weight = gather_sites(targets, logits)
-    z = logits.features[:, 0]
+def focal_loss_at_sites(logit: torch.Tensor, in_region: torch.Tensor, label: torch.Tensor, weight: torch.Tensor,
+                        region_size: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+    """Eq. 7-8 given each site's logit and target: sum of w_v (1 - p_v)^gamma (-log p_v) over the sites in
+    the region, divided by region_size."""
     # log p_v and log(1 - p_v) from the logit, numerically stable.
-    log_p = torch.where(label > 0, F.logsigmoid(z), F.logsigmoid(-z))
-    p_v = log_p.exp()
-    loss = weight * (1 - p_v).pow(gamma) * -log_p
+    log_p = torch.where(label > 0, F.logsigmoid(logit), F.logsigmoid(-logit))
+    loss = weight * (1 - log_p.exp()).pow(gamma) * -log_p
     loss = torch.where(in_region, loss, torch.zeros_like(loss))
-    return loss.sum() / targets.region.sum().clamp(min=1)
+    return loss.sum() / region_size.clamp(min=1)
+
+
+def occupancy_focal_loss(logits: SparseTensor, targets: OccupancyTargets, gamma: float = 2.0) -> torch.Tensor:
+    """Eq. 7-8 on the spherical grid: normalised by |R_OC u R_SM|. Region voxels that Omega has no site for
+    contribute no gradient; they are counted in the normaliser, as the paper's sum runs over the whole region."""
+    in_region, label, weight = gather_sites(targets, logits)
+    return focal_loss_at_sites(logits.features[:, 0], in_region, label, weight, targets.region.sum(), gamma)

@@ -120,10 +120,6 @@ def test_resume_refuses_another_config(scenes, tmp_path):
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_variants_build_and_train_one_step(scenes, tmp_path, variant):
-    if VARIANTS[variant]["coords"] == "cartesian":
-        with pytest.raises(ValueError, match="not implemented"):
-            BtcDet(_config(variant=variant))
-        return
     config = _config(variant=variant, **{"data.augment": NO_AUGMENT})
     result = train(dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=1)), scenes,
                    tmp_path, progress=False)

@@ -13,7 +13,8 @@ import torch.nn.functional as F
 from btc_model.backbone import SparseBackbone
 from btc_model.data.voxelize import VoxelGrid
 from btc_model.fusion import gather_at, max_pool_occupancy, merge_into_input, spherical_to_cartesian_max
-from btc_model.occupancy_net import OccupancyNet, OccupancyTargets, occupancy_focal_loss, spherical_input
+from btc_model.occupancy_net import (OccupancyNet, OccupancyTargets, RegionSites, occupancy_focal_loss, spherical_input,
+                                     spherical_sparse_shape)
 from btc_model.sparse import SparseTensor
 from btc_prep.spherical import SphericalGrid
 
@@ -105,7 +106,7 @@ def test_occupancy_net_predicts_at_new_sites_and_backpropagates():
     torch.manual_seed(0)
     x = _spherical_batch(np.random.default_rng(3))
     for mode in ("transpose", "inverse"):
-        net = OccupancyNet(SMALL, channels=(4, 8, 8, 8, 8), up_mode=mode)
+        net = OccupancyNet(spherical_sparse_shape(SMALL), channels=(4, 8, 8, 8, 8), up_mode=mode)
         out = net(x)
         assert out.spatial_shape == x.spatial_shape and out.features.shape[1] == 1
         inp = {tuple(r) for r in x.indices.tolist()}
@@ -116,7 +117,7 @@ def test_occupancy_net_predicts_at_new_sites_and_backpropagates():
         # With the region given, the output has exactly the unpruned output's sites inside the region
         n_r, n_phi, n_theta = SMALL.shape
         region = torch.from_numpy(np.random.default_rng(5).uniform(size=(2, n_r, n_phi, n_theta)) < 0.5)
-        pruned = net(x, region)
+        pruned = net(x, RegionSites(region))
         i = out.indices.long()
         expected = {tuple(r) for r, keep in zip(out.indices.tolist(), region[i[:, 0], i[:, 3], i[:, 2], i[:, 1]])
                     if keep}
@@ -162,3 +163,23 @@ def test_backbone_fusion_shapes_and_gradients(fuse_layers):
         assert out.occupancy_per_stage[i - 1] is not None
     with pytest.raises(ValueError, match="pass the occupancy map") if fuse_layers else contextlib.nullcontext():
         net(vox, None)
+
+
+def test_spherical_index_of_cartesian_sites_matches_numpy():
+    from btc_model.fusion import spherical_index_of_sites
+    from btc_prep.spherical import voxel_indices
+
+    rng = np.random.default_rng(6)
+    sites = _random_sites(rng, CART.spatial_shape, 500, 2)
+    rotation = torch.tensor([0.0, -0.3])
+    sph, valid = spherical_index_of_sites(sites, CART, SMALL, rotation)
+    i = sites.numpy().astype(np.float64)
+    centre = np.array(CART.point_range[:3]) + (i[:, [3, 2, 1]] + 0.5) * np.array(CART.voxel_size)
+    a = -rotation.numpy().astype(np.float64)[sites[:, 0].numpy()]
+    back = np.stack([np.cos(a) * centre[:, 0] - np.sin(a) * centre[:, 1],
+                     np.sin(a) * centre[:, 0] + np.cos(a) * centre[:, 1], centre[:, 2]], axis=1)
+    ref = voxel_indices(back, SMALL)
+    ok = ref[:, 0] >= 0
+    np.testing.assert_array_equal(valid.numpy(), ok)
+    np.testing.assert_array_equal(sph[valid][:, 1:].numpy(), ref[ok])
+    assert ok.sum() > 50 and (~ok).sum() > 50
