@@ -77,24 +77,32 @@ def local_grid_points(rois: Tensor, grid_size: tuple[int, int, int], shift_lambd
 
 
 class _WeightedGather(torch.autograd.Function):
-    """out[p] = sum_k weights[p, k] * table[rows[p, k]]: one (P, C) temporary per corner, and a backward
-    that scatters into the table rows (faster than autograd's gather-then-sum and its saved (P, 8, C))."""
+    """out[p] = sum_k weights[p, k] * table[rows[p, k]] over the corners k with rows >= 0 (-1 = absent).
+
+    Corner by corner, only the hits are gathered and scattered: the work follows the occupied cells, a
+    temporary is at most (P, C), and the backward keeps only the hit lists (no (P, 8, C) gathered copy).
+    """
 
     @staticmethod
     def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> Tensor:
         out = table.new_zeros(rows.shape[0], table.shape[1])
+        saved = []
         for k in range(rows.shape[1]):
-            out.addcmul_(table.index_select(0, rows[:, k]), weights[:, k:k + 1])
-        ctx.save_for_backward(rows, weights)
+            point = torch.nonzero(rows[:, k] >= 0, as_tuple=True)[0]
+            row, w = rows[point, k], weights[point, k:k + 1]
+            out.index_add_(0, point, table.index_select(0, row) * w)  # each point once per corner: no clash
+            saved += [point, row, w]
+        ctx.save_for_backward(*saved)
         ctx.table_rows = table.shape[0]
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        rows, weights = ctx.saved_tensors
+        saved = ctx.saved_tensors
         grad_table = grad.new_zeros(ctx.table_rows, grad.shape[1])
-        for k in range(rows.shape[1]):
-            grad_table.index_add_(0, rows[:, k], grad * weights[:, k:k + 1])
+        for k in range(0, len(saved), 3):
+            point, row, w = saved[k:k + 3]
+            grad_table.index_add_(0, row, grad.index_select(0, point) * w)
         return grad_table, None, None
 
 
@@ -104,7 +112,7 @@ def trilinear_sample(source: SparseTensor, frame: MapFrame, points: Tensor, batc
     The map is read as its densified grid: the 8 cells around a point are looked up by key (binary search
     in the sorted site keys), absent or out-of-grid cells contribute 0. A point at a cell centre gets that
     cell's features exactly. Differentiable in the features. Memory: the lookup runs in chunks; what is
-    kept for the backward is (P, 8) rows and weights, not (P, 8, C) gathered features.
+    kept for the backward is the list of hit corners, not (P, 8, C) gathered features.
     """
     c = source.features.shape[1]
     n_points = points.shape[0]
@@ -117,9 +125,6 @@ def trilinear_sample(source: SparseTensor, frame: MapFrame, points: Tensor, batc
     keys = flat_keys(source.indices, source.spatial_shape, pad)
     order = torch.argsort(keys)
     sorted_keys = keys[order]
-    # One zero row for the misses, so every corner is a plain gather.
-    table = torch.cat([source.features, source.features.new_zeros(1, c)])
-    miss = source.num_sites
     origin = torch.tensor(frame.origin, dtype=points.dtype, device=dev)
     step = torch.tensor(frame.step, dtype=points.dtype, device=dev)
     zs, ys, xs = source.spatial_shape
@@ -142,6 +147,6 @@ def trilinear_sample(source: SparseTensor, frame: MapFrame, points: Tensor, batc
         query = base_key[:, None] + corner_offsets[None]  # (p, 8)
         pos = torch.searchsorted(sorted_keys, query.reshape(-1)).clamp(max=len(sorted_keys) - 1).view_as(query)
         hit = (sorted_keys[pos] == query) & inside
-        all_rows.append(torch.where(hit, order[pos], torch.full_like(pos, miss)))
+        all_rows.append(torch.where(hit, order[pos], torch.full_like(pos, -1)))
         all_weights.append(torch.where(corners[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(dim=-1))
-    return _WeightedGather.apply(table, torch.cat(all_rows), torch.cat(all_weights))
+    return _WeightedGather.apply(source.features, torch.cat(all_rows), torch.cat(all_weights))
