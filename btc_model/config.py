@@ -207,6 +207,14 @@ class RoiConfig:
     nms_iou_threshold: float = 0.1  # released: class-agnostic final NMS
     nms_pre_max: int = 4096  # released
     nms_post_max: int = 500  # released
+    # The refinement network (App. D gives the structure, not the widths; these follow the released ConvHead).
+    enabled: bool = True  # false: a one-stage detector whose final boxes are the RPN's proposals
+    channels: int = 128  # f_geo and local-grid feature channels
+    shared_fc: tuple[int, ...] = (256, 128)
+    branch_fc: tuple[int, ...] = (64,)
+    dropout: float = 0.3
+    add_gt_boxes: bool = True  # training: GT boxes join the proposals, so every frame has foreground RoIs
+    smooth_l1_beta: float = 1.0 / 9.0
 
 
 @dataclass(frozen=True)
@@ -477,6 +485,7 @@ def validate(config: BtcDetConfig) -> None:
     _check(0.0 <= roi.cls_bg_threshold < roi.cls_fg_threshold <= 1.0, "model.roi",
            "need 0 <= cls_bg_threshold < cls_fg_threshold <= 1")
     _check(0.0 < roi.fg_ratio <= 1.0, "model.roi.fg_ratio", "must be in (0, 1]")
+    _check(roi.channels > 0 and 0.0 <= roi.dropout < 1.0, "model.roi", "need channels > 0 and dropout in [0, 1)")
     opt = config.optim
     _check(opt.epochs > 0 and opt.batch_size > 0, "optim", "epochs and batch_size must be > 0")
     _check(0.0 < opt.pct_start < 1.0, "optim.pct_start", "must be in (0, 1)")

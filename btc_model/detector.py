@@ -6,6 +6,7 @@ Stage by stage (paper Sec. 3):
    are mapped to Cartesian voxels by their centres, max-pooled per voxel (Eq. 9): P(O_S)_perp.
 3. Psi takes the Cartesian point voxels and concatenates P(O_S)_perp at the configured layers (Eq. 10).
 4. Height compression, the 2-D BEV network and the anchor head give proposals.
+5. The ROI head refines them on f_geo (Psi's stages 2-4 and P(O_S)_perp) with 27 shifted local grids.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from .data.voxelize import VoxelGrid
 from .fusion import CartesianRegionSites, spherical_index_of_sites, spherical_to_cartesian_max
 from .occupancy_net import (OccupancyNet, RegionSites, _keep, focal_loss_at_sites, occupancy_focal_loss,
                             spherical_input, spherical_sparse_shape)
+from .roi_head import RoiHead, RoiOutput, RoiTargets
 from .rpn import AnchorHead, RPNOutput
 from .sparse import SparseTensor
 from .timing import no_timer
@@ -35,6 +37,9 @@ from .timing import no_timer
 class DetectorOutput:
     rpn: RPNOutput
     backbone: BackboneOutput
+    proposals: list[Boxes]  # the RPN's boxes after NMS (train or test counts)
+    roi: RoiOutput | None  # refinement of the (sampled, in training) proposals; None without a ROI head
+    roi_targets: RoiTargets | None  # training only
     occupancy_logits: SparseTensor | None  # Omega's output at its sites inside R_OC u R_SM (spherical, or Cartesian for BtcDet_3)
     occupancy_cartesian: SparseTensor | None  # P(O_S)_perp: (probability, has-value) on Cartesian sites
 
@@ -76,6 +81,7 @@ class BtcDet(nn.Module):
         self.height_compression = HeightCompression()
         self.bev = BEVBackbone.from_config(channels[4] * depth, model.bev)
         self.rpn = AnchorHead.from_config(config, self.bev.out_channels)
+        self.roi_head = RoiHead.from_config(config, channels[:4]) if model.roi.enabled else None
         for module in self.modules():
             if isinstance(module, nn.modules.batchnorm._BatchNorm):
                 module.momentum = model.bn_momentum
@@ -149,12 +155,27 @@ class BtcDet(nn.Module):
             bev = self.bev(self.height_compression(features.out.dense()))
         with timer("rpn"):
             rpn = self.rpn(bev)
-        return DetectorOutput(rpn, features, logits, cartesian)
+        with timer("proposals"):
+            nms = self.config.model.rpn.nms_train if self.training else self.config.model.rpn.nms_test
+            proposals = self.rpn.proposals(rpn, nms)
+        roi = targets = None
+        if self.roi_head is not None:
+            with timer("roi"):
+                rois = proposals
+                if self.training:
+                    rois, targets = self.roi_head.sample(proposals, batch.gt_boxes, batch.gt_labels)
+                roi = self.roi_head(features, cartesian if self.config.model.occupancy.fuse_fgeo else None, rois)
+        return DetectorOutput(rpn, features, proposals, roi, targets, logits, cartesian)
 
     def loss(self, output: DetectorOutput, batch: Batch) -> dict[str, torch.Tensor]:
-        """Loss terms and 'total' = occupancy.loss_weight * L_shape + L_rpn (Eq. 18 without L_pr)."""
+        """Loss terms and 'total' = occupancy.loss_weight * L_shape + L_rpn + L_pr (Eq. 18)."""
         terms = self.rpn.loss(output.rpn, batch.gt_boxes, batch.gt_labels)
         total = terms["rpn"]
+        if output.roi is not None:
+            if output.roi_targets is None:
+                raise ValueError("the ROI loss needs the training-mode forward (sampled RoIs and their targets)")
+            terms.update(self.roi_head.loss(output.roi, output.roi_targets))
+            total = total + terms["roi"]
         if output.occupancy_logits is not None:
             if batch.occupancy_targets is None:
                 raise ValueError("Omega is trained with occupancy labels: build the dataset with with_labels=True")
@@ -175,13 +196,11 @@ class BtcDet(nn.Module):
                                    targets.weight[b, r, p, t], targets.region.sum(), occ.focal_gamma)
 
     @torch.no_grad()
-    def proposals(self, output: DetectorOutput) -> list[Boxes]:
-        nms = self.config.model.rpn.nms_train if self.training else self.config.model.rpn.nms_test
-        return self.rpn.proposals(output.rpn, nms)
-
-    @torch.no_grad()
     def detect(self, output: DetectorOutput) -> list[Boxes]:
-        """Final boxes per sample: the proposals scoring at least model.roi.score_threshold (a low default,
-        because R11 AP is very sensitive to a high cut: notes §5)."""
+        """Final boxes per sample: the refined boxes (score threshold and per-class NMS of model.roi), or,
+        without a ROI head, the proposals scoring at least model.roi.score_threshold (a low default, because
+        R11 AP is very sensitive to a high cut: notes §5)."""
+        if output.roi is not None:
+            return self.roi_head.detections(output.roi)
         threshold = self.config.model.roi.score_threshold
-        return [p.select(p.scores >= threshold) for p in self.proposals(output)]
+        return [p.select(p.scores >= threshold) for p in output.proposals]

@@ -44,7 +44,8 @@ def detections_to_labels(detections: Boxes, classes: tuple[str, ...], calib: Cal
 class InferenceResult:
     frame_ids: list[str]
     predictions: list[Labels]
-    recall: dict[float, float]  # IoU threshold -> share of GT boxes matched by a detection (3D IoU)
+    recall: dict[float, float]  # IoU threshold -> share of GT boxes matched by a final detection (3D IoU)
+    proposal_recall: dict[float, float]  # the same for the RPN's proposals (after NMS)
     num_gt: int
     occupancy: list[OccupancyMetrics] = field(default_factory=list)
 
@@ -64,7 +65,8 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
     classes = tuple(model.config.data.classes)
     evaluator = OccupancyEvaluator(dataset.spherical_grid) if model.occupancy_net is not None and \
         dataset.with_labels else None
-    predictions, ids, hits, num_gt = [], [], {t: 0 for t in RECALL_THRESHOLDS}, 0
+    predictions, ids, num_gt = [], [], 0
+    hits = {kind: {t: 0 for t in RECALL_THRESHOLDS} for kind in ("detections", "proposals")}
     indices = list(range(len(dataset)))
     for start in tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress):
         samples = [dataset[i] for i in indices[start:start + batch_size]]
@@ -80,14 +82,17 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
                 write_label(Path(out_dir) / f"{sample.frame_id}.txt", labels)
             gt = batch.gt_boxes[k]
             num_gt += len(gt)
-            if len(gt) and len(det):
-                best = iou3d(gt.double(), det.boxes.double()).max(dim=1).values
-                for t in RECALL_THRESHOLDS:
-                    hits[t] += int((best >= t).sum())
+            for kind, boxes in (("detections", det), ("proposals", output.proposals[k])):
+                if len(gt) and len(boxes):
+                    best = iou3d(gt.double(), boxes.boxes.double()).max(dim=1).values
+                    for t in RECALL_THRESHOLDS:
+                        hits[kind][t] += int((best >= t).sum())
         if evaluator is not None:
             _add_occupancy(evaluator, output, batch, samples)
-    recall = {t: hits[t] / num_gt if num_gt else float("nan") for t in RECALL_THRESHOLDS}
-    return InferenceResult(ids, predictions, recall, num_gt, evaluator.result() if evaluator else [])
+    recall = {kind: {t: h / num_gt if num_gt else float("nan") for t, h in counts.items()}
+              for kind, counts in hits.items()}
+    return InferenceResult(ids, predictions, recall["detections"], recall["proposals"], num_gt,
+                           evaluator.result() if evaluator else [])
 
 
 def _add_occupancy(evaluator: OccupancyEvaluator, output, batch, samples) -> None:
@@ -121,7 +126,8 @@ def evaluate_model(model: BtcDet, dataset: BtcDataset, device: str = "cpu", out_
     result = evaluate(gt, inference.predictions, classes=classes, overlap_sets=overlap_sets,
                       frame_ids=inference.frame_ids)
     result = result.with_extra("proposal recall (3D IoU)",
-                               {f"recall@{t}": v for t, v in inference.recall.items()})
+                               {f"recall@{t}": v for t, v in inference.proposal_recall.items()})
+    result = result.with_extra("detection recall (3D IoU)", {f"recall@{t}": v for t, v in inference.recall.items()})
     for m in inference.occupancy:
         result = result.with_extra(f"occupancy t={m.threshold}", {
             "precision": m.precision, "recall": m.recall, "f1": m.f1, "accuracy": m.accuracy,

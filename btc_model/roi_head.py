@@ -273,7 +273,9 @@ class RoiHead(nn.Module):
     @classmethod
     def from_config(cls, config: BtcDetConfig, stage_channels: tuple[int, int, int, int]) -> "RoiHead":
         grid = VoxelGrid(tuple(config.data.point_cloud_range), tuple(config.data.voxel_size))
-        return cls(grid, stage_channels, config.model.occupancy.fuse_fgeo, config.model.roi)
+        roi = config.model.roi
+        return cls(grid, stage_channels, config.model.occupancy.fuse_fgeo, roi, roi.channels, tuple(roi.shared_fc),
+                   tuple(roi.branch_fc), roi.dropout, roi.add_gt_boxes, roi.smooth_l1_beta)
 
     # ------------------------------------------------------------------------------------- forward
     def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:

@@ -170,8 +170,11 @@ def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resum
     dataset = dataset_from_config(config, sources, training=True)
     per_rank_batch = max(1, config.optim.batch_size // world)
     sampler = EpochSampler(len(dataset), config.seed, rank, world)
+    # The loader gets its own generator: each new iterator draws a seed from it, and drawing from the global
+    # one would shift dropout and RoI sampling after a resume.
     loader = torch.utils.data.DataLoader(dataset, batch_size=per_rank_batch, sampler=sampler, num_workers=workers,
-                                         collate_fn=collate, drop_last=False, persistent_workers=False)
+                                         collate_fn=collate, drop_last=False, persistent_workers=False,
+                                         generator=torch.Generator().manual_seed(config.seed))
     steps_per_epoch = math.ceil(len(sampler) / per_rank_batch)
     model = BtcDet(config).to(device)
     optimizer, scheduler = build_optimizer(model, config, steps_per_epoch * config.optim.epochs)

@@ -73,8 +73,8 @@ def test_every_stage_has_gradients(scenes):
     assert output.rpn.cls_logits.shape == (2, n_anchors, 1) and output.rpn.box_codes.shape == (2, n_anchors, 7)
     assert output.occupancy_logits.num_sites > 0 and output.occupancy_cartesian.features.shape[1] == 2
     losses = model.loss(output, batch)
-    assert set(losses) == {"rpn_cls", "rpn_loc", "rpn_dir", "rpn", "shape", "total"}
-    expected = losses["rpn"] + 0.3 * losses["shape"]
+    assert set(losses) == {"rpn_cls", "rpn_loc", "rpn_dir", "rpn", "shape", "roi_cls", "roi_reg", "roi", "total"}
+    expected = losses["rpn"] + 0.3 * losses["shape"] + losses["roi"]
     assert math.isclose(losses["total"].item(), expected.item(), rel_tol=1e-6)
     losses["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
@@ -94,7 +94,7 @@ def test_overfits_two_frames(scenes, tmp_path):
     assert np.mean(losses[40:60]) < np.mean(losses[10:30])
     model = model_from_checkpoint(tmp_path / "latest.pt")
     result = run_inference(model, dataset_from_config(config, scenes, training=False))
-    assert result.num_gt > 10 and result.recall[0.5] >= 0.9, result.recall
+    assert result.num_gt > 10 and result.proposal_recall[0.5] >= 0.9, result.proposal_recall
 
 
 def test_resume_gives_the_same_next_step(scenes, tmp_path):
