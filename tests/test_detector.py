@@ -13,16 +13,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
-from btc_model.config import VARIANTS, config_from_dict, config_to_dict, load_config
+from btc_model.config import VARIANTS, config_from_dict, config_to_dict
 from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
-from btc_model.infer import run_inference
+from btc_model.evaluation import evaluate, format_table
+from btc_model.infer import ground_truth_labels, run_inference
 from btc_model.train import dataset_from_config, model_from_checkpoint, train
 from btc_prep.gtdb import build_gtdb
 from btc_prep.synth import write_dataset
 from btc_prep.synth_scene import SynthConfig
+from cli.eval import main as eval_cli
 
 REPO = Path(__file__).resolve().parents[1]
 NO_AUGMENT = {"gt_sampling": False, "flip_probability": 0.0, "rotation_range": [0.0, 0.0], "scale_range": [1.0, 1.0]}
@@ -86,15 +89,32 @@ def _log(out_dir: Path) -> list[dict]:
 
 
 def test_overfits_two_frames(scenes, tmp_path):
-    """Loss falls steadily and the proposals recover the boxes (RPN recall at 3D IoU 0.5 >= 0.9)."""
-    config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 40, "optim.batch_size": 1})  # 80 steps
+    """The full model (Omega, fusion, RPN, ROI head) learns two frames by heart: the loss falls steadily,
+    the proposals recover the boxes (RPN recall at 3D IoU 0.5 >= 0.9) and the final boxes reach 3D AP >= 90
+    at IoU 0.7. A few minutes on one CPU thread (300 steps)."""
+    config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 150, "optim.batch_size": 1})
     train(config, scenes, tmp_path, progress=False)
     losses = [r["total"] for r in _log(tmp_path)]
-    assert np.mean(losses[-10:]) < 0.25 * np.mean(losses[:10])
-    assert np.mean(losses[40:60]) < np.mean(losses[10:30])
+    assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:20])
+    assert np.mean(losses[100:150]) < np.mean(losses[20:70])
     model = model_from_checkpoint(tmp_path / "latest.pt")
-    result = run_inference(model, dataset_from_config(config, scenes, training=False))
+    dataset = dataset_from_config(config, scenes, training=False)
+    result = run_inference(model, dataset)
     assert result.num_gt > 10 and result.proposal_recall[0.5] >= 0.9, result.proposal_recall
+    # The devkit's AP samples 41 recall thresholds *by index*: with fewer than 41 valid objects it cannot
+    # reach 100 even for perfect boxes (docs/evaluation.md). Listing the two frames 4 times gives > 41
+    # moderate cars without changing precision or recall.
+    gt = ground_truth_labels(dataset, result.frame_ids)
+    ap = evaluate(gt * 4, result.predictions * 4, classes=("Car",))
+    assert ap.n_gt[0, 1] > 41
+    assert ap.ap("Car", "3d", "moderate", recall_points=40) >= 90, format_table(ap)
+    # btc-eval --checkpoint runs the same inference from the command line.
+    cli = CliRunner().invoke(eval_cli, ["--checkpoint", str(tmp_path / "latest.pt"), "--data-root",
+                                        str(scenes.data_root), "--gtdb", str(scenes.gtdb_dir), "--split", "train",
+                                        "--classes", "Car", "--out-dir", str(tmp_path / "pred")])
+    assert cli.exit_code == 0, cli.output
+    assert "Car AP_R40@0.70, 0.70, 0.70" in cli.output and "occupancy t=0.5" in cli.output
+    assert sorted(p.name for p in (tmp_path / "pred").iterdir()) == ["000000.txt", "000001.txt"]
 
 
 def test_resume_gives_the_same_next_step(scenes, tmp_path):
