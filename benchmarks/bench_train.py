@@ -4,7 +4,8 @@ config) on a full-size real KITTI frame and on a synthetic one.
     python benchmarks/bench_train.py [--config configs/kitti_car.toml] [--threads 2] [--repeats 3]
 
 Stages: data (load, GT sampling, augmentation, labels, voxels, collate), omega, fusion, psi, bev, rpn,
-loss, backward (training) and proposals (decode + NMS, inference). Best of --repeats after one warm-up.
+proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, refinement), loss, backward
+(training) and detect (final score threshold + per-class NMS, inference). Best of --repeats after one warm-up.
 Issue 7's target for the finished detector's inference: <= 1.5 s per frame on 2 cores.
 """
 
@@ -29,8 +30,8 @@ from btc_prep.synth import write_dataset
 from btc_prep.synth_scene import SynthConfig
 
 REPO = Path(__file__).resolve().parents[1]
-TRAIN_STAGES = ("data", "omega", "fusion", "psi", "bev", "rpn", "loss", "backward")
-INFER_STAGES = ("data", "omega", "fusion", "psi", "bev", "rpn", "proposals")
+TRAIN_STAGES = ("data", "omega", "fusion", "psi", "bev", "rpn", "proposals", "roi", "loss", "backward")
+INFER_STAGES = ("data", "omega", "fusion", "psi", "bev", "rpn", "proposals", "roi", "detect")
 
 
 def train_step(model: BtcDet, dataset, index: int) -> dict[str, float]:
@@ -54,7 +55,7 @@ def infer_step(model: BtcDet, dataset, index: int) -> dict[str, float]:
     with timer("data"):
         batch = collate([dataset[index]])
     output = model(batch, timer)
-    with timer("proposals"):
+    with timer("detect"):
         model.detect(output)
     return dict(timer.seconds)
 
