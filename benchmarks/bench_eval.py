@@ -246,7 +246,6 @@ def _np_statistics(ov, ov_dc, is_dc, ig_gt, ig_det, score, dalpha, galpha, thres
 def numpy_evaluate(gt: list[Labels], pred: list[Labels], classes=CLASSES, overlap_sets=("strict", "loose")):
     """(ap_r11, ap_r40) arrays shaped like EvalResult's, NaN where not evaluated."""
     overlaps = [_np_overlaps(g, p) for g, p in zip(gt, pred)]
-    all_names = np.array([n for p in pred for n in p.names], dtype=object)
     all_alpha = np.concatenate([p.alpha for p in pred]) if pred else np.zeros(0)
     compute_aos = len(all_alpha) > 0 and not np.any(all_alpha == -10)
     ap11 = np.full((len(classes), len(overlap_sets), 4, 3), np.nan)

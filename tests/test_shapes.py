@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from btc_prep import shapes as S
 from btc_prep.gtdb import GTDB_SCHEMA, read_objects
 from btc_prep.parquet_io import list_column, with_metadata, write_table_atomic
-from btc_prep.shapes_released import ReleasedConfig, ReleasedHeuristic, select_released
+from btc_prep.shapes_released import ReleasedConfig, select_released
 from cli.prep import main as prep_cli
 
 REPO = Path(__file__).resolve().parents[1]
