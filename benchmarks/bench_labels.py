@@ -24,29 +24,21 @@ from pathlib import Path  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from btc_prep.geometry import camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical  # noqa: E402
-from btc_prep.kitti import read_calib, read_label, read_velodyne  # noqa: E402
+from btc_prep.gtdb import frame_objects  # noqa: E402
+from btc_prep.kitti import KittiLayout  # noqa: E402
 from btc_prep.labels import compute_labels, compute_labels_numpy  # noqa: E402
 from btc_prep.spherical import SphericalGrid, compute_regions, voxelize  # noqa: E402
 
 
 def load(root: Path, fid: str, rng: np.random.Generator):
-    base = root / "training"
-    points = read_velodyne(base / "velodyne" / f"{fid}.bin")
-    calib = read_calib(base / "calib" / f"{fid}.txt")
-    lab = read_label(base / "label_2" / f"{fid}.txt")
-    lab = lab.select(np.flatnonzero(np.array([n != "DontCare" for n in lab.names])))
-    boxes = camera_to_lidar_boxes(lab.location, lab.dimensions, lab.rotation_y, calib)
-    inside = points_in_boxes(points, boxes)
+    """The frame's objects with own + mirrored shapes plus two jittered copies as borrowed points."""
+    objects = frame_objects(KittiLayout(root), fid)
     shapes, own = [], []
-    for j, box in enumerate(boxes):
-        c = to_canonical(points[inside[:, j]], box)
-        m = mirror_canonical(c) if lab.names[j] in ("Car", "Cyclist") else c[:0]
-        base_pts = np.concatenate([c, m])[:, :3]
+    for base_pts in objects.shapes():
         borrowed = np.concatenate([base_pts + rng.normal(0, 0.05, base_pts.shape) for _ in range(2)])
         shapes.append(np.concatenate([base_pts, borrowed]).astype(np.float32))
         own.append(len(base_pts))
-    return points, boxes, shapes, np.array(own)
+    return objects.points, objects.boxes, shapes, np.array(own)
 
 
 def best_of(fn, repeat: int) -> float:

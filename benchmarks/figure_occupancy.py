@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from btc_prep.geometry import box_corners, camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical
-from btc_prep.kitti import read_calib, read_label, read_velodyne
+from btc_prep.geometry import box_corners
+from btc_prep.gtdb import frame_objects
+from btc_prep.kitti import KittiLayout
 from btc_prep.labels import compute_labels
 from btc_prep.png import draw_line, draw_points, draw_text, new_image, write_png
 from btc_prep.spherical import OCCLUDED, OCCUPIED, SIGNAL_MISS, SphericalGrid, voxel_indices
@@ -26,19 +27,8 @@ SLICE_Z = -0.8  # metres (LiDAR frame): mid-height of a car on KITTI's ground (a
 
 
 def scene(root: Path, fid: str):
-    base = root / "training"
-    points = read_velodyne(base / "velodyne" / f"{fid}.bin")
-    calib = read_calib(base / "calib" / f"{fid}.txt")
-    lab = read_label(base / "label_2" / f"{fid}.txt")
-    lab = lab.select(np.flatnonzero(np.array([n != "DontCare" for n in lab.names])))
-    boxes = camera_to_lidar_boxes(lab.location, lab.dimensions, lab.rotation_y, calib)
-    inside = points_in_boxes(points, boxes)
-    shapes = []
-    for j, box in enumerate(boxes):
-        own = to_canonical(points[inside[:, j]], box)
-        mir = mirror_canonical(own) if lab.names[j] in ("Car", "Cyclist") else own[:0]
-        shapes.append(np.concatenate([own, mir])[:, :3])
-    return points, boxes, shapes
+    objects = frame_objects(KittiLayout(root), fid)
+    return objects.points, objects.boxes, objects.shapes()
 
 
 def colour(flags: np.ndarray, label: np.ndarray, weight: np.ndarray) -> np.ndarray:

@@ -17,8 +17,8 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .geometry import camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical
-from .kitti import KITTI_LABEL_CLASSES, KittiLayout, difficulty, fov_mask, read_calib, read_image_set, \
-    read_label, read_velodyne
+from .kitti import KITTI_LABEL_CLASSES, Calib, KittiLayout, Labels, difficulty, fov_mask, read_calib, \
+    read_image_set, read_label, read_velodyne
 from .parquet_io import list_column, read_table, row_list, with_metadata, write_table_atomic
 
 GTDB_SCHEMA = "btcdet.gtdb/1"
@@ -83,30 +83,55 @@ _OBJECT_SCALARS = ("frame_id", "object_index", "class", "truncated", "occluded",
                    "difficulty", "num_points", "num_mirrored")
 
 
-def _process_frame(layout: KittiLayout, frame_id: str, config: GtdbConfig) -> _FrameResult:
+@dataclass
+class FrameObjects:
+    """A frame's scan and its labelled objects, as build-gtdb sees them."""
+
+    calib: Calib
+    points: np.ndarray  # (N, 4) the whole scan
+    labels: Labels  # the kept objects (config.classes)
+    object_index: np.ndarray  # (M,) line index of each kept object in the label file
+    boxes: np.ndarray  # (M, 7) LiDAR boxes
+    own: list[np.ndarray]  # per object, its points in the canonical box frame (n_i, 4) float32
+    mirrored: list[np.ndarray]  # per object, de-duplicated mirrored points (empty unless mirrored class)
+
+    def shapes(self) -> list[np.ndarray]:
+        """Per object, own + mirrored x, y, z: the shape S-bar stands in for when there is no shapes table."""
+        return [np.concatenate([o, m])[:, :3] for o, m in zip(self.own, self.mirrored)]
+
+
+def frame_objects(layout: KittiLayout, frame_id: str, config: GtdbConfig = GtdbConfig()) -> FrameObjects:
+    """Read one frame and cut each kept object's points out of the scan (canonical frame, with mirror)."""
     calib = read_calib(layout.calib(frame_id))
     points = read_velodyne(layout.velodyne(frame_id))
     labels = read_label(layout.label(frame_id), with_score=False)
-    image_size = layout.image_size(frame_id)
-
     keep = np.array([name in config.classes for name in labels.names], dtype=bool)
-    object_index = np.flatnonzero(keep)
     labels = labels.select(keep)
     boxes = camera_to_lidar_boxes(labels.location, labels.dimensions, labels.rotation_y, calib)
     inside = points_in_boxes(points, boxes)
-    level = difficulty(labels.bbox, labels.occluded, labels.truncated)
-
-    cols: dict[str, list] = {name: [] for name in _OBJECT_SCALARS}
-    own, mirrored = [], []
     # One pass over the mask for all boxes: member point indices of each box, in scan order.
     box_of, point_of = np.nonzero(inside.T)
     members = np.split(point_of, np.searchsorted(box_of, np.arange(1, len(labels))))
+    own, mirrored = [], []
     for k in range(len(labels)):
         canonical = to_canonical(points[members[k]], boxes[k]).astype(np.float32)
-        extra = (mirror_canonical(canonical, config.mirror_tolerance) if labels.names[k] in config.mirror_classes
-                 else np.zeros((0, 4), np.float32))
         own.append(canonical)
-        mirrored.append(extra)
+        mirrored.append(mirror_canonical(canonical, config.mirror_tolerance)
+                        if labels.names[k] in config.mirror_classes else np.zeros((0, 4), np.float32))
+    return FrameObjects(calib, points, labels, np.flatnonzero(keep), boxes, own, mirrored)
+
+
+def _process_frame(layout: KittiLayout, frame_id: str, config: GtdbConfig) -> _FrameResult:
+    objects = frame_objects(layout, frame_id, config)
+    calib, points, labels, boxes = objects.calib, objects.points, objects.labels, objects.boxes
+    object_index = objects.object_index
+    image_size = layout.image_size(frame_id)
+    level = difficulty(labels.bbox, labels.occluded, labels.truncated)
+
+    cols: dict[str, list] = {name: [] for name in _OBJECT_SCALARS}
+    own, mirrored = objects.own, objects.mirrored
+    for k in range(len(labels)):
+        canonical, extra = own[k], mirrored[k]
         row = dict(frame_id=frame_id, object_index=int(object_index[k]), truncated=labels.truncated[k],
                    occluded=int(labels.occluded[k]), alpha=labels.alpha[k], rotation_y=labels.rotation_y[k],
                    difficulty=int(level[k]), num_points=len(canonical), num_mirrored=len(extra))

@@ -9,8 +9,9 @@ import pyarrow as pa
 import pytest
 from click.testing import CliRunner
 
-from btc_prep.geometry import camera_to_lidar_boxes, from_canonical, mirror_canonical, points_in_boxes, to_canonical
-from btc_prep.kitti import read_calib, read_label, read_velodyne
+from btc_prep.geometry import from_canonical, points_in_boxes, to_canonical
+from btc_prep.gtdb import frame_objects
+from btc_prep.kitti import KittiLayout, read_velodyne
 from btc_prep.labels import (BORROWED, IN_BOX, OBSERVED, OWN, LabelConfig, SceneSource, bake_labels, compute_labels,
                              compute_labels_numpy, label_and_weight, read_labels, table_labels)
 from btc_prep.parquet_io import list_column, with_metadata, write_table_atomic
@@ -128,19 +129,8 @@ def test_label_and_weight_rules():
 # ----------------------------------------------------------------------------------------------
 # real frames
 def kitti_scene(root, fid: str):
-    base = root / "training"
-    points = read_velodyne(base / "velodyne" / f"{fid}.bin")
-    calib = read_calib(base / "calib" / f"{fid}.txt")
-    lab = read_label(base / "label_2" / f"{fid}.txt")
-    lab = lab.select(np.flatnonzero(np.array([n != "DontCare" for n in lab.names])))
-    boxes = camera_to_lidar_boxes(lab.location, lab.dimensions, lab.rotation_y, calib)
-    inside = points_in_boxes(points, boxes)
-    shapes = []
-    for j, box in enumerate(boxes):
-        own = to_canonical(points[inside[:, j]], box)
-        mir = mirror_canonical(own) if lab.names[j] in ("Car", "Cyclist") else own[:0]
-        shapes.append(np.concatenate([own, mir])[:, :3])
-    return points, boxes, shapes, inside.sum(axis=0)
+    objects = frame_objects(KittiLayout(root), fid)
+    return objects.points, objects.boxes, objects.shapes(), np.array([len(o) for o in objects.own])
 
 
 def assert_labels_equal(a, b):
