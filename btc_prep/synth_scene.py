@@ -145,6 +145,17 @@ def _label_box(x: float, y: float, yaw: float, l: float, w: float, h: float, gro
     return np.array([x, y, ground_z + h / 2, l, w, h, (yaw + math.pi) % (2 * math.pi) - math.pi])
 
 
+def _object_parts(x: float, y: float, yaw: float, l: float, w: float, h: float, config: SynthConfig,
+                  rng: np.random.Generator | None):
+    """What every object builder starts from: a proportion sampler u(lo, hi) (mid value when rng is None),
+    the part extent inside the label box's margin, and the object's frame on the ground."""
+    def u(lo: float, hi: float) -> float:
+        return (lo + hi) / 2 if rng is None else float(rng.uniform(lo, hi))
+
+    m = config.label_margin
+    return u, (l - 2 * m, w - 2 * m, h - 2 * m), _Frame(x, y, yaw, -config.sensor_height + m)
+
+
 def make_car(x: float, y: float, yaw: float, l: float = 3.9, w: float = 1.6, h: float = 1.56,
              config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None) -> SceneObject:
     """A car: body box on four wheel boxes, a cabin box on top whose side faces are glass.
@@ -152,12 +163,7 @@ def make_car(x: float, y: float, yaw: float, l: float = 3.9, w: float = 1.6, h: 
     The label box (l, w, h) encloses every part with config.label_margin to spare on each side.
     Shape proportions are drawn from rng (fixed mid values when rng is None).
     """
-    def u(lo: float, hi: float) -> float:
-        return (lo + hi) / 2 if rng is None else float(rng.uniform(lo, hi))
-
-    m = config.label_margin
-    L, W, H = l - 2 * m, w - 2 * m, h - 2 * m
-    f = _Frame(x, y, yaw, -config.sensor_height + m)
+    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng)
     paint = u(0.1, 0.5)
     wheel_r = min(u(0.28, 0.34), 0.25 * H)
     clearance = u(0.15, 0.22) * H / 1.5
@@ -176,12 +182,7 @@ def make_car(x: float, y: float, yaw: float, l: float = 3.9, w: float = 1.6, h: 
 def make_pedestrian(x: float, y: float, yaw: float, l: float = 0.8, w: float = 0.6, h: float = 1.75,
                     config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None) -> SceneObject:
     """A pedestrian: two leg cylinders (in stride along the heading), a torso box and a head cylinder."""
-    def u(lo: float, hi: float) -> float:
-        return (lo + hi) / 2 if rng is None else float(rng.uniform(lo, hi))
-
-    m = config.label_margin
-    L, W, H = l - 2 * m, w - 2 * m, h - 2 * m
-    f = _Frame(x, y, yaw, -config.sensor_height + m)
+    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng)
     cloth = u(0.1, 0.5)
     leg_r = min(0.085, L / 4, W / 4)
     hip, shoulder = 0.47 * H, 0.82 * H
@@ -196,12 +197,7 @@ def make_pedestrian(x: float, y: float, yaw: float, l: float = 0.8, w: float = 0
 def make_cyclist(x: float, y: float, yaw: float, l: float = 1.76, w: float = 0.6, h: float = 1.73,
                  config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None) -> SceneObject:
     """A cyclist: two thin wheel boxes, a frame bar and handlebar, and a rider (legs, torso, head)."""
-    def u(lo: float, hi: float) -> float:
-        return (lo + hi) / 2 if rng is None else float(rng.uniform(lo, hi))
-
-    m = config.label_margin
-    L, W, H = l - 2 * m, w - 2 * m, h - 2 * m
-    f = _Frame(x, y, yaw, -config.sensor_height + m)
+    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng)
     metal, cloth = u(0.3, 0.6), u(0.1, 0.5)
     wheel = min(0.68, 0.4 * H, L / 2.2)
     for sx in (-1.0, 1.0):

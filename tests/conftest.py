@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,3 +35,13 @@ def sample_gtdb(kitti_root, tmp_path_factory) -> Path:
     for split in ("train", "val"):
         build_gtdb(kitti_root, split, out)
     return out
+
+
+@pytest.fixture
+def torch_one_thread():
+    """One torch intra-op thread for the test: deterministic sums, and no OpenMP spinning when the machine's
+    cores are shared (small tensors gain nothing from more threads)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

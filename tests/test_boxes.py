@@ -12,13 +12,7 @@ from btc_model.boxes import (Boxes, bev_intersection, bev_iou, classwise_nms, io
                              overlapping_pairs, paired_bev_iou, paired_iou3d, rotated_nms)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Small tensors: extra intra-op threads only add contention on a shared 2-core machine.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 # ------------------------------------------------------------------------------------ reference (float64)

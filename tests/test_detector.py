@@ -31,13 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 NO_AUGMENT = {"gt_sampling": False, "flip_probability": 0.0, "rotation_range": [0.0, 0.0], "scale_range": [1.0, 1.0]}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # One intra-op thread: deterministic sums and no spinning when the machine's cores are shared.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -26,12 +26,7 @@ GT = torch.tensor([[5.0, 1.2, -1.0, 3.9, 1.6, 1.5, 0.3], [9.0, -2.5, -1.1, 4.2, 
 CENTRE = GRID_SHIFTS.index((0, 0, 0))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def box_points(boxes: torch.Tensor, per_box: int, generator: torch.Generator) -> torch.Tensor:

@@ -19,13 +19,7 @@ from btc_model.rpn import (AnchorHead, Anchors, AnchorTargets, RPNOutput, apply_
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # These tensors are small: extra intra-op threads only add contention on a shared 2-core machine.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 CAR = AnchorClassConfig("Car", (4.0, 2.0, 1.5), -1.75, 0.6, 0.45)
 PED = AnchorClassConfig("Pedestrian", (0.8, 0.6, 1.73), -0.6, 0.5, 0.35)
