@@ -15,7 +15,9 @@ from btc_model.sparse import (
     SparseSequential,
     SparseTensor,
     SubMConv3d,
+    build_conv,
     build_subm,
+    build_transpose,
     cat_features,
     convert_spconv_state_dict,
     weight_from_spconv1,
@@ -33,12 +35,15 @@ SHAPE = (5, 6, 7)
 
 def random_sparse(seed: int, batch: int, per_sample: int, channels: int, shape=SHAPE, device="cpu",
                   dtype=torch.float32, shuffle: bool = True) -> SparseTensor:
-    """Distinct random sites per sample, rows shuffled across samples (exercises the unsorted path)."""
+    """Distinct random sites per sample, rows shuffled across samples (exercises the unsorted path), or with
+    shuffle=False in canonical (b, z, y, x) order, as the voxelizer and every strided layer produce them."""
     g = torch.Generator().manual_seed(seed)
     volume = shape[0] * shape[1] * shape[2]
     coords = []
     for b in range(batch):
         flat = torch.randperm(volume, generator=g)[:per_sample]
+        if not shuffle:
+            flat = flat.sort().values
         z, rest = flat // (shape[1] * shape[2]), flat % (shape[1] * shape[2])
         coords.append(torch.stack([torch.full_like(flat, b), z, rest // shape[2], rest % shape[2]], 1))
     coords = torch.cat(coords) if coords else torch.zeros(0, 4, dtype=torch.int64)
@@ -345,25 +350,52 @@ def test_from_voxels_rejects_bad_coordinates():
 
 
 def test_two_thread_split_equals_single_pass(monkeypatch):
-    """The CPU path that splits the offsets over two threads gives the dense results and the unsplit ones."""
+    """The CPU path that cuts the result rows in two halves (one per thread) gives the dense results and the
+    unsplit ones, forward and backward, for every conv kind; key-sorted sites are what make the cut possible."""
     import btc_model.sparse.conv as conv_module
 
+    calls = {"split": 0}
+    halves = conv_module._row_halves
+
+    def counting_halves(*args):
+        parts = halves(*args)
+        calls["split"] += len(parts) == 2
+        return parts
+
+    monkeypatch.setattr(conv_module, "_row_halves", counting_halves)
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        x = random_sparse(30, batch=2, per_sample=60, channels=3)
-        for layer, op in (
-            (init_layer(SubMConv3d(3, 4, 3, bias=True), 31),
+        x = random_sparse(30, batch=2, per_sample=60, channels=3, shuffle=False)
+        down = init_layer(SparseConv3d(3, 4, 3, 2, 1, bias=True, indice_key="down"), 32)
+        x_down = down(x)
+        cases = (
+            (x, init_layer(SubMConv3d(3, 4, 3, bias=True), 31),
              lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1)),
-            (init_layer(SparseConv3d(3, 4, 3, 2, 1, bias=True), 32),
-             lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=2, padding=1)),
-        ):
-            whole = layer(x).features.detach()
-            monkeypatch.setattr(conv_module, "_MIN_PAIRS_TO_SPLIT", 0)
-            split = check_against_dense(x, layer, op).features.detach()
-            monkeypatch.setattr(conv_module, "_MIN_PAIRS_TO_SPLIT", 10**12)
+            (x, down, lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=2, padding=1)),
+            (x, init_layer(SparseConvTranspose3d(3, 2, 3, 2, 1, bias=True), 33),
+             lambda d, w, b: F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=2, padding=1)),
+        )
+        for inp, layer, op in cases:
+            monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 10**12)
+            whole = layer(inp).features.detach()
+            monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0)
+            before = calls["split"]
+            split = check_against_dense(inp, layer, op).features.detach()
+            assert calls["split"] == before + 2  # forward and backward both ran in two halves
             torch.testing.assert_close(split, whole, rtol=1e-6, atol=1e-6)
             assert torch.get_num_threads() == 2 and conv_module._helper is not None  # restored; helper ran
+        inverse = init_layer(SparseInverseConv3d(4, 3, 3, indice_key="down", bias=True), 34)
+        monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 10**12)
+        whole = inverse(x_down).features.detach()
+        monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0)
+        torch.testing.assert_close(inverse(x_down).features.detach(), whole, rtol=1e-6, atol=1e-6)
+
+        shuffled = random_sparse(30, batch=2, per_sample=60, channels=3, shuffle=True)
+        layer = init_layer(SubMConv3d(3, 4, 3, bias=True), 31)
+        before = calls["split"]
+        check_against_dense(shuffled, layer, lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1))
+        assert calls["split"] == before  # unsorted sites: pairs out of row order, so the layer runs unsplit
     finally:
         torch.set_num_threads(threads)
 
@@ -375,7 +407,7 @@ def test_forked_child_gets_its_own_helper_thread(monkeypatch):
 
     import btc_model.sparse.conv as conv_module
 
-    monkeypatch.setattr(conv_module, "_MIN_PAIRS_TO_SPLIT", 0)
+    monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0)
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -394,3 +426,46 @@ def test_forked_child_gets_its_own_helper_thread(monkeypatch):
         assert os.waitstatus_to_exitcode(status) == 0
     finally:
         torch.set_num_threads(threads)
+
+
+def assert_same_rulebook(a, b):
+    assert a.counts == b.counts and a.identity_offset == b.identity_offset and a.out_shape == b.out_shape
+    assert torch.equal(a.pair_in, b.pair_in) and torch.equal(a.pair_out, b.pair_out)
+    assert torch.equal(a.out_indices, b.out_indices)
+
+
+@pytest.mark.parametrize("shuffle", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_numba_rulebooks_equal_torch_rulebooks(seed, shuffle):
+    """The CPU (numba) builders give exactly the torch builders' pairs, counts and output sites, in the same order,
+    for sorted and unsorted sites, every layer kind and several kernel / stride / padding geometries."""
+    x = random_sparse(40 + seed, batch=2, per_sample=[90, 25, 1][seed], channels=1, shape=(7, 9, 8), shuffle=shuffle)
+    for kernel in ((3, 3, 3), (3, 1, 3), (5, 5, 5), (1, 1, 1)):
+        assert_same_rulebook(build_subm(x.indices, x.spatial_shape, kernel),
+                             build_subm(x.indices, x.spatial_shape, kernel, cpu_builder=False))
+    for kernel, stride, padding in (((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 3, 3), (1, 1, 1), (0, 0, 0)),
+                                    ((2, 3, 1), (2, 1, 3), (0, 1, 0)), ((3, 3, 3), (2, 2, 2), (0, 1, 1))):
+        assert_same_rulebook(build_conv(x.indices, x.spatial_shape, kernel, stride, padding),
+                             build_conv(x.indices, x.spatial_shape, kernel, stride, padding, cpu_builder=False))
+        assert_same_rulebook(build_transpose(x.indices, x.spatial_shape, kernel, stride, padding, (1, 0, 0)),
+                             build_transpose(x.indices, x.spatial_shape, kernel, stride, padding, (1, 0, 0),
+                                             cpu_builder=False))
+
+
+def test_numba_rulebooks_equal_torch_rulebooks_on_a_kitti_frame(kitti_root):
+    """The same on a real scan, voxelized at 0.05 x 0.05 x 0.1 m: ~17k sites, 60k SubM and 58k strided pairs."""
+    from btc_prep.kitti import read_velodyne
+
+    points = read_velodyne(kitti_root / "training" / "velodyne" / "000000.bin")
+    shape = (41, 1600, 1408)
+    ijk = torch.from_numpy(((points[:, :3] - [0.0, -40.0, -3.0]) / [0.05, 0.05, 0.1]).astype("int64"))
+    ijk = ijk[torch.from_numpy((points[:, :3] >= [0.0, -40.0, -3.0]).all(1)) & (ijk < torch.tensor(shape[::-1])).all(1)]
+    zyx = torch.unique(ijk.flip(1), dim=0)
+    indices = torch.cat([torch.zeros(len(zyx), 1, dtype=torch.int64), zyx], 1).int()
+    assert len(indices) > 10000
+    assert_same_rulebook(build_subm(indices, shape, (3, 3, 3)), build_subm(indices, shape, (3, 3, 3), cpu_builder=False))
+    down = build_conv(indices, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1))
+    assert_same_rulebook(down, build_conv(indices, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), cpu_builder=False))
+    assert_same_rulebook(build_transpose(down.out_indices, down.out_shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), (0, 1, 1)),
+                         build_transpose(down.out_indices, down.out_shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), (0, 1, 1),
+                                         cpu_builder=False))

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
+from .cpu_kernels import scatter_add_rows_, split_points
 from .tensor import Shape3, SparseTensor
 from .threads import single_intra_op_thread
 
@@ -43,11 +44,17 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
     return segs
 
 
-# CPU parallelism: the offsets are split into two halves run by the calling thread and one helper thread,
-# each with a single intra-op thread. Per-op OpenMP parallelism (torch's default) pays a barrier per op,
-# ~80 small ops per layer; on a machine whose other core is busy each barrier can wait a scheduler
-# time-slice, which measured 5-10x slower than one thread. Two coarse halves join once per layer instead.
-_MIN_PAIRS_TO_SPLIT = 20000
+# CPU parallelism: the rows of the result are cut in two halves, one computed by the calling thread and one by
+# a helper thread, each with a single intra-op thread. Per-op OpenMP parallelism (torch's default) pays a
+# barrier per op, ~80 small ops per layer; on a machine whose other core is busy each barrier can wait a
+# scheduler time-slice, which measured 5-10x slower than one thread. Splitting by rows rather than by kernel
+# offsets gives each thread a disjoint half of the output to scatter into (half the cache footprint, and no
+# second full-size buffer to add at the end). It needs every offset's pairs in increasing row order, which all
+# rulebooks built here from key-sorted sites have; otherwise the layer runs unsplit.
+# A split pays only when each per-offset op is big: with ~2k pairs per offset (stage 1 and 4 of a KITTI
+# backbone) two threads measured 0.45-0.95x of one, the ~20 us ops then waiting on each other for the GIL and
+# the allocator; with >= 6.7k pairs per offset (stages 2 and 3) they measured 1.4-1.5x.
+_MIN_PAIRS_PER_OFFSET_TO_SPLIT = 4000
 _helper: ThreadPoolExecutor | None = None
 
 
@@ -67,22 +74,39 @@ def _helper_pool() -> ThreadPoolExecutor:
     return _helper
 
 
-def _split_run(work: Callable[[list[tuple[int, int, int]], bool], object], segs: list[tuple[int, int, int]],
-               device: torch.device, threads: int) -> tuple[object, object | None]:
-    """work(first_half, True), work(second_half, False) -> both results, in parallel on CPU when the caller
-    allowed `threads` >= 2 and there is enough work; else work(all, True), None."""
+Segments = list[tuple[int, int, int]]
+
+
+def _row_halves(rows: torch.Tensor, segs: Segments, num_rows: int, device: torch.device,
+                threads: int) -> list[tuple[int, int, Segments]]:
+    """[(first row, end row, the segments' pairs whose `rows` fall there)]: two halves when the CPU caller
+    allowed `threads` >= 2, there is enough work and the rows are ordered; else one part with everything."""
+    whole = [(0, num_rows, segs)]
     total = segs[-1][2] if segs else 0
-    if device.type != "cpu" or threads < 2 or total < _MIN_PAIRS_TO_SPLIT:
-        return work(segs, True), None
-    cut = next(i for i, (_, _, end) in enumerate(segs) if 2 * end >= total) + 1
+    if device.type != "cpu" or threads < 2 or total < _MIN_PAIRS_PER_OFFSET_TO_SPLIT * len(segs) or num_rows < 2:
+        return whole
+    mid = num_rows // 2
+    cuts = split_points(rows, segs, mid)
+    if cuts is None:
+        return whole
+    low = [(k, s, c) for (k, s, _), c in zip(segs, cuts) if c > s]
+    high = [(k, c, e) for (k, _, e), c in zip(segs, cuts) if e > c]
+    return [(0, mid, low), (mid, num_rows, high)]
+
+
+def _run_parts(work: Callable[[int, int, Segments], object],
+               parts: list[tuple[int, int, Segments]]) -> list[object]:
+    """work(*part) for every part; the second (if any) on the helper thread, concurrently with the first."""
+    if len(parts) == 1:
+        return [work(*parts[0])]
 
     def helper_work() -> object:
         with torch.no_grad():  # grad mode is per thread; the helper must not record a graph
-            return work(segs[cut:], False)
+            return work(*parts[1])
 
     future = _helper_pool().submit(helper_work)
-    mine = work(segs[:cut], True)
-    return mine, future.result()
+    mine = work(*parts[0])
+    return [mine, future.result()]
 
 
 class _PairConv(torch.autograd.Function):
@@ -90,14 +114,16 @@ class _PairConv(torch.autograd.Function):
 
     One offset at a time: its gathered rows and products are small enough to stay in cache, which measured
     about 2.7x faster than gathering all pairs into one buffer first (memory bandwidth is the limit).
+    `identity` (SubM only, where input row = output row) is the centre offset, applied as one dense product.
     """
 
     @staticmethod
     def forward(ctx, features, weight, bias, pair_in, pair_out, counts, num_out, identity):
         threads = torch.get_num_threads()
+        features = features.contiguous()
         with single_intra_op_thread(features.device):
             out = _PairConv._forward(features, weight, bias, pair_in, pair_out, counts, num_out, identity, threads)
-        ctx.save_for_backward(features.contiguous(), weight, pair_in, pair_out)
+        ctx.save_for_backward(features, weight, pair_in, pair_out)
         ctx.counts = counts
         ctx.identity = identity
         ctx.has_bias = bias is not None
@@ -105,23 +131,21 @@ class _PairConv(torch.autograd.Function):
 
     @staticmethod
     def _forward(features, weight, bias, pair_in, pair_out, counts, num_out, identity, threads):
-        features = features.contiguous()
+        out = features.new_empty(num_out, weight.shape[2])
 
-        def accumulate(part: list[tuple[int, int, int]], first: bool) -> torch.Tensor:
-            # The first half starts from the centre offset's dense product; the other from zeros.
-            if first and identity is not None:
-                out = features @ weight[identity]
+        def rows(lo: int, hi: int, segs: Segments) -> None:
+            part = out[lo:hi]
+            if identity is not None:
+                torch.mm(features[lo:hi], weight[identity], out=part)
             else:
-                out = features.new_zeros(num_out, weight.shape[2])
-            for k, start, end in part:
-                out.index_add_(0, pair_out[start:end], features.index_select(0, pair_in[start:end]) @ weight[k])
-            return out
+                part.zero_()
+            for k, start, end in segs:
+                product = features.index_select(0, pair_in[start:end]) @ weight[k]
+                scatter_add_rows_(part, pair_out[start:end], product, lo)
+            if bias is not None:
+                part += bias
 
-        out, other = _split_run(accumulate, _segments(counts), features.device, threads)
-        if other is not None:
-            out += other
-        if bias is not None:
-            out += bias
+        _run_parts(rows, _row_halves(pair_out, _segments(counts), num_out, features.device, threads))
         return out
 
     @staticmethod
@@ -136,30 +160,34 @@ class _PairConv(torch.autograd.Function):
         identity = ctx.identity
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad_x = grad_w = grad_b = None
-        if need_w:
-            grad_w = torch.zeros_like(weight)
-            if identity is not None:
-                torch.mm(features.t(), grad_out, out=grad_w[identity])
+        grad_x = features.new_empty(features.shape) if need_x else None
+        grad_w = grad_b = None
 
-        def accumulate(part: list[tuple[int, int, int]], first: bool) -> torch.Tensor | None:
-            gx = features.new_zeros(features.shape) if need_x else None
-            for k, start, end in part:
-                rows_in, rows_out = pair_in[start:end], pair_out[start:end]
-                g = grad_out.index_select(0, rows_out)
+        def rows(lo: int, hi: int, segs: Segments) -> torch.Tensor | None:
+            """Input rows lo:hi of grad_x, and this part's share of grad_w."""
+            gw = torch.zeros_like(weight) if need_w else None
+            if need_x:
+                part = grad_x[lo:hi]
+                if identity is not None:
+                    torch.mm(grad_out[lo:hi], weight[identity].t(), out=part)
+                else:
+                    part.zero_()
+            if need_w and identity is not None:
+                torch.mm(features[lo:hi].t(), grad_out[lo:hi], out=gw[identity])
+            for k, start, end in segs:
+                rows_in = pair_in[start:end]
+                g = grad_out.index_select(0, pair_out[start:end])
                 if need_x:
-                    gx.index_add_(0, rows_in, g @ weight[k].t())
-                if need_w:  # offsets are disjoint between the halves, so their weight rows are too
-                    torch.mm(features.index_select(0, rows_in).t(), g, out=grad_w[k])
-            return gx
+                    scatter_add_rows_(part, rows_in, g @ weight[k].t(), lo)
+                if need_w:
+                    gw[k].addmm_(features.index_select(0, rows_in).t(), g)
+            return gw
 
         if need_x or need_w:
-            grad_x, other = _split_run(accumulate, _segments(ctx.counts), features.device, threads)
-            if need_x:
-                if other is not None:
-                    grad_x += other
-                if identity is not None:
-                    grad_x += grad_out @ weight[identity].t()
+            parts = _run_parts(rows, _row_halves(pair_in, _segments(ctx.counts), features.shape[0], features.device,
+                                                 threads))
+            if need_w:
+                grad_w = parts[0] if len(parts) == 1 else parts[0] + parts[1]
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = grad_out.sum(0)
         return grad_x, grad_w, grad_b, None, None, None, None, None

@@ -1,4 +1,5 @@
-"""Rulebooks: the (input row, output row) pairs of each kernel offset, built vectorised in torch.
+"""Rulebooks: the (input row, output row) pairs of each kernel offset, built vectorised in torch (any device)
+or, for CPU tensors, by the numba builders of rulebook_cpu.py (same pairs, same order, 5-10x faster there).
 
 Kernel offsets are flattened z-major: k = (kz_i * ky + ky_i) * kx + kx_i. A pair (i, o) of offset k means
 input site i contributes x[i] @ W[k] to output site o. For a convolution, input coordinate
@@ -11,8 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from . import rulebook_cpu
 from .tensor import Shape3, flat_keys
 from .threads import single_intra_op_thread
 
@@ -81,14 +84,16 @@ def _empty_pairs(device: torch.device) -> torch.Tensor:
     return torch.zeros(0, dtype=torch.int64, device=device)
 
 
-def build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3) -> Rulebook:
-    """Submanifold rulebook: output sites = input sites; neighbour i of o at o + (k - kernel_size // 2)."""
+def build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3, cpu_builder: bool = True) -> Rulebook:
+    """Submanifold rulebook: output sites = input sites; neighbour i of o at o + (k - kernel_size // 2).
+
+    CPU tensors use the numba builder unless cpu_builder=False (the torch one, as on GPU; same result)."""
     # Dozens of small ops: on CPU one thread each beats per-op thread barriers (see conv.py).
     with single_intra_op_thread(indices.device):
-        return _build_subm(indices, spatial_shape, kernel_size)
+        return _build_subm(indices, spatial_shape, kernel_size, cpu_builder)
 
 
-def _build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3) -> Rulebook:
+def _build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape3, cpu_builder: bool) -> Rulebook:
     if any(k % 2 == 0 for k in kernel_size):
         raise ValueError(f"submanifold kernels must be odd, got {kernel_size}")
     device = indices.device
@@ -108,6 +113,13 @@ def _build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape
         keys, perm = torch.sort(keys)
     yp = spatial_shape[1] + 2 * radius[1]
     xp = spatial_shape[2] + 2 * radius[2]
+    if device.type == "cpu" and cpu_builder:
+        pin, pout, counts = rulebook_cpu.subm_pairs(keys.numpy(), np.array(kernel_size, np.int64), xp, yp * xp)
+        pin, pout = torch.from_numpy(pin), torch.from_numpy(pout)
+        if perm is not None:
+            pin, pout = perm[pin], perm[pout]
+        return Rulebook("subm", kernel_size, (1, 1, 1), radius, indices, indices, spatial_shape, spatial_shape,
+                        pin, pout, tuple(counts.tolist()), centre)
     rows = torch.arange(n, device=device)
     last = n - 1
     found: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # offset -> (input pos, output pos), sorted order
@@ -177,6 +189,7 @@ def _build_strided(
     kernel_size: Shape3,
     stride: Shape3,
     padding: Shape3,
+    cpu_builder: bool,
 ) -> Rulebook:
     device = indices.device
     num_k = kernel_size[0] * kernel_size[1] * kernel_size[2]
@@ -185,6 +198,11 @@ def _build_strided(
         return Rulebook(kind, kernel_size, stride, padding, indices, indices.new_zeros(0, 4), in_shape, out_shape,
                         _empty_pairs(device), _empty_pairs(device), (0,) * num_k, None)
     idx = indices.long()
+    if device.type == "cpu" and cpu_builder:
+        geometry = [np.array(v, np.int64) for v in (kernel_size, stride, padding, out_shape)]
+        pin, pout, counts, out_indices = rulebook_cpu.strided_pairs(idx.numpy(), *geometry, kind == "transpose")
+        return Rulebook(kind, kernel_size, stride, padding, indices, torch.from_numpy(out_indices), in_shape,
+                        out_shape, torch.from_numpy(pin), torch.from_numpy(pout), tuple(counts.tolist()), None)
     transpose = kind == "transpose"
     axes = [
         _axis_candidates(idx[:, a + 1], kernel_size[a], stride[a], padding[a], out_shape[a], transpose)
@@ -213,11 +231,14 @@ def _build_strided(
                     pin, pout, tuple(int(c) for c in counts), None)
 
 
-def build_conv(indices: torch.Tensor, in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3) -> Rulebook:
-    """Regular (strided) sparse conv: an output site is active iff its dense receptive field holds an active site."""
+def build_conv(indices: torch.Tensor, in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3,
+               cpu_builder: bool = True) -> Rulebook:
+    """Regular (strided) sparse conv: an output site is active iff its dense receptive field holds an active site.
+
+    CPU tensors use the numba builder unless cpu_builder=False (the torch one, as on GPU; same result)."""
     out_shape = conv_output_shape(in_shape, kernel_size, stride, padding)
     with single_intra_op_thread(indices.device):
-        return _build_strided("conv", indices, in_shape, out_shape, kernel_size, stride, padding)
+        return _build_strided("conv", indices, in_shape, out_shape, kernel_size, stride, padding, cpu_builder)
 
 
 def build_transpose(
@@ -227,8 +248,11 @@ def build_transpose(
     stride: Shape3,
     padding: Shape3,
     output_padding: Shape3 = (0, 0, 0),
+    cpu_builder: bool = True,
 ) -> Rulebook:
-    """Transposed sparse conv: every in-grid site that some active input reaches through the kernel is active."""
+    """Transposed sparse conv: every in-grid site that some active input reaches through the kernel is active.
+
+    CPU tensors use the numba builder unless cpu_builder=False (the torch one, as on GPU; same result)."""
     out_shape = transpose_output_shape(in_shape, kernel_size, stride, padding, output_padding)
     with single_intra_op_thread(indices.device):
-        return _build_strided("transpose", indices, in_shape, out_shape, kernel_size, stride, padding)
+        return _build_strided("transpose", indices, in_shape, out_shape, kernel_size, stride, padding, cpu_builder)
