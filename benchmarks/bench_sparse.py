@@ -2,7 +2,8 @@
 
 Frames: real scans from ../shared/kitti_sample (FOV-cropped), and a ray-cast synthetic frame when
 btc_prep.synth is present, voxelized at 0.05 x 0.05 x 0.1 m in x [0, 70.4], y [-40, 40], z [-3, 1]
--> grid (41, 1600, 1408). Ours runs at torch.set_num_threads(2), spconv at 1. Times are medians.
+-> grid (41, 1600, 1408). Ours runs at torch.set_num_threads(2) (and 1, for the scaling), spconv at 1. Times
+are medians over rounds in which every engine and setting runs once, in turn.
 
     .venv/bin/python benchmarks/bench_sparse.py [--repeats 9] [--frames 000000,000001]
 """
@@ -154,6 +155,42 @@ def median_ms(fn, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
+def interleaved_ms(fns: dict[str, tuple[int, object]], repeats: int) -> dict[str, float]:
+    """Median ms of each (threads, fn), the fns taking turns within every round, so that a change in what else
+    the shared machine is doing hits all of them alike instead of whichever ran during it."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for round_no in range(repeats + 2):
+        for name, (threads, fn) in fns.items():
+            torch.set_num_threads(threads)
+            t0 = time.perf_counter()
+            fn()
+            if round_no >= 2:  # two warm-up rounds: JIT, allocator, caches
+                times[name].append(time.perf_counter() - t0)
+    torch.set_num_threads(OUR_THREADS)
+    return {name: 1e3 * statistics.median(v) for name, v in times.items()}
+
+
+def thread_scaling(repeats: int = 15) -> float:
+    """How much faster two threads finish a fixed pure-compute job than one (2.0 on two free cores): the bound
+    on any two-thread speed-up on this machine. A numba loop without the GIL, run split over two threads."""
+    import numba
+    from concurrent.futures import ThreadPoolExecutor
+
+    @numba.njit(nogil=True)
+    def spin(values, rounds):
+        acc = 0.0
+        for _ in range(rounds):
+            for v in values:
+                acc = acc * 0.999999 + v
+        return acc
+
+    values = np.random.default_rng(0).random(4096)
+    with ThreadPoolExecutor(1) as pool:
+        one = median_ms(lambda: spin(values, 400), repeats)
+        two = median_ms(lambda: (pool.submit(spin, values, 200), spin(values, 200))[0].result(), repeats)
+    return one / two
+
+
 def sorted_rows(indices: torch.Tensor) -> torch.Tensor:
     i = indices.long()
     return torch.argsort(((i[:, 0] * SHAPE[0] + i[:, 1]) * SHAPE[1] + i[:, 2]) * SHAPE[2] + i[:, 3])
@@ -208,6 +245,7 @@ class Row:
     sites: int
     ours_fwd: float
     ours_fb: float
+    ours_fb_1thread: float
     sp_fwd: float | None
     sp_fb: float | None
     diff: Agreement | None
@@ -276,17 +314,20 @@ def bench_rows(label: str, frames: list[str], sp, repeats: int, with_memory: boo
             net = backbone(ours) if case == "backbone" else single(ours, case)
             feats = feats4 if case == "backbone" else feats16
             reps = repeats if case != "backbone" else max(3, repeats // 2)
-            torch.set_num_threads(OUR_THREADS)
-            fwd = median_ms(lambda: run_once(net, "ours", sp, coords, feats, batch, False), reps)
-            fb = median_ms(lambda: run_once(net, "ours", sp, coords, feats, batch, True), reps)
-            row = Row(f"{label} {case}", batch, len(coords), fwd, fb, None, None, None)
+            fns = {
+                "fwd": (OUR_THREADS, lambda: run_once(net, "ours", sp, coords, feats, batch, False)),
+                "fb": (OUR_THREADS, lambda: run_once(net, "ours", sp, coords, feats, batch, True)),
+                "fb1": (1, lambda: run_once(net, "ours", sp, coords, feats, batch, True)),
+            }
             if sp is not None:
                 ref = backbone(sp) if case == "backbone" else single(sp, case)
                 copy_to_spconv(net, ref)
-                torch.set_num_threads(SPCONV_THREADS)
-                row.sp_fwd = median_ms(lambda: run_once(ref, "spconv", sp, coords, feats, batch, False), reps)
-                row.sp_fb = median_ms(lambda: run_once(ref, "spconv", sp, coords, feats, batch, True), reps)
-                torch.set_num_threads(OUR_THREADS)
+                fns["sp_fwd"] = (SPCONV_THREADS, lambda: run_once(ref, "spconv", sp, coords, feats, batch, False))
+                fns["sp_fb"] = (SPCONV_THREADS, lambda: run_once(ref, "spconv", sp, coords, feats, batch, True))
+            ms = interleaved_ms(fns, reps)
+            row = Row(f"{label} {case}", batch, len(coords), ms["fwd"], ms["fb"], ms["fb1"], ms.get("sp_fwd"),
+                      ms.get("sp_fb"), None)
+            if sp is not None:
                 row.diff = compare(net, ref, sp, coords, feats, batch)
             if with_memory and case == "backbone" and not label.startswith("synth"):
                 row.mem_ours = peak_rss_mb(case, "ours", ",".join(frames), batch)
@@ -297,14 +338,18 @@ def bench_rows(label: str, frames: list[str], sp, repeats: int, with_memory: boo
     return rows
 
 
-def rulebook_times(frames: list[str], repeats: int) -> list[tuple[str, int, float, float]]:
+def rulebook_times(frames: list[str], repeats: int) -> list[tuple[str, int, float, float, float, float]]:
+    """(frame, batch, SubM numba, SubM torch, strided numba, strided torch) ms: the CPU builders vs the torch
+    ones (what a GPU runs), both on one thread here."""
     out = []
-    torch.set_num_threads(OUR_THREADS)
     for batch in (1, 2):
         coords, _ = load_batch(frames, batch)
-        subm = median_ms(lambda: build_subm(coords, SHAPE, (3, 3, 3)), repeats)
-        conv = median_ms(lambda: build_conv(coords, SHAPE, (3, 3, 3), (2, 2, 2), (1, 1, 1)), repeats)
-        out.append((frames[0], batch, subm, conv))
+        ms = interleaved_ms({
+            f"{kind} {builder}": (1, (lambda kind=kind, cpu=builder == "numba":
+                                      build_subm(coords, SHAPE, (3, 3, 3), cpu_builder=cpu) if kind == "subm" else
+                                      build_conv(coords, SHAPE, (3, 3, 3), (2, 2, 2), (1, 1, 1), cpu_builder=cpu)))
+            for kind in ("subm", "conv") for builder in ("numba", "torch")}, repeats)
+        out.append((frames[0], batch, ms["subm numba"], ms["subm torch"], ms["conv numba"], ms["conv torch"]))
     return out
 
 
@@ -348,8 +393,8 @@ def main() -> None:
     except Exception as exc:  # noqa: BLE001 - the synthetic generator belongs to another module; report, go on
         synth_note = f"synthetic frame skipped: {exc!r}"
 
-    head = (f"| {'case':<22} | B | {'sites':>6} | ours fwd | ours f+b | spconv fwd | spconv f+b | f+b ratio |"
-            f" out diff | grad err vs fp64 ours / spconv | peak MB ours / spconv |")
+    head = (f"| {'case':<22} | B | {'sites':>6} | ours fwd | ours f+b | ours f+b 1 thr | spconv fwd | spconv f+b |"
+            f" f+b ratio | out diff | grad err vs fp64 ours / spconv | peak MB ours / spconv |")
     print(head)
     print("|" + "|".join("-" * (len(c)) for c in head.split("|")[1:-1]) + "|")
     for r in rows:
@@ -358,13 +403,15 @@ def main() -> None:
         agree = ("-", "-") if r.diff is None else (
             f"{r.diff.out_diff:.1e}", f"{r.diff.grad_err_ours:.1e} / {r.diff.grad_err_spconv:.1e}")
         print(f"| {r.case:<22} | {r.batch} | {r.sites:>6} | {r.ours_fwd:>8.1f} | {r.ours_fb:>8.1f} | "
-              f"{fmt(r.sp_fwd):>10} | {fmt(r.sp_fb):>10} | {fmt(ratio, '.2f'):>9} | {agree[0]:>8} | "
-              f"{agree[1]:>32} | {mem:>21} |")
+              f"{r.ours_fb_1thread:>14.1f} | {fmt(r.sp_fwd):>10} | {fmt(r.sp_fb):>10} | {fmt(ratio, '.2f'):>9} | "
+              f"{agree[0]:>8} | {agree[1]:>32} | {mem:>21} |")
     print()
-    print(f"| rulebook (ours, {OUR_THREADS} threads) | B | SubM k3 ms | SparseConv k3 s2 ms |")
-    print("|---|---|---|---|")
-    for fid, batch, subm, conv in rulebook_times(frames, args.repeats):
-        print(f"| kitti {fid} | {batch} | {subm:.2f} | {conv:.2f} |")
+    print("| rulebook, 1 thread, ms | B | SubM k3 numba | SubM k3 torch | SparseConv k3 s2 numba | SparseConv torch |")
+    print("|---|---|---|---|---|---|")
+    for fid, batch, subm, subm_t, conv, conv_t in rulebook_times(frames, args.repeats):
+        print(f"| kitti {fid} | {batch} | {subm:.2f} | {subm_t:.2f} | {conv:.2f} | {conv_t:.2f} |")
+    print(f"\nthis machine: two threads finish a pure-compute job {thread_scaling():.2f}x faster than one "
+          "(2.00 on two free cores): the bound on any two-thread speed-up above")
     if synth_note:
         print(synth_note)
     if sp is None:

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
-from .cpu_kernels import scatter_add_rows_, split_points
+from .cpu_kernels import row_scatter, split_points
 from .tensor import Shape3, SparseTensor
 from .threads import single_intra_op_thread
 
@@ -133,15 +133,17 @@ class _PairConv(torch.autograd.Function):
     def _forward(features, weight, bias, pair_in, pair_out, counts, num_out, identity, threads):
         out = features.new_empty(num_out, weight.shape[2])
 
+        w = weight.unbind(0)
+
         def rows(lo: int, hi: int, segs: Segments) -> None:
             part = out[lo:hi]
             if identity is not None:
-                torch.mm(features[lo:hi], weight[identity], out=part)
+                torch.mm(features[lo:hi], w[identity], out=part)
             else:
                 part.zero_()
+            add = row_scatter(part, pair_out, lo)
             for k, start, end in segs:
-                product = features.index_select(0, pair_in[start:end]) @ weight[k]
-                scatter_add_rows_(part, pair_out[start:end], product, lo)
+                add(start, end, torch.mm(features.index_select(0, pair_in[start:end]), w[k]))
             if bias is not None:
                 part += bias
 
@@ -163,24 +165,27 @@ class _PairConv(torch.autograd.Function):
         grad_x = features.new_empty(features.shape) if need_x else None
         grad_w = grad_b = None
 
+        w_t = weight.transpose(1, 2).unbind(0)
+
         def rows(lo: int, hi: int, segs: Segments) -> torch.Tensor | None:
             """Input rows lo:hi of grad_x, and this part's share of grad_w."""
             gw = torch.zeros_like(weight) if need_w else None
+            gw_k = gw.unbind(0) if need_w else None
             if need_x:
                 part = grad_x[lo:hi]
                 if identity is not None:
-                    torch.mm(grad_out[lo:hi], weight[identity].t(), out=part)
+                    torch.mm(grad_out[lo:hi], w_t[identity], out=part)
                 else:
                     part.zero_()
+                add = row_scatter(part, pair_in, lo)
             if need_w and identity is not None:
-                torch.mm(features[lo:hi].t(), grad_out[lo:hi], out=gw[identity])
+                torch.mm(features[lo:hi].t(), grad_out[lo:hi], out=gw_k[identity])
             for k, start, end in segs:
-                rows_in = pair_in[start:end]
                 g = grad_out.index_select(0, pair_out[start:end])
                 if need_x:
-                    scatter_add_rows_(part, rows_in, g @ weight[k].t(), lo)
+                    add(start, end, torch.mm(g, w_t[k]))
                 if need_w:
-                    gw[k].addmm_(features.index_select(0, rows_in).t(), g)
+                    gw_k[k].addmm_(features.index_select(0, pair_in[start:end]).t(), g)
             return gw
 
         if need_x or need_w:

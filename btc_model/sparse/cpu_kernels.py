@@ -7,6 +7,8 @@ GIL, so the two row halves of a layer run truly in parallel on two Python thread
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numba
 import numpy as np
 import torch
@@ -23,13 +25,22 @@ def _scatter_add_rows(out: np.ndarray, rows: np.ndarray, src: np.ndarray, row_of
             out[o, c] += src[p, c]
 
 
-def scatter_add_rows_(out: torch.Tensor, rows: torch.Tensor, src: torch.Tensor, row_offset: int = 0) -> None:
-    """out[rows[p] - row_offset] += src[p] for every p, in place (rows may repeat)."""
-    if (out.device.type == "cpu" and out.dtype in _NUMBA_DTYPES and src.dtype == out.dtype
-            and out.is_contiguous() and src.is_contiguous() and rows.dtype == torch.int64):
-        _scatter_add_rows(out.detach().numpy(), rows.numpy(), src.detach().numpy(), row_offset)
+def row_scatter(target: torch.Tensor, rows: torch.Tensor, row_offset: int) -> Callable[[int, int, torch.Tensor], None]:
+    """add(start, end, src): target[rows[start:end] - row_offset] += src, in place (rows may repeat).
+
+    The numpy views are taken once per target, not once per call: at ~50 calls per layer the per-call tensor
+    conversions measured about 2% of a backbone pass. `target` and `src` must not require grad (true inside an
+    autograd.Function)."""
+    if (target.device.type == "cpu" and target.dtype in _NUMBA_DTYPES and target.is_contiguous()
+            and rows.dtype == torch.int64):
+        target_np, rows_np = target.numpy(), rows.numpy()
+
+        def add(start: int, end: int, src: torch.Tensor) -> None:
+            _scatter_add_rows(target_np, rows_np[start:end], src.contiguous().numpy(), row_offset)
     else:
-        out.index_add_(0, rows - row_offset if row_offset else rows, src)
+        def add(start: int, end: int, src: torch.Tensor) -> None:
+            target.index_add_(0, rows[start:end] - row_offset if row_offset else rows[start:end], src)
+    return add
 
 
 @numba.njit(nogil=True, cache=True)
