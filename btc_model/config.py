@@ -210,6 +210,19 @@ class RoiConfig:
     # The refinement network (App. D gives the structure, not the widths; these follow the released ConvHead).
     enabled: bool = True  # false: a one-stage detector whose final boxes are the RPN's proposals
     channels: int = 128  # f_geo and local-grid feature channels
+    # f_geo's grid: "paper" (App. D: 400 x 352 x 5 on KITTI, 0.2 x 0.2 x 0.8 m cells) or "released" (the
+    # authors' x_combine on Psi's stride-8 grid, 200 x 176 x 5, 0.4 x 0.4 x 0.8 m).
+    fgeo_layout: str = "paper"
+    # The released head's extra point branches (notes sec. 4.3; the paper's App. D figure: "we also aggregate
+    # the nearby points of the proposal"): ball-query pooling of the raw points and of the P(O_S)_perp voxel
+    # centres at the 27 grid centres, concatenated with the pooled f_geo. Off by default: on CPU they add
+    # about a third to the refinement's time (docs/detector.md).
+    point_branches: bool = False
+    raw_point_radii: tuple[float, ...] = (0.4, 0.8, 1.2, 2.4)  # released
+    raw_point_samples: tuple[int, ...] = (16, 16, 32, 64)  # released
+    occupancy_point_radii: tuple[float, ...] = (0.8, 1.2, 2.4)  # released
+    occupancy_point_samples: tuple[int, ...] = (16, 16, 32)  # released
+    point_mlp: tuple[int, ...] = (16, 16)  # released: 4 -> 16 -> 16 per radius
     shared_fc: tuple[int, ...] = (256, 128)
     branch_fc: tuple[int, ...] = (64,)
     dropout: float = 0.3
@@ -486,6 +499,13 @@ def validate(config: BtcDetConfig) -> None:
            "need 0 <= cls_bg_threshold < cls_fg_threshold <= 1")
     _check(0.0 < roi.fg_ratio <= 1.0, "model.roi.fg_ratio", "must be in (0, 1]")
     _check(roi.channels > 0 and 0.0 <= roi.dropout < 1.0, "model.roi", "need channels > 0 and dropout in [0, 1)")
+    _check(roi.fgeo_layout in ("paper", "released"), "model.roi.fgeo_layout",
+           f"must be 'paper' or 'released', got {roi.fgeo_layout!r}")
+    for kind in ("raw_point", "occupancy_point"):
+        radii, samples = getattr(roi, f"{kind}_radii"), getattr(roi, f"{kind}_samples")
+        _check(len(radii) == len(samples) > 0 and min(radii) > 0 and min(samples) > 0, f"model.roi.{kind}_radii",
+               f"needs one positive sample count per positive radius, got {list(radii)} and {list(samples)}")
+    _check(len(roi.point_mlp) > 0 and min(roi.point_mlp) > 0, "model.roi.point_mlp", "needs positive widths")
     opt = config.optim
     _check(opt.epochs > 0 and opt.batch_size > 0, "optim", "epochs and batch_size must be > 0")
     _check(0.0 < opt.pct_start < 1.0, "optim.pct_start", "must be in (0, 1)")

@@ -164,7 +164,8 @@ class BtcDet(nn.Module):
                 rois = proposals
                 if self.training:
                     rois, targets = self.roi_head.sample(proposals, batch.gt_boxes, batch.gt_labels)
-                roi = self.roi_head(features, cartesian if self.config.model.occupancy.fuse_fgeo else None, rois)
+                roi = self.roi_head(features, cartesian if self.config.model.occupancy.fuse_fgeo else None, rois,
+                                    batch.points)
         return DetectorOutput(rpn, features, proposals, roi, targets, logits, cartesian)
 
     def loss(self, output: DetectorOutput, batch: Batch) -> dict[str, torch.Tensor]:

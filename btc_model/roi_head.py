@@ -1,12 +1,10 @@
 """Occlusion-aware proposal refinement (paper Sec. 3.3, App. C.2 Eq. 14-17, App. D): f_geo, shifted local
 grids with trilinear pooling, the aggregation network, proposal sampling, targets, L_pr and post-processing.
 
-f_geo (LocalGeometry) lives on Psi's stride-8 grid (the released `x_combine`; KITTI 5 x 200 x 176 cells of
-0.4 x 0.4 x 0.8 m): stage 2 goes through two stride-2 sparse convs, stage 3 through one, with the
-backbone's own conv geometry and indice keys ("spconv3", "spconv4"), so both land on exactly stage 4's sites;
-they are concatenated with stage 4 and, when fusing occupancy, with P(O_S)_perp max-pooled through the same
-three stride-2 windows; the sites are then the union of stage 4's and the pooled occupancy's (an empty but
-likely occupied cell keeps its occupancy channels). Two SubM convs give C channels.
+f_geo (LocalGeometry) has two layouts: the paper's 400 x 352 x 5 KITTI map (stage 3's x / y resolution, stage
+4's z; the default) and the released `x_combine` on Psi's stride-8 grid (200 x 176 x 5). The branches reuse the
+backbone's own conv geometry and indice keys ("spconv3", "spconv4"), so they land on exactly the base stage's
+sites and can be concatenated.
 
 Residuals (Eq. 15-16) are taken in the proposal's frame, as in the released ConvHead / PV-RCNN: the centre
 offset is rotated by -yaw_p before dividing by d_p (the pooled features are in that frame too), and the
@@ -29,12 +27,16 @@ from .boxes import Boxes, classwise_nms, iou3d
 from .config import BtcDetConfig, RoiConfig
 from .data.voxelize import VoxelGrid
 from .fusion import gather_at, max_pool_occupancy
+from .point_pool import PointBranch, PointSet, grid_centres
 from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
 from .rpn import smooth_l1, wrap_angle
-from .sparse import SparseConv3d, SparseSequential, SparseTensor, SubMConv3d
+from .sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d
 
-# Paddings of the three stride-2 windows between Psi's input grid and its stage-4 (f_geo) grid.
+# Paddings of the three stride-2 windows between Psi's input grid and its stage-4 (released f_geo) grid.
 FGEO_PADDINGS = [STAGE_PADDING[i] for i in (2, 3, 4)]
+FGEO_LAYOUTS = ("paper", "released")
+# Paper layout: stage 3's x / y cells (two stride-2 windows), z reduced to stage 4's count by one z-only window.
+_PAPER_Z_DOWN = ((3, 1, 1), (2, 1, 1), (0, 0, 0))  # kernel, stride, padding (z, y, x)
 
 
 def _bn_relu(channels: int) -> list[nn.Module]:
@@ -45,48 +47,94 @@ def _bn_relu(channels: int) -> list[nn.Module]:
 
 
 class LocalGeometry(nn.Module):
-    """f_geo: Psi's stages 2-4 (and P(O_S)_perp) fused on the stage-4 grid, `out_channels` channels."""
+    """f_geo: Psi's stages 2-4 (and P(O_S)_perp) fused into one sparse map of `out_channels` channels.
+
+    layout "paper" (App. D, 400 x 352 x 5 on KITTI): stage 2 goes down one stride-2 conv (Psi's "spconv3"
+    geometry and key) and stage 4 up through the inverse of "spconv4", both onto exactly stage 3's sites
+    (11 x 400 x 352); they are concatenated with stage 3 (and P(O_S)_perp max-pooled through Psi's first two
+    stride-2 windows), and a z-only conv (kernel 3, stride 2, no padding) takes z from 11 to 5 cells; then a
+    SubM conv. Cells of 0.2 x 0.2 x 0.8 m. The paper gives only the resolution and the three sources; this
+    is our reading of it.
+    layout "released" (x_combine, 200 x 176 x 5): stage 2 through two stride-2 convs, stage 3 through one,
+    onto stage 4's sites; concatenated with stage 4 (and P(O_S)_perp pooled through all three windows);
+    two SubM convs. Cells of 0.4 x 0.4 x 0.8 m.
+    Either way the sites are those of the base stage plus the pooled occupancy's (an empty but likely
+    occupied cell keeps its occupancy channels).
+    """
 
     def __init__(self, stage_channels: tuple[int, int, int, int], out_channels: int = 128,
-                 fuse_occupancy: bool = True, occupancy_channels: int = 2):
+                 fuse_occupancy: bool = True, occupancy_channels: int = 2, layout: str = "paper"):
         super().__init__()
+        if layout not in FGEO_LAYOUTS:
+            raise ValueError(f"f_geo layout must be one of {FGEO_LAYOUTS}, got {layout!r}")
         _, c2, c3, c4 = stage_channels
+        self.layout = layout
         self.fuse_occupancy = fuse_occupancy
-        # Released x_combine: down2 32 -> 32 -> 64, down3 64 -> 64 (here c2 -> c2 -> c3 and c3 -> c3).
-        self.down2 = SparseSequential(
-            SparseConv3d(c2, c2, 3, stride=2, padding=STAGE_PADDING[3], bias=False, indice_key="spconv3"),
-            *_bn_relu(c2),
-            SparseConv3d(c2, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
-            *_bn_relu(c3))
-        self.down3 = SparseSequential(
-            SparseConv3d(c3, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
-            *_bn_relu(c3))
-        cin = 2 * c3 + c4 + (occupancy_channels if fuse_occupancy else 0)
-        self.fuse = SparseSequential(
-            SubMConv3d(cin, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels),
-            SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels))
+        occ = occupancy_channels if fuse_occupancy else 0
+        if layout == "paper":
+            self.from_stage2 = SparseSequential(
+                SparseConv3d(c2, c3, 3, stride=2, padding=STAGE_PADDING[3], bias=False, indice_key="spconv3"),
+                *_bn_relu(c3))
+            self.from_stage4 = SparseSequential(
+                SparseInverseConv3d(c4, c4, 3, indice_key="spconv4", bias=False), *_bn_relu(c4))
+            cin = c3 + c3 + c4 + occ
+            kernel, stride, padding = _PAPER_Z_DOWN
+            self.fuse = SparseSequential(
+                SparseConv3d(cin, out_channels, kernel, stride=stride, padding=padding, bias=False),
+                *_bn_relu(out_channels),
+                SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels))
+        else:
+            # Released x_combine: down2 32 -> 32 -> 64, down3 64 -> 64 (here c2 -> c2 -> c3 and c3 -> c3).
+            self.from_stage2 = SparseSequential(
+                SparseConv3d(c2, c2, 3, stride=2, padding=STAGE_PADDING[3], bias=False, indice_key="spconv3"),
+                *_bn_relu(c2),
+                SparseConv3d(c2, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
+                *_bn_relu(c3))
+            self.from_stage3 = SparseSequential(
+                SparseConv3d(c3, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
+                *_bn_relu(c3))
+            cin = 2 * c3 + c4 + occ
+            self.fuse = SparseSequential(
+                SubMConv3d(cin, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels),
+                SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels))
         self.in_channels = cin
         self.out_channels = out_channels
 
+    def occupancy_windows(self) -> list[tuple[int, int, int]]:
+        """Paddings of the stride-2 max-pool windows that take P(O_S)_perp onto the combined grid."""
+        return FGEO_PADDINGS[:2] if self.layout == "paper" else FGEO_PADDINGS
+
+    def map_frame(self, voxel_grid: VoxelGrid) -> MapFrame:
+        """Where f_geo's cells lie, for Psi's input grid `voxel_grid`."""
+        layers = [((3, 3, 3), (2, 2, 2), p) for p in self.occupancy_windows()]
+        if self.layout == "paper":
+            layers.append(_PAPER_Z_DOWN)
+        return MapFrame.after_layers(voxel_grid, layers)
+
     def combine(self, stages: Sequence[SparseTensor], occupancy: SparseTensor | None) -> SparseTensor:
-        """The concatenation [down2(stage 2), down3(stage 3), stage 4, (pooled occupancy)] before the SubM convs."""
+        """The concatenation of the three stages (and pooled occupancy) on the base stage's grid, before the
+        fusing convs: [stage 2 down, stage 3, stage 4 up] (paper) or [stage 2 down, stage 3 down, stage 4]."""
         if len(stages) != 4:
             raise ValueError(f"expected Psi's 4 stage outputs, got {len(stages)}")
-        stage4 = stages[3]
-        parts = [self.down2(stages[1]), self.down3(stages[2]), stage4]
-        sites = stage4.indices
+        if self.layout == "paper":
+            base = stages[2]
+            parts = [self.from_stage2(stages[1]), base, self.from_stage4(stages[3])]
+        else:
+            base = stages[3]
+            parts = [self.from_stage2(stages[1]), self.from_stage3(stages[2]), base]
+        sites = base.indices
         if self.fuse_occupancy:
             if occupancy is None:
                 raise ValueError("this f_geo fuses P(O_S)_perp (fuse_fgeo): pass the occupancy map")
-            pooled = max_pool_occupancy(occupancy, FGEO_PADDINGS)
+            pooled = max_pool_occupancy(occupancy, self.occupancy_windows())
             parts.append(pooled)
             sites = torch.unique(torch.cat([sites.long(), pooled.indices.long()]), dim=0)  # canonical order
         for part in parts:
-            if part.spatial_shape != stage4.spatial_shape:
-                raise ValueError(f"f_geo parts on different grids: {part.spatial_shape} vs stage 4's "
-                                 f"{stage4.spatial_shape} (are the stages Psi's, with its STAGE_PADDING?)")
+            if part.spatial_shape != base.spatial_shape:
+                raise ValueError(f"f_geo parts on different grids: {part.spatial_shape} vs the base stage's "
+                                 f"{base.spatial_shape} (are the stages Psi's, with its STAGE_PADDING?)")
         features = torch.cat([gather_at(sites, part) for part in parts], dim=1)
-        return SparseTensor(features, sites.to(torch.int32).contiguous(), stage4.spatial_shape, stage4.batch_size)
+        return SparseTensor(features, sites.to(torch.int32).contiguous(), base.spatial_shape, base.batch_size)
 
     def forward(self, stages: Sequence[SparseTensor], occupancy: SparseTensor | None) -> SparseTensor:
         return self.fuse(self.combine(stages, occupancy))
@@ -216,24 +264,36 @@ class RoiHead(nn.Module):
     """Proposal refinement: f_geo -> 27 shifted local grids per RoI -> 3-D conv aggregation -> shared FC ->
     confidence (1 logit) and residuals (7).
 
-    voxel_grid: Psi's input grid (the stage-4 cell positions follow from it and STAGE_PADDING).
+    voxel_grid: Psi's input grid (f_geo's cell positions follow from it, STAGE_PADDING and fgeo_layout).
     stage_channels: channels of Psi's stages 1-4. fuse_occupancy: P(O_S)_perp enters f_geo (fuse_fgeo).
     settings: grid, sampling, target and post-processing values (RoiConfig). channels: f_geo and
     aggregation width (released 128). shared_fc / branch_fc / dropout: the FC layers (released 256, 128 /
     64 / 0.3). add_gt_boxes: the frame's GT boxes join the proposals before sampling (training).
-    smooth_l1_beta: of the residual loss (OpenPCDet's 1/9).
+    point_branches: the released raw / occupancy point branches (point_pool.py) join each grid's features.
+    smooth_l1_beta: of the residual loss (OpenPCDet's 1/9). fgeo_layout: "paper" (400 x 352 x 5 on KITTI) or
+    "released" (x_combine, 200 x 176 x 5); see LocalGeometry.
     """
 
     def __init__(self, voxel_grid: VoxelGrid, stage_channels: tuple[int, int, int, int], fuse_occupancy: bool = True,
                  settings: RoiConfig = RoiConfig(), channels: int = 128, shared_fc: tuple[int, ...] = (256, 128),
                  branch_fc: tuple[int, ...] = (64,), dropout: float = 0.3, add_gt_boxes: bool = True,
-                 smooth_l1_beta: float = 1.0 / 9.0):
+                 smooth_l1_beta: float = 1.0 / 9.0, fgeo_layout: str = "paper", point_branches: bool = False):
         super().__init__()
         self.settings = settings
         self.add_gt_boxes = add_gt_boxes
         self.smooth_l1_beta = smooth_l1_beta
-        self.geometry = LocalGeometry(tuple(stage_channels), channels, fuse_occupancy)
-        self.frame = MapFrame.after_convs(voxel_grid, FGEO_PADDINGS)
+        self.geometry = LocalGeometry(tuple(stage_channels), channels, fuse_occupancy, layout=fgeo_layout)
+        self.frame = self.geometry.map_frame(voxel_grid)
+        self.voxel_grid = voxel_grid
+        self.raw_points = self.occupancy_points = None
+        per_grid = channels
+        if point_branches:
+            self.raw_points = PointBranch(settings.raw_point_radii, settings.raw_point_samples, settings.point_mlp)
+            per_grid += self.raw_points.out_channels
+            if fuse_occupancy:
+                self.occupancy_points = PointBranch(settings.occupancy_point_radii, settings.occupancy_point_samples,
+                                                    settings.point_mlp)
+                per_grid += self.occupancy_points.out_channels
         gx, gy, gz = settings.grid_size
         # App. D: strides (1,1,2), (1,2,2) with zero padding, then a window covering what is left, unpadded.
         y2 = _conv_out(_conv_out(gy, 3, 1, 1), 3, 2, 1)
@@ -246,8 +306,8 @@ class RoiHead(nn.Module):
             nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
             nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
             nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU())
-        self.shared = self._fc(len(GRID_SHIFTS) * channels, shared_fc, dropout)
-        width = shared_fc[-1] if shared_fc else len(GRID_SHIFTS) * channels
+        self.shared = self._fc(len(GRID_SHIFTS) * per_grid, shared_fc, dropout)
+        width = shared_fc[-1] if shared_fc else len(GRID_SHIFTS) * per_grid
         self.cls_branch = nn.Sequential(self._fc(width, branch_fc, dropout),
                                         nn.Linear(branch_fc[-1] if branch_fc else width, 1))
         self.reg_branch = nn.Sequential(self._fc(width, branch_fc, dropout),
@@ -275,7 +335,8 @@ class RoiHead(nn.Module):
         grid = VoxelGrid(tuple(config.data.point_cloud_range), tuple(config.data.voxel_size))
         roi = config.model.roi
         return cls(grid, stage_channels, config.model.occupancy.fuse_fgeo, roi, roi.channels, tuple(roi.shared_fc),
-                   tuple(roi.branch_fc), roi.dropout, roi.add_gt_boxes, roi.smooth_l1_beta)
+                   tuple(roi.branch_fc), roi.dropout, roi.add_gt_boxes, roi.smooth_l1_beta, roi.fgeo_layout,
+                   roi.point_branches)
 
     # ------------------------------------------------------------------------------------- forward
     def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
@@ -288,7 +349,17 @@ class RoiHead(nn.Module):
         feats = trilinear_sample(fgeo, self.frame, points.reshape(-1, 3), batch)
         return feats.view(-1, gz, gy, gx, feats.shape[1]).permute(0, 4, 1, 2, 3)
 
-    def forward(self, backbone: BackboneOutput, occupancy: SparseTensor | None, proposals: Sequence[Boxes]) -> RoiOutput:
+    def occupancy_point_set(self, occupancy: SparseTensor) -> PointSet:
+        """The fused P(O_S)_perp voxels as points: their centres and probabilities (feature channel 0)."""
+        idx = occupancy.indices.long()
+        dtype, dev = occupancy.features.dtype, occupancy.features.device
+        lo = torch.tensor(self.voxel_grid.point_range[:3], dtype=dtype, device=dev)
+        vs = torch.tensor(self.voxel_grid.voxel_size, dtype=dtype, device=dev)
+        return PointSet(lo + (idx[:, [3, 2, 1]].to(dtype) + 0.5) * vs, occupancy.features[:, 0], idx[:, 0])
+
+    def forward(self, backbone: BackboneOutput, occupancy: SparseTensor | None, proposals: Sequence[Boxes],
+                points: Sequence[Tensor] | None = None) -> RoiOutput:
+        """points: per-sample raw points (N_i, >= 4: x, y, z, intensity); needed with the point branches."""
         batch_size = backbone.stages[3].batch_size
         if len(proposals) != batch_size:
             raise ValueError(f"batch of {batch_size} samples but {len(proposals)} proposal sets")
@@ -302,7 +373,17 @@ class RoiHead(nn.Module):
             empty = backbone.stages[3].features.new_zeros(0)
             return RoiOutput(rois, labels, scores, batch_index, empty, empty.view(0, 7), batch_size)
         fgeo = self.geometry(backbone.stages, occupancy)
-        x = self.aggregate(self.pool(fgeo, rois.to(fgeo.features.dtype), batch_index))
+        rois_f = rois.to(fgeo.features.dtype)
+        x = self.aggregate(self.pool(fgeo, rois_f, batch_index)).reshape(n, len(GRID_SHIFTS), -1)
+        if self.raw_points is not None:
+            if points is None or len(points) != batch_size:
+                raise ValueError("the ROI head's point branches need the batch's raw points, one tensor per sample")
+            centres = grid_centres(rois_f, self.settings.shift_lambda)
+            parts = [x, self.raw_points(PointSet.from_samples([p.to(x.dtype) for p in points]), rois_f, batch_index,
+                                        centres)]
+            if self.occupancy_points is not None:
+                parts.append(self.occupancy_points(self.occupancy_point_set(occupancy), rois_f, batch_index, centres))
+            x = torch.cat(parts, dim=-1)
         x = self.shared(x.reshape(n, -1))
         return RoiOutput(rois, labels, scores, batch_index, self.cls_branch(x).squeeze(1), self.reg_branch(x),
                          batch_size)

@@ -34,18 +34,26 @@ class MapFrame:
 
     @classmethod
     def after_convs(cls, grid: VoxelGrid, paddings: list[tuple[int, int, int]]) -> "MapFrame":
-        """The frame of the output of kernel-3 stride-2 convs with these (z, y, x) paddings on `grid`.
+        """The frame of the output of kernel-3 stride-2 convs with these (z, y, x) paddings on `grid`."""
+        return cls.after_layers(grid, [((3, 3, 3), (2, 2, 2), p) for p in paddings])
 
-        Output cell o of such a conv reads input cells 2o - p .. 2o - p + 2, so its centre is input cell
-        2o - p + 1; composing the layers gives centre = s o + b in input voxel units. With padding 1 the
-        offset stays that of the input (b = 0.5 on the voxel grid); padding 0 moves it by half a window.
+    @classmethod
+    def after_layers(cls, grid: VoxelGrid,
+                     layers: list[tuple[tuple[int, int, int], tuple[int, int, int], tuple[int, int, int]]]) -> "MapFrame":
+        """The frame of the output of conv (or pool) layers, each (kernel, stride, padding) in (z, y, x), on `grid`.
+
+        Output cell o of such a layer reads input cells s o - p .. s o - p + k - 1, so its centre is input cell
+        s o - p + (k - 1) / 2; composing the layers gives centre = scale o + offset in input voxel units. With
+        kernel 3 and padding 1 the offset stays that of the input (0.5 on the voxel grid); padding 0 moves it by
+        half a window.
         """
         scale = [1.0, 1.0, 1.0]
         offset = [0.5, 0.5, 0.5]  # centre of voxel i is at (i + 0.5) voxel sizes from the range's minimum
-        for pz, py, px in paddings:
-            for axis, p in enumerate((px, py, pz)):
-                offset[axis] += scale[axis] * (1 - p)
-                scale[axis] *= 2.0
+        for kernel, stride, padding in layers:
+            for axis in range(3):  # x, y, z; the layer tuples are (z, y, x)
+                k, st, p = kernel[2 - axis], stride[2 - axis], padding[2 - axis]
+                offset[axis] += scale[axis] * ((k - 1) / 2 - p)
+                scale[axis] *= st
         lo, vs = grid.point_range[:3], grid.voxel_size
         return cls(tuple(lo[a] + offset[a] * vs[a] for a in range(3)),  # type: ignore[arg-type]
                    tuple(scale[a] * vs[a] for a in range(3)))  # type: ignore[arg-type]

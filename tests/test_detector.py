@@ -141,6 +141,22 @@ def test_variants_build_and_train_one_step(scenes, tmp_path, variant):
     assert ("shape" in result.last_losses) == (config.model.occupancy.source == "learned")
 
 
+@pytest.mark.parametrize("layout, point_branches", [("released", False), ("paper", True)])
+def test_roi_head_options_train_one_step(scenes, tmp_path, layout, point_branches):
+    """The released f_geo layout and the point branches (raw and occupancy points) train end to end, and the
+    point branches receive gradients."""
+    config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 1, "model.roi.fgeo_layout": layout,
+                        "model.roi.point_branches": point_branches})
+    result = train(config, scenes, tmp_path, progress=False)
+    assert math.isfinite(result.last_losses["total"])
+    head = result.model.roi_head
+    assert head.geometry.layout == layout
+    assert (head.raw_points is not None) == point_branches == (head.occupancy_points is not None)
+    if point_branches:
+        for branch in (head.raw_points, head.occupancy_points):
+            assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in branch.parameters())
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

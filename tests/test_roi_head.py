@@ -139,7 +139,8 @@ def test_trilinear_matches_dense_grid_sample():
 # --------------------------------------------------------------------------------------------- f_geo
 
 
-def test_fgeo_sites_line_up_with_gathered_dense_values():
+@pytest.mark.parametrize("layout", ["paper", "released"])
+def test_fgeo_sites_line_up_with_gathered_dense_values(layout):
     g = torch.Generator().manual_seed(1)
     torch.manual_seed(1)
     points = box_points(GT, 800, g)
@@ -147,24 +148,54 @@ def test_fgeo_sites_line_up_with_gathered_dense_values():
     stages = backbone(scene_voxels(points)).stages
     occ_points = box_points(torch.tensor([[7.0, 4.0, -1.0, 3.0, 1.5, 1.5, 0.0]]), 300, g)
     occupancy = occupancy_map(torch.cat([points[::7], occ_points]), g)
-    geo = LocalGeometry(STAGES, 12, fuse_occupancy=True)
+    geo = LocalGeometry(STAGES, 12, fuse_occupancy=True, layout=layout)
     combined = geo.combine(stages, occupancy)
-    down2, down3 = geo.down2(stages[1]), geo.down3(stages[2])
-    # The strided branches reuse Psi's rulebooks: exactly stage 4's sites, in its order.
-    assert torch.equal(down2.indices, stages[3].indices) and torch.equal(down3.indices, stages[3].indices)
-    pooled = max_pool_occupancy(occupancy, FGEO_PADDINGS)
-    want_sites = {tuple(r) for r in stages[3].indices.tolist()} | {tuple(r) for r in pooled.indices.tolist()}
+    if layout == "paper":
+        base = stages[2]
+        parts = [geo.from_stage2(stages[1]), base, geo.from_stage4(stages[3])]
+        pooled = max_pool_occupancy(occupancy, FGEO_PADDINGS[:2])
+    else:
+        base = stages[3]
+        parts = [geo.from_stage2(stages[1]), geo.from_stage3(stages[2]), base]
+        pooled = max_pool_occupancy(occupancy, FGEO_PADDINGS)
+    # The strided / inverse branches reuse Psi's rulebooks: exactly the base stage's sites, in its order.
+    for part in parts:
+        assert torch.equal(part.indices, base.indices)
+    want_sites = {tuple(r) for r in base.indices.tolist()} | {tuple(r) for r in pooled.indices.tolist()}
     assert {tuple(r) for r in combined.indices.tolist()} == want_sites
-    assert len(want_sites) > stages[3].num_sites  # the occupancy-only box adds sites
+    assert len(want_sites) > base.num_sites  # the occupancy-only box adds sites
     idx = combined.indices.long()
     blocks = torch.split(combined.features, [8, 8, 8, 2], dim=1)
-    for block, part in zip(blocks, (down2, down3, stages[3], pooled)):
+    for block, part in zip(blocks, parts + [pooled]):
         dense = part.dense()
         torch.testing.assert_close(block, dense[idx[:, 0], :, idx[:, 1], idx[:, 2], idx[:, 3]])
     out = geo(stages, occupancy)
-    assert out.features.shape == (combined.num_sites, 12) and torch.equal(out.indices, combined.indices)
+    assert out.features.shape[1] == 12
+    if layout == "released":
+        assert out.features.shape[0] == combined.num_sites and torch.equal(out.indices, combined.indices)
+    else:
+        # The z-only window: same (b, y, x) columns, z from 10 stage-3 cells (40 voxels) to 4.
+        assert combined.spatial_shape == (10, 64, 64) and out.spatial_shape == (4, 64, 64)
+        columns = {(b, y, x) for b, _, y, x in combined.indices.tolist()}
+        assert {(b, y, x) for b, _, y, x in out.indices.tolist()} == columns
+        want = {(b, o, y, x) for b, z, y, x in combined.indices.tolist() for o in range(4) if 2 * o <= z <= 2 * o + 2}
+        assert {tuple(r) for r in out.indices.tolist()} == want
     with pytest.raises(ValueError, match="occupancy"):
         geo.combine(stages, None)
+    with pytest.raises(ValueError, match="layout"):
+        LocalGeometry(STAGES, 12, layout="stride4")
+
+
+def test_map_frame_of_the_paper_fgeo_hand_worked():
+    grid = VoxelGrid((0.0, -40.0, -3.0, 70.4, 40.0, 1.0), (0.05, 0.05, 0.1))
+    frame = LocalGeometry((16, 32, 64, 64), 8, layout="paper").map_frame(grid)
+    # x / y: two padding-1 windows, cell o centred on voxel 4 o (+0.5). z: stage-3 cell c is centred on voxel
+    # 4 c + 0.5 (as x / y); the z-only window (kernel 3, no padding) centres output o on stage-3 cell 2 o + 1,
+    # so voxel 8 o + 4 + 0.5.
+    np.testing.assert_allclose(frame.origin, (0.025, -39.975, -3.0 + 4.5 * 0.1))
+    np.testing.assert_allclose(frame.step, (0.2, 0.2, 0.8))
+    released = LocalGeometry((16, 32, 64, 64), 8, layout="released").map_frame(grid)
+    assert released == MapFrame.after_convs(grid, FGEO_PADDINGS)
 
 
 # --------------------------------------------------------------------------------- targets, coding
@@ -291,16 +322,19 @@ def test_gradients_reach_backbone_stages():
     assert all(p.grad is not None for p in head.geometry.parameters())
 
 
-def test_overfit_refines_jittered_proposals():
+@pytest.mark.parametrize("layout, point_branches", [("paper", False), ("released", False), ("paper", True)])
+def test_overfit_refines_jittered_proposals(layout, point_branches):
     """Fixed random stage features of a scene with 2 GT cars; the head trains on freshly jittered proposals
-    (centre and heading noise) and then refines unseen jittered proposals towards the GT."""
+    (centre and heading noise) and then refines unseen jittered proposals towards the GT. With the point
+    branches the raw points join in."""
     g = torch.Generator().manual_seed(0)
     torch.manual_seed(0)
     points = box_points(GT, 1500, g)
     with torch.no_grad():
         stages = SparseBackbone(GRID, 4, STAGES, 16, ())(scene_voxels(points))
     head = RoiHead(GRID, STAGES, False, RoiConfig(rois_per_image=16, score_threshold=0.0), channels=16,
-                   shared_fc=(128,), branch_fc=(32,), dropout=0.0)
+                   shared_fc=(128,), branch_fc=(32,), dropout=0.0, fgeo_layout=layout, point_branches=point_branches)
+    assert (head.raw_points is not None) == point_branches and head.occupancy_points is None
     for m in head.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
             m.momentum = 0.3  # running statistics must settle within the few steps
@@ -314,15 +348,18 @@ def test_overfit_refines_jittered_proposals():
     optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
     for _ in range(60):
         sampled, targets = head.sample([jitter(8)], [GT], [labels], g)
-        loss = head.loss(head(stages, None, sampled), targets)["roi"]
+        loss = head.loss(head(stages, None, sampled, [points]), targets)["roi"]
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
     head.eval()
     test = jitter(20)
     with torch.no_grad():
-        output = head(stages, None, [test])
+        output = head(stages, None, [test], [points])
     matched = GT[torch.arange(40) % 2]
     before = paired_iou3d(test.boxes, matched).mean().item()
     after = paired_iou3d(decode_residuals(output.residuals, output.rois), matched).mean().item()
     assert after > before + 0.05, (before, after)
+    if point_branches:
+        with pytest.raises(ValueError, match="raw points"):
+            head(stages, None, [test])

@@ -1,0 +1,156 @@
+"""The released ROI head's point branches (notes §4.3), an option of the refinement: at the centre of each of a
+proposal's 27 shifted local grids, ball-query the nearby points, express them in the proposal's frame, run a
+shared MLP and max-pool.
+
+- raw points: radii 0.4, 0.8, 1.2, 2.4 m with 16, 16, 32, 64 samples; input (dx, dy, dz, intensity); 4 x 16
+  channels.
+- occupancy points (the centres of the fused P(O_S)_perp voxels with their probability): radii 0.8, 1.2, 2.4 m
+  with 16, 16, 32 samples; input (dx, dy, dz, P); 3 x 16 channels.
+
+Ball query as pointnet2's: the first `nsample` points within the radius in point order, the free slots
+repeating the first; a ball with no point gives all-zero inputs. Pure torch: the points are first cut to the
+ones within reach of each proposal (its grid centres plus the largest radius), so the distance work follows
+the points near proposals, not (queries x points).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .roi_pool import GRID_SHIFTS
+
+# Candidate (proposal, point) distances computed at once: bounds the (R, 27, M) temporaries.
+_DISTANCES_PER_CHUNK = 1 << 23
+
+
+@dataclass(frozen=True)
+class PointSet:
+    """Points of a batch, sample by sample: xyz (P, 3), one feature (P,), sample index (P,)."""
+
+    xyz: Tensor
+    feature: Tensor
+    batch: Tensor
+
+    @classmethod
+    def from_samples(cls, samples: Sequence[Tensor], feature_column: int = 3) -> "PointSet":
+        """From per-sample (N_i, >= 4) tensors whose columns 0-2 are x, y, z."""
+        dev = samples[0].device if samples else torch.device("cpu")
+        xyz = torch.cat([s[:, :3] for s in samples]) if samples else torch.zeros(0, 3, device=dev)
+        feature = torch.cat([s[:, feature_column] for s in samples]) if samples else torch.zeros(0, device=dev)
+        batch = torch.cat([torch.full((len(s),), b, dtype=torch.long, device=dev) for b, s in enumerate(samples)]
+                          ) if samples else torch.zeros(0, dtype=torch.long, device=dev)
+        return cls(xyz, feature, batch)
+
+
+def grid_centres(rois: Tensor, shift_lambda: float) -> Tensor:
+    """Centres of the 27 shifted local grids of each RoI (N, 7) -> (N, 27, 3), in GRID_SHIFTS order."""
+    shifts = torch.tensor(GRID_SHIFTS, dtype=rois.dtype, device=rois.device) * shift_lambda
+    local = shifts[None] * rois[:, None, 3:6]
+    c, s = torch.cos(rois[:, 6:7]), torch.sin(rois[:, 6:7])
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return torch.stack([x, y, local[..., 2]], dim=-1) + rois[:, None, :3]
+
+
+def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batch: Tensor, reach_from: Tensor,
+               reach: Tensor, radii: Sequence[float], nsamples: Sequence[int]) -> list[tuple[Tensor, Tensor]]:
+    """For each radius: (indices (R, S, K) into `points`, found (R, S) = points in the ball, at most K).
+
+    centres (R, S, 3) are grouped: group r's S centres all lie within reach[r] - max(radii) of reach_from[r]
+    (R, 3), which bounds the candidate points. Slots beyond `found` repeat the first hit; an empty ball's
+    slots hold 0.
+    """
+    num_groups, per_group = centres.shape[:2]
+    dev = centres.device
+    results = [(torch.zeros(num_groups, per_group, k, dtype=torch.long, device=dev),
+                torch.zeros(num_groups, per_group, dtype=torch.long, device=dev)) for k in nsamples]
+    if num_groups == 0 or points.shape[0] == 0:
+        return results
+    # Candidates: points of the group's sample within its reach, in point order, sample by sample.
+    groups, cands = [], []
+    for b in torch.unique(centre_batch).tolist():
+        g_of_b = torch.nonzero(centre_batch == b, as_tuple=True)[0]
+        p_of_b = torch.nonzero(point_batch == b, as_tuple=True)[0]
+        if p_of_b.numel() == 0:
+            continue
+        d2 = torch.cdist(reach_from[g_of_b].double(), points[p_of_b].double()).pow(2)  # (R_b, P_b)
+        g, p = torch.nonzero(d2 <= reach[g_of_b].double()[:, None].pow(2), as_tuple=True)  # row-major
+        groups.append(g_of_b[g])
+        cands.append(p_of_b[p])
+    if not groups:
+        return results
+    group, order = torch.sort(torch.cat(groups), stable=True)  # point order kept within each group
+    cand = torch.cat(cands)[order]
+    counts = torch.bincount(group, minlength=num_groups)
+    width = int(counts.max()) if counts.numel() else 0
+    if width == 0:
+        return results
+    slot = torch.arange(group.numel(), device=dev) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+    table = torch.full((num_groups, width), -1, dtype=torch.long, device=dev)
+    table[group, slot] = cand
+    step = max(1, _DISTANCES_PER_CHUNK // max(1, per_group * width))
+    for lo in range(0, num_groups, step):
+        hi = min(num_groups, lo + step)
+        rows = table[lo:hi]
+        valid = rows >= 0
+        cand_xyz = points[rows.clamp(min=0)]  # (G, M, 3)
+        dist2 = (centres[lo:hi, :, None, :] - cand_xyz[:, None, :, :]).pow(2).sum(-1)  # (G, S, M)
+        for (idx, found), radius, k in zip(results, radii, nsamples):
+            inside = (dist2 < radius * radius) & valid[:, None, :]
+            rank = torch.cumsum(inside, dim=-1)
+            g, s, m = torch.nonzero(inside & (rank <= k), as_tuple=True)
+            chosen = torch.full((hi - lo, per_group, k), -1, dtype=torch.long, device=dev)
+            chosen[g, s, rank[g, s, m] - 1] = rows[g, m]
+            n = rank[..., -1].clamp(max=k)
+            first = chosen[..., :1].clamp(min=0)
+            chosen = torch.where(chosen >= 0, chosen, first)
+            idx[lo:hi] = chosen
+            found[lo:hi] = n
+    return results
+
+
+def _mlp(widths: Sequence[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for cin, cout in zip(widths[:-1], widths[1:]):
+        layers += [nn.Linear(cin, cout, bias=False), nn.BatchNorm1d(cout, eps=1e-3, momentum=0.01), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+class PointBranch(nn.Module):
+    """Multi-radius grouping around the grid centres + shared MLP + max-pool: (R, 27, len(radii) * mlp[-1])."""
+
+    def __init__(self, radii: Sequence[float], nsamples: Sequence[int], mlp: Sequence[int] = (16, 16)):
+        super().__init__()
+        if len(radii) != len(nsamples) or not radii:
+            raise ValueError(f"need one nsample per radius, got radii {list(radii)} and nsamples {list(nsamples)}")
+        self.radii = tuple(float(r) for r in radii)
+        self.nsamples = tuple(int(k) for k in nsamples)
+        self.mlps = nn.ModuleList([_mlp((4, *mlp)) for _ in self.radii])
+        self.out_channels = len(self.radii) * mlp[-1]
+
+    def forward(self, points: PointSet, rois: Tensor, roi_batch: Tensor, centres: Tensor) -> Tensor:
+        n, per_roi = centres.shape[:2]
+        # Every centre lies within the grid-centre spread of the RoI centre; add the largest ball.
+        spread = (centres - rois[:, None, :3]).norm(dim=-1).amax(dim=1) if n else rois.new_zeros(0)
+        groups = ball_query(points.xyz, points.batch, centres, roi_batch, rois[:, :3], spread + max(self.radii),
+                            self.radii, self.nsamples)
+        c, s = torch.cos(rois[:, 6]), torch.sin(rois[:, 6])
+        outs = []
+        for (idx, found), mlp in zip(groups, self.mlps):
+            if points.xyz.shape[0] == 0:
+                grouped = centres.new_zeros(n, per_roi, idx.shape[2], 4)
+            else:
+                rel = points.xyz[idx] - centres[:, :, None, :]  # (R, 27, K, 3)
+                # Into the RoI's frame (released POINT_ROT): rotate by -yaw.
+                x = c[:, None, None] * rel[..., 0] + s[:, None, None] * rel[..., 1]
+                y = -s[:, None, None] * rel[..., 0] + c[:, None, None] * rel[..., 1]
+                grouped = torch.stack([x, y, rel[..., 2], points.feature[idx]], dim=-1)
+                grouped = grouped * (found > 0)[..., None, None].to(grouped.dtype)
+            k = grouped.shape[2]
+            feats = mlp(grouped.reshape(-1, 4)).view(n, per_roi, k, -1)
+            outs.append(feats.amax(dim=2))
+        return torch.cat(outs, dim=-1)
