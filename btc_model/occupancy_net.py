@@ -77,8 +77,9 @@ class OccupancyNet(nn.Module):
         self.up1 = SparseSequential(up(c2, c3, s2, s1, "occ_down2"), *_bn_relu(c3))
         self.refine1 = SparseSequential(SubMConv3d(c3, c3, 3, bias=False), *_bn_relu(c3))
         self.up2 = SparseSequential(up(c3, c4, s1, s0, "occ_down1"), *_bn_relu(c4))
-        self.refine2 = SparseSequential(SubMConv3d(c4, c4, 3, bias=False), *_bn_relu(c4))
-        self.head = SubMConv3d(c4, 1, 3, bias=True)
+        # refine2 and the head run on the same sites: one rulebook (189k sites on a KITTI frame).
+        self.refine2 = SparseSequential(SubMConv3d(c4, c4, 3, bias=False, indice_key="occ_fine"), *_bn_relu(c4))
+        self.head = SubMConv3d(c4, 1, 3, bias=True, indice_key="occ_fine")
         nn.init.constant_(self.head.bias, -2.0)  # start near P = 0.12: most region voxels are empty
 
     def forward(self, x: SparseTensor, region: "RegionSites | None" = None) -> SparseTensor:
@@ -116,10 +117,10 @@ class RegionSites:
 
 
 def _keep(x: SparseTensor, test) -> SparseTensor:
-    """The sites of x for which test(indices) is True (all when test is None). The index set changes, so the
-    rulebooks of later layers are built for the kept sites."""
+    """The sites of x for which test(indices) is True (all when test is None), in a tensor with its own
+    indice_dict: the index set may change, so the rulebooks of later layers belong to the kept sites."""
     if test is None:
-        return x
+        return SparseTensor(x.features, x.indices, x.spatial_shape, x.batch_size)
     inside = test(x.indices)
     return SparseTensor(x.features[inside], x.indices[inside], x.spatial_shape, x.batch_size)
 

@@ -469,3 +469,23 @@ def test_numba_rulebooks_equal_torch_rulebooks_on_a_kitti_frame(kitti_root):
     assert_same_rulebook(build_transpose(down.out_indices, down.out_shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), (0, 1, 1)),
                          build_transpose(down.out_indices, down.out_shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), (0, 1, 1),
                                          cpu_builder=False))
+
+
+@pytest.mark.parametrize("kind", ["subm", "conv", "transpose"])
+def test_narrow_output_layers_match_dense(kind):
+    """Layers with few output channels (Omega's 1-channel head) take the multiply-first path: every input row
+    times all offsets' weights in one GEMM, then a per-pair gather-add of the product rows. Same results."""
+    import btc_model.sparse.conv as conv_module
+
+    x = random_sparse(50, batch=2, per_sample=70, channels=16, dtype=torch.float64)
+    if kind == "subm":
+        layer, op = SubMConv3d(16, 1, 3, bias=True), lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1)
+    elif kind == "conv":
+        layer = SparseConv3d(16, 1, 3, 2, 1, bias=True)
+        op = lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=2, padding=1)  # noqa: E731
+    else:
+        layer = SparseConvTranspose3d(16, 1, 3, 2, 1, bias=True)
+        op = lambda d, w, b: F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=2, padding=1)  # noqa: E731
+    layer = init_layer(layer, 51).double()
+    assert conv_module._multiply_first(layer.weight.reshape(27, 16, 1))
+    check_against_dense(x, layer, op)

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
-from .cpu_kernels import row_scatter, split_points
+from .cpu_kernels import gather_add_offsets_, row_scatter, scatter_offsets_, split_points
 from .tensor import Shape3, SparseTensor
 from .threads import single_intra_op_thread
 
@@ -131,6 +131,8 @@ class _PairConv(torch.autograd.Function):
 
     @staticmethod
     def _forward(features, weight, bias, pair_in, pair_out, counts, num_out, identity, threads):
+        if _multiply_first(weight):
+            return _PairConv._forward_narrow(features, weight, bias, pair_in, pair_out, counts, num_out, identity)
         out = features.new_empty(num_out, weight.shape[2])
 
         w = weight.unbind(0)
@@ -151,6 +153,19 @@ class _PairConv(torch.autograd.Function):
         return out
 
     @staticmethod
+    def _forward_narrow(features, weight, bias, pair_in, pair_out, counts, num_out, identity):
+        num_k, cin, cout = weight.shape
+        products = (features @ weight.permute(1, 0, 2).reshape(cin, num_k * cout)).view(-1, num_k, cout)
+        if identity is not None:
+            out = products[:, identity].clone(memory_format=torch.contiguous_format)
+        else:
+            out = features.new_zeros(num_out, cout)
+        gather_add_offsets_(out, products, pair_in, pair_out, _segments(counts))
+        if bias is not None:
+            out += bias
+        return out
+
+    @staticmethod
     def backward(ctx, grad_out):
         threads = torch.get_num_threads()
         with single_intra_op_thread(grad_out.device):
@@ -162,8 +177,13 @@ class _PairConv(torch.autograd.Function):
         identity = ctx.identity
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_b = grad_out.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        if _multiply_first(weight):
+            grad_x, grad_w = _PairConv._backward_narrow(ctx, grad_out, features, weight, pair_in, pair_out,
+                                                        need_x, need_w)
+            return grad_x, grad_w, grad_b, None, None, None, None, None
         grad_x = features.new_empty(features.shape) if need_x else None
-        grad_w = grad_b = None
+        grad_w = None
 
         w_t = weight.transpose(1, 2).unbind(0)
 
@@ -193,9 +213,29 @@ class _PairConv(torch.autograd.Function):
                                                  threads))
             if need_w:
                 grad_w = parts[0] if len(parts) == 1 else parts[0] + parts[1]
-        if ctx.has_bias and ctx.needs_input_grad[2]:
-            grad_b = grad_out.sum(0)
         return grad_x, grad_w, grad_b, None, None, None, None, None
+
+    @staticmethod
+    def _backward_narrow(ctx, grad_out, features, weight, pair_in, pair_out, need_x, need_w):
+        """The transposed pairs of _forward_narrow: spread[i, k] = grad_out[o] over the pairs (one GEMM each
+        for the input and the weight gradient then)."""
+        num_k, cin, cout = weight.shape
+        spread = grad_out.new_zeros(features.shape[0], num_k, cout)
+        if ctx.identity is not None:
+            spread[:, ctx.identity] = grad_out
+        scatter_offsets_(spread, grad_out, pair_in, pair_out, _segments(ctx.counts))
+        flat = spread.view(features.shape[0], num_k * cout)
+        grad_x = flat @ weight.permute(1, 0, 2).reshape(cin, num_k * cout).t() if need_x else None
+        grad_w = (features.t() @ flat).view(cin, num_k, cout).permute(1, 0, 2).contiguous() if need_w else None
+        return grad_x, grad_w
+
+
+def _multiply_first(weight: torch.Tensor) -> bool:
+    """Whether to multiply every input row by all offsets' weights in one GEMM, then gather-add the product
+    rows per pair: for narrow outputs (Omega's 1-channel head) that moves K * Cout numbers per input row
+    instead of Cin per pair (the head on 189k KITTI sites: 153 ms the usual way)."""
+    num_k, cin, cout = weight.shape
+    return cout * num_k <= 2 * cin
 
 
 def pair_conv(

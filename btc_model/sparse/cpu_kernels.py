@@ -72,3 +72,56 @@ def split_points(rows: torch.Tensor, segments: list[tuple[int, int, int]], mid: 
     if len(cuts) and cuts[0] < 0:
         return None
     return cuts.tolist()
+
+
+@numba.njit(nogil=True, cache=True)
+def _gather_add_offsets(out: np.ndarray, products: np.ndarray, pin: np.ndarray, pout: np.ndarray,
+                        seg_k: np.ndarray, seg_start: np.ndarray, seg_end: np.ndarray) -> None:
+    channels = out.shape[1]
+    for s in range(seg_k.shape[0]):
+        k = seg_k[s]
+        for p in range(seg_start[s], seg_end[s]):
+            i, o = pin[p], pout[p]
+            for c in range(channels):
+                out[o, c] += products[i, k, c]
+
+
+@numba.njit(nogil=True, cache=True)
+def _scatter_offsets(spread: np.ndarray, grad: np.ndarray, pin: np.ndarray, pout: np.ndarray,
+                     seg_k: np.ndarray, seg_start: np.ndarray, seg_end: np.ndarray) -> None:
+    channels = grad.shape[1]
+    for s in range(seg_k.shape[0]):
+        k = seg_k[s]
+        for p in range(seg_start[s], seg_end[s]):
+            i, o = pin[p], pout[p]
+            for c in range(channels):
+                spread[i, k, c] = grad[o, c]
+
+
+def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    arr = np.array(segments, np.int64).reshape(-1, 3)
+    return arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].copy()
+
+
+def gather_add_offsets_(out: torch.Tensor, products: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
+                        segments: list[tuple[int, int, int]]) -> None:
+    """out[o] += products[i, k] for every pair (i, o) of every (offset k, start, end) segment; products
+    (N_in, K, C)."""
+    if out.device.type == "cpu" and out.dtype in _NUMBA_DTYPES and products.dtype == out.dtype:
+        _gather_add_offsets(out.numpy(), products.contiguous().numpy(), pair_in.numpy(), pair_out.numpy(),
+                            *_segment_arrays(segments))
+    else:
+        for k, start, end in segments:
+            out.index_add_(0, pair_out[start:end], products[pair_in[start:end], k])
+
+
+def scatter_offsets_(spread: torch.Tensor, grad: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
+                     segments: list[tuple[int, int, int]]) -> None:
+    """spread[i, k] = grad[o] for every pair (i, o) of every (offset k, start, end) segment (no (i, k) repeats
+    within a rulebook); spread (N_in, K, C)."""
+    if spread.device.type == "cpu" and spread.dtype in _NUMBA_DTYPES and grad.dtype == spread.dtype:
+        _scatter_offsets(spread.numpy(), grad.contiguous().numpy(), pair_in.numpy(), pair_out.numpy(),
+                         *_segment_arrays(segments))
+    else:
+        for k, start, end in segments:
+            spread[pair_in[start:end], k] = grad[pair_out[start:end]]
