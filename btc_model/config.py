@@ -223,6 +223,10 @@ class RoiConfig:
     occupancy_point_radii: tuple[float, ...] = (0.8, 1.2, 2.4)  # released
     occupancy_point_samples: tuple[int, ...] = (16, 16, 32)  # released
     point_mlp: tuple[int, ...] = (16, 16)  # released: 4 -> 16 -> 16 per radius
+    # The local-grid aggregation convs: "sparse" over the non-empty cells (paper Sec. 3.3 and the released
+    # head) or "dense" over all cells (empty cells then take BatchNorm's shift). Dense by default: on CPU the
+    # dense convs run as a few large oneDNN calls (docs/detector.md has the measured times of both).
+    aggregation: str = "dense"
     shared_fc: tuple[int, ...] = (256, 128)
     branch_fc: tuple[int, ...] = (64,)
     dropout: float = 0.3
@@ -506,6 +510,8 @@ def validate(config: BtcDetConfig) -> None:
         _check(len(radii) == len(samples) > 0 and min(radii) > 0 and min(samples) > 0, f"model.roi.{kind}_radii",
                f"needs one positive sample count per positive radius, got {list(radii)} and {list(samples)}")
     _check(len(roi.point_mlp) > 0 and min(roi.point_mlp) > 0, "model.roi.point_mlp", "needs positive widths")
+    _check(roi.aggregation in ("dense", "sparse"), "model.roi.aggregation",
+           f"must be 'dense' or 'sparse', got {roi.aggregation!r}")
     opt = config.optim
     _check(opt.epochs > 0 and opt.batch_size > 0, "optim", "epochs and batch_size must be > 0")
     _check(0.0 < opt.pct_start < 1.0, "optim.pct_start", "must be in (0, 1)")

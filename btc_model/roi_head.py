@@ -257,6 +257,37 @@ def _conv_out(n: int, kernel: int, stride: int, padding: int) -> int:
     return (n + 2 * padding - kernel) // stride + 1
 
 
+# ------------------------------------------------------------------------------------------ aggregation
+
+
+class SparseGridAggregation(nn.Module):
+    """App. D's aggregation over the non-empty cells only, as the paper words it ("aggregates them by sparse
+    3D convolutions") and the released ConvHead does (it drops all-zero samples): the three strided convs as
+    sparse convs over a batch of N * 27 local grids. An empty cell stays empty instead of taking BatchNorm's
+    shift as in the dense version; a grid with no active cell gives zeros."""
+
+    def __init__(self, channels: int, grid_zyx: tuple[int, int, int], rest: tuple[int, int, int]):
+        super().__init__()
+        self.grid_zyx = tuple(grid_zyx)
+        self.layers = SparseSequential(
+            SparseConv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False), *_bn_relu(channels),
+            SparseConv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False), *_bn_relu(channels),
+            SparseConv3d(channels, channels, rest, stride=rest, padding=0, bias=False), *_bn_relu(channels))
+
+    def forward(self, cells: Tensor) -> Tensor:
+        """(G, C, gz, gy, gx) cell features -> (G, C)."""
+        grids, c = cells.shape[:2]
+        gz, gy, gx = self.grid_zyx
+        flat = cells.permute(0, 2, 3, 4, 1).reshape(-1, c)
+        active = torch.nonzero((flat != 0).any(dim=1), as_tuple=True)[0]  # canonical (grid, z, y, x) order
+        per_grid = gz * gy * gx
+        indices = torch.stack([active // per_grid, active % per_grid // (gy * gx), active % (gy * gx) // gx,
+                               active % gx], dim=1).to(torch.int32)
+        out = self.layers(SparseTensor(flat[active], indices, (gz, gy, gx), grids))
+        result = cells.new_zeros(grids, c)
+        return result.index_put((out.indices[:, 0].long(),), out.features)
+
+
 # ------------------------------------------------------------------------------------------------ head
 
 
@@ -270,6 +301,8 @@ class RoiHead(nn.Module):
     aggregation width (released 128). shared_fc / branch_fc / dropout: the FC layers (released 256, 128 /
     64 / 0.3). add_gt_boxes: the frame's GT boxes join the proposals before sampling (training).
     point_branches: the released raw / occupancy point branches (point_pool.py) join each grid's features.
+    aggregation: "dense" convs over all cells of the local grids, or "sparse" convs over the non-empty cells
+    only (SparseGridAggregation).
     smooth_l1_beta: of the residual loss (OpenPCDet's 1/9). fgeo_layout: "paper" (400 x 352 x 5 on KITTI) or
     "released" (x_combine, 200 x 176 x 5); see LocalGeometry.
     """
@@ -277,7 +310,8 @@ class RoiHead(nn.Module):
     def __init__(self, voxel_grid: VoxelGrid, stage_channels: tuple[int, int, int, int], fuse_occupancy: bool = True,
                  settings: RoiConfig = RoiConfig(), channels: int = 128, shared_fc: tuple[int, ...] = (256, 128),
                  branch_fc: tuple[int, ...] = (64,), dropout: float = 0.3, add_gt_boxes: bool = True,
-                 smooth_l1_beta: float = 1.0 / 9.0, fgeo_layout: str = "paper", point_branches: bool = False):
+                 smooth_l1_beta: float = 1.0 / 9.0, fgeo_layout: str = "paper", point_branches: bool = False,
+                 aggregation: str = "dense"):
         super().__init__()
         self.settings = settings
         self.add_gt_boxes = add_gt_boxes
@@ -299,13 +333,19 @@ class RoiHead(nn.Module):
         y2 = _conv_out(_conv_out(gy, 3, 1, 1), 3, 2, 1)
         x2 = _conv_out(_conv_out(gx, 3, 2, 1), 3, 2, 1)
         rest = (gz, y2, x2)
-        self.aggregate = nn.Sequential(
-            nn.Conv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False),
-            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
-            nn.Conv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False),
-            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
-            nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
-            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU())
+        if aggregation == "sparse":
+            self.aggregate = SparseGridAggregation(channels, (gz, gy, gx), rest)
+        elif aggregation == "dense":
+            self.aggregate = nn.Sequential(
+                nn.Conv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False),
+                nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+                nn.Conv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False),
+                nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+                nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
+                nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+                nn.Flatten())
+        else:
+            raise ValueError(f"aggregation must be 'dense' or 'sparse', got {aggregation!r}")
         self.shared = self._fc(len(GRID_SHIFTS) * per_grid, shared_fc, dropout)
         width = shared_fc[-1] if shared_fc else len(GRID_SHIFTS) * per_grid
         self.cls_branch = nn.Sequential(self._fc(width, branch_fc, dropout),
@@ -336,7 +376,7 @@ class RoiHead(nn.Module):
         roi = config.model.roi
         return cls(grid, stage_channels, config.model.occupancy.fuse_fgeo, roi, roi.channels, tuple(roi.shared_fc),
                    tuple(roi.branch_fc), roi.dropout, roi.add_gt_boxes, roi.smooth_l1_beta, roi.fgeo_layout,
-                   roi.point_branches)
+                   roi.point_branches, roi.aggregation)
 
     # ------------------------------------------------------------------------------------- forward
     def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
@@ -374,7 +414,7 @@ class RoiHead(nn.Module):
             return RoiOutput(rois, labels, scores, batch_index, empty, empty.view(0, 7), batch_size)
         fgeo = self.geometry(backbone.stages, occupancy)
         rois_f = rois.to(fgeo.features.dtype)
-        x = self.aggregate(self.pool(fgeo, rois_f, batch_index)).reshape(n, len(GRID_SHIFTS), -1)
+        x = self.aggregate(self.pool(fgeo, rois_f, batch_index)).view(n, len(GRID_SHIFTS), -1)
         if self.raw_points is not None:
             if points is None or len(points) != batch_size:
                 raise ValueError("the ROI head's point branches need the batch's raw points, one tensor per sample")

@@ -21,6 +21,7 @@ from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
 from btc_model.evaluation import evaluate, format_table
 from btc_model.infer import ground_truth_labels, run_inference
+from btc_model.roi_head import SparseGridAggregation
 from btc_model.train import dataset_from_config, model_from_checkpoint, train
 from btc_prep.gtdb import build_gtdb
 from btc_prep.synth import write_dataset
@@ -141,16 +142,17 @@ def test_variants_build_and_train_one_step(scenes, tmp_path, variant):
     assert ("shape" in result.last_losses) == (config.model.occupancy.source == "learned")
 
 
-@pytest.mark.parametrize("layout, point_branches", [("released", False), ("paper", True)])
-def test_roi_head_options_train_one_step(scenes, tmp_path, layout, point_branches):
-    """The released f_geo layout and the point branches (raw and occupancy points) train end to end, and the
-    point branches receive gradients."""
+@pytest.mark.parametrize("layout, point_branches, aggregation", [("released", False, "dense"), ("paper", True, "sparse")])
+def test_roi_head_options_train_one_step(scenes, tmp_path, layout, point_branches, aggregation):
+    """The released f_geo layout, the point branches (raw and occupancy points) and the sparse aggregation
+    train end to end, and the point branches receive gradients."""
     config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 1, "model.roi.fgeo_layout": layout,
-                        "model.roi.point_branches": point_branches})
+                        "model.roi.point_branches": point_branches, "model.roi.aggregation": aggregation})
     result = train(config, scenes, tmp_path, progress=False)
     assert math.isfinite(result.last_losses["total"])
     head = result.model.roi_head
     assert head.geometry.layout == layout
+    assert isinstance(head.aggregate, SparseGridAggregation) == (aggregation == "sparse")
     assert (head.raw_points is not None) == point_branches == (head.occupancy_points is not None)
     if point_branches:
         for branch in (head.raw_points, head.occupancy_points):

@@ -14,11 +14,11 @@ from btc_model.boxes import Boxes, paired_iou3d
 from btc_model.config import RoiConfig
 from btc_model.data.voxelize import VoxelGrid, voxelize
 from btc_model.fusion import max_pool_occupancy
-from btc_model.roi_head import (FGEO_PADDINGS, LocalGeometry, RoiHead, RoiOutput, RoiTargets, confidence_target,
-                                decode_residuals, encode_residuals, match_rois, subsample_rois)
+from btc_model.roi_head import (FGEO_PADDINGS, LocalGeometry, RoiHead, RoiOutput, RoiTargets, SparseGridAggregation,
+                                confidence_target, decode_residuals, encode_residuals, match_rois, subsample_rois)
 from btc_model.roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
 from btc_model.rpn import smooth_l1, wrap_angle
-from btc_model.sparse import SparseTensor
+from btc_model.sparse import SparseConv3d, SparseTensor
 
 GRID = VoxelGrid((0.0, -6.4, -3.0, 12.8, 6.4, 1.0), (0.05, 0.05, 0.1))  # 40 x 256 x 256 voxels
 STAGES = (4, 8, 8, 8)
@@ -198,6 +198,41 @@ def test_map_frame_of_the_paper_fgeo_hand_worked():
     assert released == MapFrame.after_convs(grid, FGEO_PADDINGS)
 
 
+def test_sparse_aggregation_equals_masked_dense_convs():
+    """Sparse aggregation = dense convs in which every layer's output is zeroed outside the sites a sparse conv
+    creates (windows holding an active input); BatchNorm in eval mode with non-trivial running statistics.
+    Grids with no active cell give zeros."""
+    g = torch.Generator().manual_seed(5)
+    c = 6
+    agg = SparseGridAggregation(c, (2, 4, 12), (2, 2, 3)).double()
+    with torch.no_grad():
+        for m in agg.modules():
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.copy_(torch.randn(c, generator=g, dtype=torch.float64) * 0.2)
+                m.running_var.copy_(torch.rand(c, generator=g, dtype=torch.float64) + 0.5)
+                m.weight.copy_(torch.rand(c, generator=g, dtype=torch.float64) + 0.5)
+                m.bias.copy_(torch.randn(c, generator=g, dtype=torch.float64) * 0.3)
+    agg.eval()
+    cells = torch.randn(9, c, 2, 4, 12, generator=g, dtype=torch.float64)
+    keep = torch.rand(9, 1, 2, 4, 12, generator=g) < 0.15
+    keep[3] = False  # an all-empty grid
+    keep[5] = False
+    keep[5, 0, 1, 3, 11] = True  # a grid with one active corner cell
+    cells = cells * keep
+    got = agg(cells)
+
+    convs = [m for m in agg.layers if isinstance(m, SparseConv3d)]
+    norms = [m for m in agg.layers if isinstance(m, torch.nn.BatchNorm1d)]
+    x, mask = cells, keep.double()
+    for conv, bn in zip(convs, norms):
+        mask = (F.max_pool3d(mask, conv.kernel_size, conv.stride, conv.padding) > 0).double()
+        y = F.conv3d(x, conv.weight.permute(4, 3, 0, 1, 2), None, conv.stride, conv.padding)
+        y = F.batch_norm(y, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+        x = F.relu(y) * mask
+    torch.testing.assert_close(got, x.flatten(1))
+    assert torch.all(got[3] == 0) and got[5].abs().sum() > 0
+
+
 # --------------------------------------------------------------------------------- targets, coding
 
 
@@ -322,8 +357,10 @@ def test_gradients_reach_backbone_stages():
     assert all(p.grad is not None for p in head.geometry.parameters())
 
 
-@pytest.mark.parametrize("layout, point_branches", [("paper", False), ("released", False), ("paper", True)])
-def test_overfit_refines_jittered_proposals(layout, point_branches):
+@pytest.mark.parametrize("layout, point_branches, aggregation",
+                         [("paper", False, "dense"), ("released", False, "dense"), ("paper", True, "dense"),
+                          ("paper", False, "sparse")])
+def test_overfit_refines_jittered_proposals(layout, point_branches, aggregation):
     """Fixed random stage features of a scene with 2 GT cars; the head trains on freshly jittered proposals
     (centre and heading noise) and then refines unseen jittered proposals towards the GT. With the point
     branches the raw points join in."""
@@ -333,7 +370,8 @@ def test_overfit_refines_jittered_proposals(layout, point_branches):
     with torch.no_grad():
         stages = SparseBackbone(GRID, 4, STAGES, 16, ())(scene_voxels(points))
     head = RoiHead(GRID, STAGES, False, RoiConfig(rois_per_image=16, score_threshold=0.0), channels=16,
-                   shared_fc=(128,), branch_fc=(32,), dropout=0.0, fgeo_layout=layout, point_branches=point_branches)
+                   shared_fc=(128,), branch_fc=(32,), dropout=0.0, fgeo_layout=layout, point_branches=point_branches,
+                   aggregation=aggregation)
     assert (head.raw_points is not None) == point_branches and head.occupancy_points is None
     for m in head.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):

@@ -82,8 +82,8 @@ def _row_halves(rows: torch.Tensor, segs: Segments, num_rows: int, device: torch
     """[(first row, end row, the segments' pairs whose `rows` fall there)]: two halves when the CPU caller
     allowed `threads` >= 2, there is enough work and the rows are ordered; else one part with everything."""
     whole = [(0, num_rows, segs)]
-    total = segs[-1][2] if segs else 0
-    if device.type != "cpu" or threads < 2 or total < _MIN_PAIRS_PER_OFFSET_TO_SPLIT * len(segs) or num_rows < 2:
+    if (device.type != "cpu" or threads < 2 or not segs or num_rows < 2
+            or segs[-1][2] < _MIN_PAIRS_PER_OFFSET_TO_SPLIT * len(segs)):
         return whole
     mid = num_rows // 2
     cuts = split_points(rows, segs, mid)
