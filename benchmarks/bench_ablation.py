@@ -47,23 +47,28 @@ def variant_config(path: Path, variant: str, epochs: int):
 
 
 @torch.no_grad()
-def inference_seconds(config_path: Path, kitti: Path, frame: str, repeats: int = 3) -> float | None:
+def inference_seconds(config_path: Path, kitti: Path, frame: str, seed: int, repeats: int = 3) -> tuple[float, int] | None:
+    """(best seconds per frame, P(O_S)_perp voxels fused into Psi) of the untrained model; the second says how
+    much work the random Omega adds (an untrained Omega may fuse nothing or up to max_fused_voxels)."""
     if not (kitti / "ImageSets" / "val.txt").is_file():
         return None
     config = load_config(config_path)
+    torch.manual_seed(seed)
     model = BtcDet(config).eval()
     with tempfile.TemporaryDirectory() as tmp:
         split = "train" if frame in (kitti / "ImageSets" / "train.txt").read_text().split() else "val"
         build_gtdb(kitti, split, tmp)
         dataset = dataset_from_config(config, DataSources(kitti, Path(tmp), split), training=False)
         index = dataset.frame_ids().index(frame)
-        times = []
+        times, fused = [], 0
         for _ in range(repeats + 1):
             t0 = time.perf_counter()
             batch = collate([dataset[index]])
-            model.detect(model(batch))
+            output = model(batch)
+            model.detect(output)
             times.append(time.perf_counter() - t0)
-    return min(times[1:])
+            fused = 0 if output.occupancy_cartesian is None else output.occupancy_cartesian.num_sites
+    return min(times[1:]), fused
 
 
 def main() -> None:
@@ -99,22 +104,25 @@ def main() -> None:
 
     print(f"synthetic heavy-occlusion split: {args.frames // 2} train / {args.frames - args.frames // 2} held-out "
           f"frames, {args.epochs} epochs, seed {args.seed}, config {config_path.name}")
-    print(f"{'variant':<10}{'3D R40 mod':>12}{'3D R11 mod':>12}{'BEV R40 mod':>13}{'recall@0.7':>12}{'train s':>10}")
+    print(f"{'variant':<10}{'3D R40 mod':>12}{'3D R11 mod':>12}{'BEV R40 mod':>13}{'recall@0.7':>12}{'train s':>10}"
+          f"{'occ F1@0.5':>12}")
     for variant, (result, inference, seconds) in rows.items():
         r40, r11 = result.ap("Car", "3d", "moderate", recall_points=40), result.ap("Car", "3d", "moderate",
                                                                                    recall_points=11)
         bev = result.ap("Car", "bev", "moderate", recall_points=40)
+        f1 = next((f"{m.f1:.2f}" for m in inference.occupancy if abs(m.threshold - 0.5) < 1e-9), "-")
         print(f"{variant:<10}{r40 or 0:>12.2f}{r11 or 0:>12.2f}{bev or 0:>13.2f}{inference.recall[0.7]:>12.3f}"
-              f"{seconds:>10.0f}")
+              f"{seconds:>10.0f}{f1:>12}")
     a, b = rows["BtcDet"][0], rows["BtcDet_1"][0]
     for points in (40, 11):
         diff = (a.ap("Car", "3d", "moderate", recall_points=points) or 0) - \
                (b.ap("Car", "3d", "moderate", recall_points=points) or 0)
         print(f"BtcDet - BtcDet_1, 3D R{points} moderate: {diff:+.2f} AP (paper, KITTI val R11: +2.86)")
-    seconds = inference_seconds(Path(args.kitti_config), Path(args.kitti), args.frame)
-    if seconds is not None:
-        print(f"full model ({Path(args.kitti_config).name}) inference on KITTI {args.frame}, {args.threads} threads: "
-              f"{seconds:.2f} s per frame (target <= 1.5 s)")
+    timing = inference_seconds(Path(args.kitti_config), Path(args.kitti), args.frame, args.seed)
+    if timing is not None:
+        print(f"full model ({Path(args.kitti_config).name}, untrained, seed {args.seed}) inference on KITTI "
+              f"{args.frame}, {args.threads} threads: {timing[0]:.2f} s per frame (target <= 1.5 s), "
+              f"{timing[1]} occupancy voxels fused into Psi")
 
 
 if __name__ == "__main__":

@@ -75,6 +75,9 @@ class BEVBackbone(nn.Module):
             c_in = num_filters[i]
         self.total_stride = down
         self.out_channels = int(sum(num_upsample_filters))
+        # Channels-last weights and activations: oneDNN then convolves without re-laying out every map
+        # (the BEV network on a KITTI map, 2 CPU threads: 438-465 -> 371-388 ms).
+        self.to(memory_format=torch.channels_last)
 
     @classmethod
     def from_config(cls, in_channels: int, config: BevConfig) -> "BEVBackbone":
@@ -88,7 +91,7 @@ class BEVBackbone(nn.Module):
         if h % self.total_stride or w % self.total_stride:
             raise ValueError(f"BEV map {h} x {w} is not divisible by the network's stride {self.total_stride}")
         outs = []
-        x = features
+        x = features.contiguous(memory_format=torch.channels_last)
         for block, deblock in zip(self.blocks, self.deblocks):
             x = block(x)
             outs.append(deblock(x))

@@ -344,6 +344,9 @@ class RoiHead(nn.Module):
                 nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
                 nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
                 nn.Flatten())
+            # The pooled cells arrive channels-last (a view of (points, C)); weights to match spare oneDNN
+            # a re-layout per call (412-431 -> 390-394 ms for 100 RoIs on 2 CPU threads).
+            self.aggregate.to(memory_format=torch.channels_last_3d)
         else:
             raise ValueError(f"aggregation must be 'dense' or 'sparse', got {aggregation!r}")
         self.shared = self._fc(len(GRID_SHIFTS) * per_grid, shared_fc, dropout)

@@ -400,6 +400,28 @@ def test_two_thread_split_equals_single_pass(monkeypatch):
         torch.set_num_threads(threads)
 
 
+def test_steps_within_offsets_equal_whole_offsets(monkeypatch):
+    """On CPU each offset's pairs run in steps of bounded size (cache-sized buffers); tiny steps (2 pairs)
+    give the dense results, forward and backward, alone and with the two-thread split."""
+    import btc_model.sparse.conv as conv_module
+
+    monkeypatch.setattr(conv_module, "_STEP_BYTES", 1)
+    monkeypatch.setattr(conv_module, "_MIN_STEP_PAIRS", 2)
+    x = random_sparse(36, batch=2, per_sample=60, channels=3, shuffle=False)
+    threads = torch.get_num_threads()
+    try:
+        for split in (False, True):
+            torch.set_num_threads(2 if split else 1)
+            monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0 if split else 10**12)
+            check_against_dense(x, init_layer(SubMConv3d(3, 4, 3, bias=True), 37),
+                                lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1))
+            check_against_dense(x, init_layer(SparseConv3d(3, 4, 3, 2, 1, bias=False), 38),
+                                lambda d, w: F.conv3d(d, w.permute(4, 3, 0, 1, 2), None, stride=2, padding=1))
+    finally:
+        torch.set_num_threads(threads)
+    assert len(conv_module._steps([(0, 0, 5), (3, 5, 6)], torch.device("cpu"), 1)) == 4
+
+
 def test_forked_child_gets_its_own_helper_thread(monkeypatch):
     """After fork the parent's helper thread does not exist in the child; the child must make a new one."""
     import os

@@ -75,13 +75,27 @@ def _helper_pool() -> ThreadPoolExecutor:
 
 
 Segments = list[tuple[int, int, int]]
+# Bytes of gathered rows (and of products) per gather -> matmul -> scatter step on CPU: at ~1 MB both stay in
+# a core's L2 (2 MB here) between the three ops; a whole offset of a big layer (70k pairs of 32 channels, 9 MB,
+# in Omega's last stage) does not.
+_STEP_BYTES = 1 << 20
+_MIN_STEP_PAIRS = 1024  # below this the per-op overhead outweighs the cache gain
+
+
+def _steps(segs: Segments, device: torch.device, row_bytes: int) -> Segments:
+    """The segments cut into steps of at most _STEP_BYTES of rows each (CPU only; a GPU wants big ops)."""
+    if device.type != "cpu":
+        return segs
+    size = max(_MIN_STEP_PAIRS, _STEP_BYTES // max(1, row_bytes))
+    return [(k, s, min(s + size, e)) for k, start, e in segs for s in range(start, e, size)]
 
 
 def _row_halves(rows: torch.Tensor, segs: Segments, num_rows: int, device: torch.device,
-                threads: int) -> list[tuple[int, int, Segments]]:
-    """[(first row, end row, the segments' pairs whose `rows` fall there)]: two halves when the CPU caller
-    allowed `threads` >= 2, there is enough work and the rows are ordered; else one part with everything."""
-    whole = [(0, num_rows, segs)]
+                threads: int, row_bytes: int) -> list[tuple[int, int, Segments]]:
+    """[(first row, end row, the steps of the pairs whose `rows` fall there)]: two halves when the CPU caller
+    allowed `threads` >= 2, there is enough work and the rows are ordered; else one part with everything.
+    row_bytes: the size of the widest feature row the steps move (see _steps)."""
+    whole = [(0, num_rows, _steps(segs, device, row_bytes))]
     if (device.type != "cpu" or threads < 2 or not segs or num_rows < 2
             or segs[-1][2] < _MIN_PAIRS_PER_OFFSET_TO_SPLIT * len(segs)):
         return whole
@@ -91,7 +105,7 @@ def _row_halves(rows: torch.Tensor, segs: Segments, num_rows: int, device: torch
         return whole
     low = [(k, s, c) for (k, s, _), c in zip(segs, cuts) if c > s]
     high = [(k, c, e) for (k, _, e), c in zip(segs, cuts) if e > c]
-    return [(0, mid, low), (mid, num_rows, high)]
+    return [(0, mid, _steps(low, device, row_bytes)), (mid, num_rows, _steps(high, device, row_bytes))]
 
 
 def _run_parts(work: Callable[[int, int, Segments], object],
@@ -149,7 +163,8 @@ class _PairConv(torch.autograd.Function):
             if bias is not None:
                 part += bias
 
-        _run_parts(rows, _row_halves(pair_out, _segments(counts), num_out, features.device, threads))
+        row_bytes = features.element_size() * max(weight.shape[1], weight.shape[2])
+        _run_parts(rows, _row_halves(pair_out, _segments(counts), num_out, features.device, threads, row_bytes))
         return out
 
     @staticmethod
@@ -209,8 +224,9 @@ class _PairConv(torch.autograd.Function):
             return gw
 
         if need_x or need_w:
+            row_bytes = features.element_size() * max(weight.shape[1], weight.shape[2])
             parts = _run_parts(rows, _row_halves(pair_in, _segments(ctx.counts), features.shape[0], features.device,
-                                                 threads))
+                                                 threads, row_bytes))
             if need_w:
                 grad_w = parts[0] if len(parts) == 1 else parts[0] + parts[1]
         return grad_x, grad_w, grad_b, None, None, None, None, None
