@@ -505,6 +505,11 @@ def validate(config: BtcDetConfig) -> None:
     _check(roi.channels > 0 and 0.0 <= roi.dropout < 1.0, "model.roi", "need channels > 0 and dropout in [0, 1)")
     _check(roi.fgeo_layout in ("paper", "released"), "model.roi.fgeo_layout",
            f"must be 'paper' or 'released', got {roi.fgeo_layout!r}")
+    if roi.fgeo_layout == "paper":  # its z-only window (kernel 3, no padding) needs 3 z cells at stage 3
+        z_stage3 = ((data.grid_size[2] - 1) // 2 + 1 - 1) // 2 + 1
+        _check(z_stage3 >= 3, "model.roi.fgeo_layout",
+               f"'paper' needs at least 3 z cells at Psi's stage 3, the grid's {data.grid_size[2]} z voxels give "
+               f"{z_stage3}; use 'released' or more z voxels")
     for kind in ("raw_point", "occupancy_point"):
         radii, samples = getattr(roi, f"{kind}_radii"), getattr(roi, f"{kind}_samples")
         _check(len(radii) == len(samples) > 0 and min(radii) > 0 and min(samples) > 0, f"model.roi.{kind}_radii",

@@ -104,6 +104,10 @@ def test_unknown_key_names_file_and_dotted_key(tmp_path):
     ("[data]\npoint_cloud_range = [0, -40, -3, 70.0, 40, 1]\n", r"divisible by 16"),
     ("[data]\nvoxel_size = [0.07, 0.05, 0.1]\n", r"not a whole number of 0\.07 m voxels"),
     ("variant = 'BtcDet_9'\n", r"variant: 'BtcDet_9' is not one of"),
+    ("[model.roi]\nfgeo_layout = 'stride4'\n", r"model\.roi\.fgeo_layout: must be 'paper' or 'released'"),
+    ("[data]\npoint_cloud_range = [0, -40, -3, 70.4, 40, -2.2]\n", r"'paper' needs at least 3 z cells"),
+    ("[model.roi]\naggregation = 'mixed'\n", r"model\.roi\.aggregation: must be 'dense' or 'sparse'"),
+    ("[model.roi]\nraw_point_samples = [16, 16]\n", r"model\.roi\.raw_point_radii: needs one positive sample"),
     ("[optim\n", r"invalid TOML"),
 ])
 def test_bad_values_rejected_with_file_and_key(tmp_path, text, pattern):
