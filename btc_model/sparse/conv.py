@@ -126,7 +126,7 @@ def _run_parts(work: Callable[[int, int, Segments], object],
 class _PairConv(torch.autograd.Function):
     """out[o] = bias + sum over pairs (i, o, k) of x[i] @ W[k]; the backward runs the same pairs transposed.
 
-    One offset at a time: its gathered rows and products are small enough to stay in cache, which measured
+    One offset at a time, in cache-sized steps: the gathered rows and products stay in cache, which measured
     about 2.7x faster than gathering all pairs into one buffer first (memory bandwidth is the limit).
     `identity` (SubM only, where input row = output row) is the centre offset, applied as one dense product.
     """
