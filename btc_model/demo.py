@@ -22,6 +22,10 @@ from .infer import evaluate_model
 from .train import dataset_from_config, train
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synth_tiny.toml"
+# 64 train frames x 8 epochs = 256 steps: about 5.5 minutes of training on 2 cores, enough for the tiny
+# model to score visibly (3D AP ~5, 2D box AP ~35 at IoU 0.7 on the val half); 2 epochs scored ~0.
+DEMO_FRAMES = 128
+DEMO_EPOCHS = 8
 
 
 @dataclass
@@ -35,10 +39,10 @@ class DemoResult:
         return f"{format_table(self.result)}\nstage times: {stages}\noutputs under {self.out_dir}\n"
 
 
-def run_demo(out_dir: str | Path, frames: int = 96, seed: int = 0, epochs: int | None = None,
+def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epochs: int | None = DEMO_EPOCHS,
              config: BtcDetConfig | None = None, progress: bool = True, log=print) -> DemoResult:
     """Generate `frames` synthetic frames (half train, half val; objects within the tiny config's range),
-    prepare them, train the tiny config and evaluate on the val half."""
+    prepare them, train the tiny config for `epochs` (None: the config's own) and evaluate on the val half."""
     out_dir = Path(out_dir)
     config = config or load_config(DEFAULT_CONFIG)
     if epochs is not None:
