@@ -213,20 +213,20 @@ class RoiConfig:
     # f_geo's grid: "paper" (App. D: 400 x 352 x 5 on KITTI, 0.2 x 0.2 x 0.8 m cells) or "released" (the
     # authors' x_combine on Psi's stride-8 grid, 200 x 176 x 5, 0.4 x 0.4 x 0.8 m).
     fgeo_layout: str = "paper"
-    # The released head's extra point branches (notes sec. 4.3; the paper's App. D figure: "we also aggregate
-    # the nearby points of the proposal"): ball-query pooling of the raw points and of the P(O_S)_perp voxel
-    # centres at the 27 grid centres, concatenated with the pooled f_geo. Off by default: on CPU they add
-    # about a third to the refinement's time (docs/detector.md).
-    point_branches: bool = False
+    # Point branches (paper App. D: "we also aggregate the nearby points of the proposal"; released notes
+    # sec. 4.3): ball-query pooling of the raw points and of the P(O_S)_perp voxel centres at the 27 grid
+    # centres, concatenated with the pooled f_geo. On CPU they add about a third to the refinement's time
+    # (docs/detector.md), so the tiny CPU config turns them off.
+    point_branches: bool = True
     raw_point_radii: tuple[float, ...] = (0.4, 0.8, 1.2, 2.4)  # released
     raw_point_samples: tuple[int, ...] = (16, 16, 32, 64)  # released
     occupancy_point_radii: tuple[float, ...] = (0.8, 1.2, 2.4)  # released
     occupancy_point_samples: tuple[int, ...] = (16, 16, 32)  # released
     point_mlp: tuple[int, ...] = (16, 16)  # released: 4 -> 16 -> 16 per radius
     # The local-grid aggregation convs: "sparse" over the non-empty cells (paper Sec. 3.3 and the released
-    # head) or "dense" over all cells (empty cells then take BatchNorm's shift). Dense by default: on CPU the
-    # dense convs run as a few large oneDNN calls (docs/detector.md has the measured times of both).
-    aggregation: str = "dense"
+    # head) or "dense" over all cells (empty cells then take BatchNorm's shift). Dense is faster on CPU, where
+    # it runs as a few large oneDNN calls (docs/detector.md), so the tiny CPU config uses it.
+    aggregation: str = "sparse"
     shared_fc: tuple[int, ...] = (256, 128)
     branch_fc: tuple[int, ...] = (64,)
     dropout: float = 0.3

@@ -310,8 +310,8 @@ class RoiHead(nn.Module):
     def __init__(self, voxel_grid: VoxelGrid, stage_channels: tuple[int, int, int, int], fuse_occupancy: bool = True,
                  settings: RoiConfig = RoiConfig(), channels: int = 128, shared_fc: tuple[int, ...] = (256, 128),
                  branch_fc: tuple[int, ...] = (64,), dropout: float = 0.3, add_gt_boxes: bool = True,
-                 smooth_l1_beta: float = 1.0 / 9.0, fgeo_layout: str = "paper", point_branches: bool = False,
-                 aggregation: str = "dense"):
+                 smooth_l1_beta: float = 1.0 / 9.0, fgeo_layout: str = "paper", point_branches: bool = True,
+                 aggregation: str = "sparse"):
         super().__init__()
         self.settings = settings
         self.add_gt_boxes = add_gt_boxes

@@ -337,6 +337,8 @@ def test_post_processing_keeps_best_per_class():
 
 
 def test_gradients_reach_backbone_stages():
+    """With the paper's defaults (paper f_geo, sparse aggregation, point branches on raw and occupancy points)
+    the ROI loss reaches every backbone stage and every head part."""
     g = torch.Generator().manual_seed(2)
     torch.manual_seed(2)
     points = box_points(GT, 600, g)
@@ -346,7 +348,8 @@ def test_gradients_reach_backbone_stages():
     head = RoiHead(GRID, STAGES, True, RoiConfig(rois_per_image=16), channels=8, shared_fc=(16,), branch_fc=(8,))
     props = [Boxes(GT + torch.randn(2, 7, generator=g) * 0.2, torch.ones(2), torch.ones(2, dtype=torch.long))]
     sampled, targets = head.sample(props, [GT], [torch.ones(2, dtype=torch.long)], g)
-    output = head(features, occupancy, sampled)
+    assert isinstance(head.aggregate, SparseGridAggregation) and head.occupancy_points is not None
+    output = head(features, occupancy, sampled, [points])
     assert output.confidence.shape == (16,) and output.residuals.shape == (16, 7)
     terms = head.loss(output, targets)
     assert terms["roi_reg"] > 0
@@ -354,7 +357,8 @@ def test_gradients_reach_backbone_stages():
     for name in ("layer1", "down", "blocks"):
         grads = [p.grad for p in getattr(backbone, name).parameters()]
         assert all(gr is not None and gr.abs().sum() > 0 for gr in grads), name
-    assert all(p.grad is not None for p in head.geometry.parameters())
+    for part in (head.geometry, head.aggregate, head.raw_points, head.occupancy_points):
+        assert all(p.grad is not None for p in part.parameters())
 
 
 @pytest.mark.parametrize("layout, point_branches, aggregation",
