@@ -63,11 +63,15 @@ def _split_points(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, mid: i
     return cuts
 
 
+def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    arr = np.array(segments, np.int64).reshape(-1, 3)
+    return arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].copy()
+
+
 def split_points(rows: torch.Tensor, segments: list[tuple[int, int, int]], mid: int) -> list[int] | None:
     """Where each (offset, start, end) segment of `rows` crosses row `mid`, or None when a segment's rows are not
     strictly increasing (then a row split would need a sort; the caller runs unsplit)."""
-    starts = np.array([s for _, s, _ in segments], np.int64)
-    ends = np.array([e for _, _, e in segments], np.int64)
+    _, starts, ends = _segment_arrays(segments)
     cuts = _split_points(rows.numpy(), starts, ends, mid)
     if len(cuts) and cuts[0] < 0:
         return None
@@ -96,11 +100,6 @@ def _scatter_offsets(spread: np.ndarray, grad: np.ndarray, pin: np.ndarray, pout
             i, o = pin[p], pout[p]
             for c in range(channels):
                 spread[i, k, c] = grad[o, c]
-
-
-def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    arr = np.array(segments, np.int64).reshape(-1, 3)
-    return arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].copy()
 
 
 def gather_add_offsets_(out: torch.Tensor, products: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
