@@ -12,6 +12,13 @@ from .data.voxelize import VoxelGrid
 from .sparse import SparseMaxPool3d, SparseTensor, flat_keys
 
 
+def voxel_centres(indices: torch.Tensor, voxel_grid: VoxelGrid, dtype: torch.dtype) -> torch.Tensor:
+    """(x, y, z) metres of the centres of Cartesian sites (N, 4) = (b, z, y, x) on `voxel_grid`."""
+    lo = torch.tensor(voxel_grid.point_range[:3], dtype=dtype, device=indices.device)
+    vs = torch.tensor(voxel_grid.voxel_size, dtype=dtype, device=indices.device)
+    return lo + (indices[:, [3, 2, 1]].to(dtype) + 0.5) * vs
+
+
 def spherical_centres(indices: torch.Tensor, grid: SphericalGrid) -> torch.Tensor:
     """Cartesian centres (S, 3) of spherical voxels given sparse indices (b, i_theta, i_phi, i_r)."""
     r0, dr, p0, dp, t0, dt, *_ = grid.params
@@ -75,14 +82,11 @@ def merge_into_input(voxels: SparseTensor, occupancy: SparseTensor, voxel_grid: 
     A voxel that holds only occupancy gets its voxel centre as (x, y, z) and 0 intensity, so its point
     channels say where it is without claiming a LiDAR return.
     """
-    device = voxels.features.device
     keys_v = flat_keys(voxels.indices, voxels.spatial_shape)
     keys_o = flat_keys(occupancy.indices, occupancy.spatial_shape)
     only_occ = ~torch.isin(keys_o, keys_v)
     extra = occupancy.indices[only_occ].long()
-    lo = torch.tensor(voxel_grid.point_range[:3], device=device, dtype=voxels.features.dtype)
-    vs = torch.tensor(voxel_grid.voxel_size, device=device, dtype=voxels.features.dtype)
-    centre = lo + (extra[:, [3, 2, 1]].to(voxels.features.dtype) + 0.5) * vs
+    centre = voxel_centres(extra, voxel_grid, voxels.features.dtype)
     extra_point = torch.cat([centre, centre.new_zeros(len(extra), voxels.features.shape[1] - 3)], dim=1)
     indices = torch.cat([voxels.indices.long(), extra])
     point_feats = torch.cat([voxels.features, extra_point])
@@ -108,9 +112,7 @@ def spherical_index_of_sites(indices: torch.Tensor, voxel_grid: VoxelGrid, grid:
     pre-rotation sensor frame the spherical grid lives in; and whether that voxel is inside the grid."""
     r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, _ = grid.params
     idx = indices.long()
-    lo = torch.tensor(voxel_grid.point_range[:3], dtype=torch.float64, device=indices.device)
-    vs = torch.tensor(voxel_grid.voxel_size, dtype=torch.float64, device=indices.device)
-    centre = lo + (idx[:, [3, 2, 1]].to(torch.float64) + 0.5) * vs
+    centre = voxel_centres(idx, voxel_grid, torch.float64)
     angle = -rotation.to(torch.float64)[idx[:, 0]]
     c, s = torch.cos(angle), torch.sin(angle)
     x = c * centre[:, 0] - s * centre[:, 1]

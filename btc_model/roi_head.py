@@ -26,7 +26,7 @@ from .backbone import STAGE_PADDING, BackboneOutput
 from .boxes import Boxes, classwise_nms, iou3d
 from .config import BtcDetConfig, RoiConfig
 from .data.voxelize import VoxelGrid
-from .fusion import gather_at, max_pool_occupancy
+from .fusion import gather_at, max_pool_occupancy, voxel_centres
 from .point_pool import PointBranch, PointSet, grid_centres
 from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
 from .rpn import smooth_l1, wrap_angle
@@ -395,10 +395,8 @@ class RoiHead(nn.Module):
     def occupancy_point_set(self, occupancy: SparseTensor) -> PointSet:
         """The fused P(O_S)_perp voxels as points: their centres and probabilities (feature channel 0)."""
         idx = occupancy.indices.long()
-        dtype, dev = occupancy.features.dtype, occupancy.features.device
-        lo = torch.tensor(self.voxel_grid.point_range[:3], dtype=dtype, device=dev)
-        vs = torch.tensor(self.voxel_grid.voxel_size, dtype=dtype, device=dev)
-        return PointSet(lo + (idx[:, [3, 2, 1]].to(dtype) + 0.5) * vs, occupancy.features[:, 0], idx[:, 0])
+        return PointSet(voxel_centres(idx, self.voxel_grid, occupancy.features.dtype), occupancy.features[:, 0],
+                        idx[:, 0])
 
     def forward(self, backbone: BackboneOutput, occupancy: SparseTensor | None, proposals: Sequence[Boxes],
                 points: Sequence[Tensor] | None = None) -> RoiOutput:
