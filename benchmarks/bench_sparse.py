@@ -137,6 +137,9 @@ def site_probe(indices: torch.Tensor, channels: int) -> torch.Tensor:
 
 
 def run_once(net, lib_name, sp, coords, feats, batch, backward):
+    """One forward (and backward) pass, from freed gradients as in a training step: accumulating into old ones
+    would add an element-wise add per parameter that a training loop does not pay."""
+    net.zero_grad(set_to_none=True)
     x, f = make_input(lib_name, sp, coords, feats, batch, backward)
     out = net(x)
     if backward:

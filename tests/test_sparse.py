@@ -349,20 +349,38 @@ def test_from_voxels_rejects_bad_coordinates():
         SparseTensor(torch.ones(2, 1), torch.zeros(1, 4, dtype=torch.int32), SHAPE, 1)
 
 
-def test_two_thread_split_equals_single_pass(monkeypatch):
-    """The CPU path that cuts the result rows in two halves (one per thread) gives the dense results and the
-    unsplit ones, forward and backward, for every conv kind; key-sorted sites are what make the cut possible."""
+SPLIT_MODES = {  # (pairs per offset to cut rows, numbers to cut offsets) that force each CPU plan
+    "whole": (10**12, 10**18),
+    "rows": (0, 10**18),
+    "offsets": (10**12, 0),
+}
+
+
+def force_split(monkeypatch, mode: str) -> None:
     import btc_model.sparse.conv as conv_module
 
-    calls = {"split": 0}
-    halves = conv_module._row_halves
+    rows, offsets = SPLIT_MODES[mode]
+    monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS", rows)
+    monkeypatch.setattr(conv_module, "_MIN_NUMBERS_TO_SPLIT_OFFSETS", offsets)
 
-    def counting_halves(*args):
-        parts = halves(*args)
-        calls["split"] += len(parts) == 2
+
+@pytest.mark.parametrize("mode", ["rows", "offsets"])
+def test_two_thread_split_equals_single_pass(monkeypatch, mode):
+    """The CPU paths that cut a layer in two parts (one per thread), by result rows or by kernel offsets, give
+    the dense results and the unsplit ones, forward and backward, for every conv kind. Key-sorted sites are what
+    make the row cut possible; unsorted ones fall back to the offset cut."""
+    import btc_model.sparse.conv as conv_module
+    from btc_model.sparse import threads as threads_module
+
+    plans = []
+    plan = conv_module._plan_parts
+
+    def recording_plan(*args):
+        parts = plan(*args)
+        plans.append("whole" if len(parts) == 1 else "offsets" if parts[1].private else "rows")
         return parts
 
-    monkeypatch.setattr(conv_module, "_row_halves", counting_halves)
+    monkeypatch.setattr(conv_module, "_plan_parts", recording_plan)
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -377,27 +395,54 @@ def test_two_thread_split_equals_single_pass(monkeypatch):
              lambda d, w, b: F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=2, padding=1)),
         )
         for inp, layer, op in cases:
-            monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 10**12)
+            force_split(monkeypatch, "whole")
             whole = layer(inp).features.detach()
-            monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0)
-            before = calls["split"]
+            force_split(monkeypatch, mode)
+            plans.clear()
             split = check_against_dense(inp, layer, op).features.detach()
-            assert calls["split"] == before + 2  # forward and backward both ran in two halves
+            assert plans == [mode, mode]  # forward and backward both ran in two parts
             torch.testing.assert_close(split, whole, rtol=1e-6, atol=1e-6)
-            assert torch.get_num_threads() == 2 and conv_module._helper is not None  # restored; helper ran
+            assert torch.get_num_threads() == 2 and threads_module.helper_started()  # restored; helper ran
         inverse = init_layer(SparseInverseConv3d(4, 3, 3, indice_key="down", bias=True), 34)
-        monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 10**12)
+        force_split(monkeypatch, "whole")
         whole = inverse(x_down).features.detach()
-        monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0)
+        force_split(monkeypatch, mode)
         torch.testing.assert_close(inverse(x_down).features.detach(), whole, rtol=1e-6, atol=1e-6)
 
         shuffled = random_sparse(30, batch=2, per_sample=60, channels=3, shuffle=True)
         layer = init_layer(SubMConv3d(3, 4, 3, bias=True), 31)
-        before = calls["split"]
+        plans.clear()
         check_against_dense(shuffled, layer, lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1))
-        assert calls["split"] == before  # unsorted sites: pairs out of row order, so the layer runs unsplit
+        # unsorted sites: pairs out of row order, so no row cut; the offset cut does not need the order
+        assert plans == (["whole", "whole"] if mode == "rows" else ["offsets", "offsets"])
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_balanced_cut_matches_brute_force(seed):
+    """The row where a SubM layer's work (a pair each, plus one per row for the centre offset) is cut in half,
+    and each offset's cut position, against counting every candidate row."""
+    from btc_model.sparse.conv import _segments
+    from btc_model.sparse.cpu_kernels import balanced_cut
+
+    x = random_sparse(50 + seed, batch=1 + seed % 2, per_sample=[200, 40, 3, 120, 2, 80][seed], channels=1,
+                      shuffle=False)
+    rb = build_subm(x.indices, x.spatial_shape, (3, 3, 3))
+    segs = _segments(rb.counts)
+    rows = rb.pair_out
+    n = x.num_sites
+    for weight in (0, 1):
+        mid, cuts = balanced_cut(rows, segs, n, weight)
+        cost = [int((rows < m).sum()) + weight * m for m in range(n + 1)]
+        half = cost[n] // 2
+        assert mid == next((m for m in range(1, n - 1) if cost[m] >= half), n - 1)  # both sides keep a row
+        assert cuts == [start + int((rows[start:end] < mid).sum()) for _, start, end in segs]
+    longest = max(segs, key=lambda seg: seg[2] - seg[1], default=(0, 0, 0))
+    if longest[2] - longest[1] > 1:
+        unsorted = rows.clone()
+        unsorted[longest[1]:longest[2]] = unsorted[longest[1]:longest[2]].flip(0)
+        assert balanced_cut(unsorted, segs, n, 1) is None
 
 
 def test_steps_within_offsets_equal_whole_offsets(monkeypatch):
@@ -410,9 +455,9 @@ def test_steps_within_offsets_equal_whole_offsets(monkeypatch):
     x = random_sparse(36, batch=2, per_sample=60, channels=3, shuffle=False)
     threads = torch.get_num_threads()
     try:
-        for split in (False, True):
-            torch.set_num_threads(2 if split else 1)
-            monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0 if split else 10**12)
+        for split in ("whole", "rows", "offsets"):
+            torch.set_num_threads(1 if split == "whole" else 2)
+            force_split(monkeypatch, split)
             check_against_dense(x, init_layer(SubMConv3d(3, 4, 3, bias=True), 37),
                                 lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1))
             check_against_dense(x, init_layer(SparseConv3d(3, 4, 3, 2, 1, bias=False), 38),
@@ -427,9 +472,7 @@ def test_forked_child_gets_its_own_helper_thread(monkeypatch):
     import os
     import signal
 
-    import btc_model.sparse.conv as conv_module
-
-    monkeypatch.setattr(conv_module, "_MIN_PAIRS_PER_OFFSET_TO_SPLIT", 0)
+    force_split(monkeypatch, "offsets")
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:

@@ -10,17 +10,17 @@ the (Cin, Cout) matrix of kernel offset k. The dense equivalents are
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
 from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
-from .cpu_kernels import gather_add_offsets_, row_scatter, scatter_offsets_, split_points
+from .norm import batch_norm_relu, fusable
+from .cpu_kernels import balanced_cut, gather_add_offsets_, row_gather, row_scatter, scatter_offsets_
 from .tensor import Shape3, SparseTensor
-from .threads import single_intra_op_thread
+from .threads import run_two, single_intra_op_thread
 
 BACKENDS = ("torch", "spconv", "auto")
 
@@ -44,35 +44,25 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
     return segs
 
 
-# CPU parallelism: the rows of the result are cut in two halves, one computed by the calling thread and one by
-# a helper thread, each with a single intra-op thread. Per-op OpenMP parallelism (torch's default) pays a
-# barrier per op, ~80 small ops per layer; on a machine whose other core is busy each barrier can wait a
-# scheduler time-slice, which measured 5-10x slower than one thread. Splitting by rows rather than by kernel
-# offsets gives each thread a disjoint half of the output to scatter into (half the cache footprint, and no
-# second full-size buffer to add at the end). It needs every offset's pairs in increasing row order, which all
-# rulebooks built here from key-sorted sites have; otherwise the layer runs unsplit.
-# A split pays only when each per-offset op is big: with ~2k pairs per offset (stage 1 and 4 of a KITTI
-# backbone) two threads measured 0.45-0.95x of one, the ~20 us ops then waiting on each other for the GIL and
-# the allocator; with >= 6.7k pairs per offset (stages 2 and 3) they measured 1.4-1.5x.
-_MIN_PAIRS_PER_OFFSET_TO_SPLIT = 4000
-_helper: ThreadPoolExecutor | None = None
-
-
-def _forget_helper() -> None:
-    global _helper
-    _helper = None  # a forked child (a DataLoader worker, say) has no copy of the helper thread
-
-
-os.register_at_fork(after_in_child=_forget_helper)
-
-
-def _helper_pool() -> ThreadPoolExecutor:
-    global _helper
-    if _helper is None:
-        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="btc-sparse",
-                                     initializer=torch.set_num_threads, initargs=(1,))
-    return _helper
-
+# CPU parallelism: a layer's work is cut in two parts, one run by the calling thread and one by a helper
+# thread, each with a single intra-op thread. Per-op OpenMP parallelism (torch's default) pays a barrier per op,
+# ~80 small ops per layer; on a machine whose other core is busy each barrier can wait a scheduler time-slice,
+# which measured 5-10x slower than one thread. Two ways to cut:
+# - by result rows, for big layers: each thread scatters into its own disjoint half of the output (half the
+#   cache footprint, no second full-size buffer). It needs every offset's pairs in increasing row order, which
+#   all rulebooks built here from key-sorted sites have. It doubles the number of ops and halves their size,
+#   which pays only when each op is big: with ~2k pairs per offset (stages 1 and 4 of a KITTI backbone) two
+#   threads measured 0.45-0.95x of one, with >= 6.7k pairs per offset (stages 2 and 3) 1.4-1.5x.
+# - by kernel offsets, for the smaller layers: each thread runs whole offsets, as many ops as one thread would
+#   run for them, the helper into a result buffer of its own that is added at the end (cheap when the layer is
+#   small). Row order does not matter. It pays from about 8M numbers moved (pairs x the channels each pair
+#   reads and writes, counted once per gradient in the backward): stage 1's 16-channel layers (1-6M) measured
+#   up to 2x slower on two threads than on one, the forward passes of stage 4 (7.4M) 0.8-1.0x, the backward
+#   passes of stages 3 and 4 (9-15M) 1.2-1.5x faster.
+# Either way the cut is where both parts get the same work (pairs, plus the centre offset's rows): halving the
+# rows instead left 58 % of a stage-2 layer's pairs on one side.
+_MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS = 4000
+_MIN_NUMBERS_TO_SPLIT_OFFSETS = 8_000_000
 
 Segments = list[tuple[int, int, int]]
 # Bytes of gathered rows (and of products) per gather -> matmul -> scatter step on CPU: at ~1 MB both stay in
@@ -90,37 +80,73 @@ def _steps(segs: Segments, device: torch.device, row_bytes: int) -> Segments:
     return [(k, s, min(s + size, e)) for k, start, e in segs for s in range(start, e, size)]
 
 
-def _row_halves(rows: torch.Tensor, segs: Segments, num_rows: int, device: torch.device,
-                threads: int, row_bytes: int) -> list[tuple[int, int, Segments]]:
-    """[(first row, end row, the steps of the pairs whose `rows` fall there)]: two halves when the CPU caller
-    allowed `threads` >= 2, there is enough work and the rows are ordered; else one part with everything.
-    row_bytes: the size of the widest feature row the steps move (see _steps)."""
-    whole = [(0, num_rows, _steps(segs, device, row_bytes))]
-    if (device.type != "cpu" or threads < 2 or not segs or num_rows < 2
-            or segs[-1][2] < _MIN_PAIRS_PER_OFFSET_TO_SPLIT * len(segs)):
-        return whole
-    mid = num_rows // 2
-    cuts = split_points(rows, segs, mid)
-    if cuts is None:
-        return whole
-    low = [(k, s, c) for (k, s, _), c in zip(segs, cuts) if c > s]
-    high = [(k, c, e) for (k, _, e), c in zip(segs, cuts) if e > c]
-    return [(0, mid, _steps(low, device, row_bytes)), (mid, num_rows, _steps(high, device, row_bytes))]
+def _most_pairs(steps: Segments) -> int:
+    return max((end - start for _, start, end in steps), default=0)
 
 
-def _run_parts(work: Callable[[int, int, Segments], object],
-               parts: list[tuple[int, int, Segments]]) -> list[object]:
-    """work(*part) for every part; the second (if any) on the helper thread, concurrently with the first."""
+@dataclass(frozen=True)
+class _Part:
+    """One thread's share of a layer: the result rows lo:hi and the steps of pairs that land there.
+
+    private: the part writes into a zeroed full-size buffer of its own (returned, for the caller to add)
+    instead of into rows lo:hi of the result; it then also leaves the dense centre offset and the bias to the
+    shared part."""
+
+    lo: int
+    hi: int
+    steps: Segments
+    private: bool = False
+
+
+def _plan_parts(rows: torch.Tensor, segs: Segments, num_rows: int, identity: bool, device: torch.device,
+                threads: int, row_bytes: int, numbers_per_pair: int) -> list[_Part]:
+    """The parts to run: two when the CPU caller allowed `threads` >= 2 and there is enough work, else one.
+    rows: the result row of every pair; identity: whether a dense centre offset (num_rows pairs) comes on top;
+    row_bytes: the size of the widest feature row the steps move (see _steps); numbers_per_pair: how many
+    feature numbers one pair reads and writes."""
+    whole = [_Part(0, num_rows, _steps(segs, device, row_bytes))]
+    if device.type != "cpu" or threads < 2 or not segs or num_rows < 2:
+        return whole
+    pairs = segs[-1][2]
+    if pairs >= _MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS * len(segs):
+        row_cut = balanced_cut(rows, segs, num_rows, int(identity))
+        if row_cut is not None:
+            mid, cuts = row_cut
+            low = [(k, s, c) for (k, s, _), c in zip(segs, cuts) if c > s]
+            high = [(k, c, e) for (k, _, e), c in zip(segs, cuts) if e > c]
+            return [_Part(0, mid, _steps(low, device, row_bytes)),
+                    _Part(mid, num_rows, _steps(high, device, row_bytes))]
+    if len(segs) < 2 or pairs * numbers_per_pair < _MIN_NUMBERS_TO_SPLIT_OFFSETS:
+        return whole
+    # the shared part also runs the centre offset; cut the offsets where the two parts' pair counts meet
+    shared_cost = num_rows if identity else 0
+    total = shared_cost + pairs
+    cut = 1
+    while cut < len(segs) - 1 and shared_cost + segs[cut][2] <= total // 2:
+        cut += 1
+    return [_Part(0, num_rows, _steps(segs[:cut], device, row_bytes)),
+            _Part(0, num_rows, _steps(segs[cut:], device, row_bytes), private=True)]
+
+
+def _part_target(part: _Part, result: torch.Tensor, source: torch.Tensor,
+                 centre: torch.Tensor | None) -> torch.Tensor:
+    """Where a part writes: a zeroed buffer of its own (private parts) or its rows of `result`, started with the
+    centre offset's product source[lo:hi] @ centre (SubM) or with zeros."""
+    if part.private:
+        return torch.zeros_like(result)
+    dst = result[part.lo:part.hi]
+    if centre is not None:
+        torch.mm(source[part.lo:part.hi], centre, out=dst)
+    else:
+        dst.zero_()
+    return dst
+
+
+def _run_parts(work: Callable[[_Part], object], parts: list[_Part]) -> list[object]:
+    """work(part) for every part; the second (if any) on the helper thread, concurrently with the first."""
     if len(parts) == 1:
-        return [work(*parts[0])]
-
-    def helper_work() -> object:
-        with torch.no_grad():  # grad mode is per thread; the helper must not record a graph
-            return work(*parts[1])
-
-    future = _helper_pool().submit(helper_work)
-    mine = work(*parts[0])
-    return [mine, future.result()]
+        return [work(parts[0])]
+    return list(run_two(lambda: work(parts[0]), lambda: work(parts[1])))
 
 
 class _PairConv(torch.autograd.Function):
@@ -151,20 +177,24 @@ class _PairConv(torch.autograd.Function):
 
         w = weight.unbind(0)
 
-        def rows(lo: int, hi: int, segs: Segments) -> None:
-            part = out[lo:hi]
-            if identity is not None:
-                torch.mm(features[lo:hi], w[identity], out=part)
-            else:
-                part.zero_()
-            add = row_scatter(part, pair_out, lo)
-            for k, start, end in segs:
-                add(start, end, torch.mm(features.index_select(0, pair_in[start:end]), w[k]))
-            if bias is not None:
-                part += bias
+        def rows(part: _Part) -> torch.Tensor | None:
+            dst = _part_target(part, out, features, None if identity is None else w[identity])
+            add = row_scatter(dst, pair_out, part.lo)
+            most = _most_pairs(part.steps)
+            take = row_gather(features, pair_in, most)
+            product = features.new_empty(most, weight.shape[2])
+            for k, start, end in part.steps:
+                add(start, end, torch.mm(take(start, end), w[k], out=product[:end - start]))
+            if bias is not None and not part.private:
+                dst += bias
+            return dst if part.private else None
 
         row_bytes = features.element_size() * max(weight.shape[1], weight.shape[2])
-        _run_parts(rows, _row_halves(pair_out, _segments(counts), num_out, features.device, threads, row_bytes))
+        parts = _plan_parts(pair_out, _segments(counts), num_out, identity is not None, features.device, threads,
+                            row_bytes, weight.shape[1] + weight.shape[2])
+        for private in _run_parts(rows, parts):
+            if private is not None:
+                out += private
         return out
 
     @staticmethod
@@ -202,33 +232,39 @@ class _PairConv(torch.autograd.Function):
 
         w_t = weight.transpose(1, 2).unbind(0)
 
-        def rows(lo: int, hi: int, segs: Segments) -> torch.Tensor | None:
-            """Input rows lo:hi of grad_x, and this part's share of grad_w."""
+        def rows(part: _Part) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+            """This part's share of grad_w, and its private grad_x buffer (None when it wrote grad_x rows)."""
             gw = torch.zeros_like(weight) if need_w else None
             gw_k = gw.unbind(0) if need_w else None
+            dst = None
             if need_x:
-                part = grad_x[lo:hi]
-                if identity is not None:
-                    torch.mm(grad_out[lo:hi], w_t[identity], out=part)
-                else:
-                    part.zero_()
-                add = row_scatter(part, pair_in, lo)
-            if need_w and identity is not None:
-                torch.mm(features[lo:hi].t(), grad_out[lo:hi], out=gw_k[identity])
-            for k, start, end in segs:
-                g = grad_out.index_select(0, pair_out[start:end])
+                dst = _part_target(part, grad_x, grad_out, None if identity is None else w_t[identity])
+                add = row_scatter(dst, pair_in, part.lo)
+            if need_w and identity is not None and not part.private:
+                torch.mm(features[part.lo:part.hi].t(), grad_out[part.lo:part.hi], out=gw_k[identity])
+            most = _most_pairs(part.steps)
+            take_grad = row_gather(grad_out, pair_out, most)
+            take_features = row_gather(features, pair_in, most) if need_w else None
+            product = features.new_empty(most, features.shape[1]) if need_x else None
+            for k, start, end in part.steps:
+                g = take_grad(start, end)
                 if need_x:
-                    add(start, end, torch.mm(g, w_t[k]))
+                    add(start, end, torch.mm(g, w_t[k], out=product[:end - start]))
                 if need_w:
-                    gw_k[k].addmm_(features.index_select(0, pair_in[start:end]).t(), g)
-            return gw
+                    gw_k[k].addmm_(take_features(start, end).t(), g)
+            return gw, dst if part.private else None
 
         if need_x or need_w:
             row_bytes = features.element_size() * max(weight.shape[1], weight.shape[2])
-            parts = _run_parts(rows, _row_halves(pair_in, _segments(ctx.counts), features.shape[0], features.device,
-                                                 threads, row_bytes))
+            numbers = (weight.shape[1] + weight.shape[2]) * (int(need_x) + int(need_w))
+            parts = _plan_parts(pair_in, _segments(ctx.counts), features.shape[0], identity is not None,
+                                features.device, threads, row_bytes, numbers)
+            results = _run_parts(rows, parts)
+            for gw, private in results:
+                if private is not None:
+                    grad_x += private
             if need_w:
-                grad_w = parts[0] if len(parts) == 1 else parts[0] + parts[1]
+                grad_w = results[0][0] if len(results) == 1 else results[0][0] + results[1][0]
         return grad_x, grad_w, grad_b, None, None, None, None, None
 
     @staticmethod
@@ -472,13 +508,22 @@ class SparseSequential(nn.Sequential):
 
     On CPU the feature modules run on one intra-op thread: an (N, C) BatchNorm or ReLU is a few hundred
     microseconds of work, and its per-op thread barrier measured up to 60 ms each when the other core was busy.
+    A BatchNorm1d directly followed by a ReLU runs as one fused op (norm.py), with the same results.
     """
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        for module in self:
+        modules = list(self)
+        i = 0
+        while i < len(modules):
+            module = modules[i]
             if isinstance(module, SparseModule):
                 x = module(x)
+            elif i + 1 < len(modules) and fusable(module, modules[i + 1]):
+                with single_intra_op_thread(x.features.device):
+                    x = x.replace_feature(batch_norm_relu(x.features, module))
+                i += 1
             else:
                 with single_intra_op_thread(x.features.device):
                     x = x.replace_feature(module(x.features))
+            i += 1
         return x

@@ -1,8 +1,10 @@
-"""numba kernels of the CPU path: the scatter-add of product rows, and where pair lists split by row range.
+"""numba kernels of the CPU path: the gather of input rows, the scatter-add of product rows, and where pair lists
+split by row range.
 
 torch's index_add_ on CPU moved 32-channel product rows at about 3.4 GB/s (10.4 ms for the 273k pairs of a
-stage-2 SubM layer of a KITTI frame); this loop does the same adds in about 4.3 ms. Both kernels release the
-GIL, so the two row halves of a layer run truly in parallel on two Python threads.
+stage-2 SubM layer of a KITTI frame); this loop does the same adds in about 4.3 ms. Its index_select gathered
+8k 32-channel rows in 149 us, this loop in 68 us (equal at 64 channels). The kernels release the GIL, so the
+two parts of a layer run truly in parallel on two Python threads.
 """
 
 from __future__ import annotations
@@ -25,6 +27,32 @@ def _scatter_add_rows(out: np.ndarray, rows: np.ndarray, src: np.ndarray, row_of
             out[o, c] += src[p, c]
 
 
+@numba.njit(nogil=True, cache=True)
+def _gather_rows(dst: np.ndarray, src: np.ndarray, rows: np.ndarray) -> None:
+    channels = src.shape[1]
+    for p in range(rows.shape[0]):
+        r = rows[p]
+        for c in range(channels):
+            dst[p, c] = src[r, c]
+
+
+def row_gather(source: torch.Tensor, rows: torch.Tensor, max_rows: int) -> Callable[[int, int], torch.Tensor]:
+    """take(start, end): source[rows[start:end]], written into one buffer of max_rows rows that every call
+    reuses (the result is valid until the next call). `source` must not require grad."""
+    buffer = source.new_empty(max_rows, source.shape[1])
+    if (source.device.type == "cpu" and source.dtype in _NUMBA_DTYPES and source.is_contiguous()
+            and rows.dtype == torch.int64):
+        source_np, rows_np, buffer_np = source.numpy(), rows.numpy(), buffer.numpy()
+
+        def take(start: int, end: int) -> torch.Tensor:
+            _gather_rows(buffer_np, source_np, rows_np[start:end])
+            return buffer[:end - start]
+    else:
+        def take(start: int, end: int) -> torch.Tensor:
+            return torch.index_select(source, 0, rows[start:end], out=buffer[:end - start])
+    return take
+
+
 def row_scatter(target: torch.Tensor, rows: torch.Tensor, row_offset: int) -> Callable[[int, int, torch.Tensor], None]:
     """add(start, end, src): target[rows[start:end] - row_offset] += src, in place (rows may repeat).
 
@@ -44,23 +72,45 @@ def row_scatter(target: torch.Tensor, rows: torch.Tensor, row_offset: int) -> Ca
 
 
 @numba.njit(nogil=True, cache=True)
-def _split_points(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, mid: int) -> np.ndarray:
-    """Per segment, the first position whose row is >= mid; -1 everywhere if some segment is not increasing."""
-    cuts = np.empty(starts.shape[0], np.int64)
+def _count_below(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, mid: int, cuts: np.ndarray) -> int:
+    """Pairs whose row is < mid, each segment's first position at or above mid written to cuts (the segments'
+    rows are increasing, so a binary search per segment)."""
+    total = 0
     for s in range(starts.shape[0]):
         lo, hi = starts[s], ends[s]
-        for p in range(lo + 1, hi):
-            if rows[p] <= rows[p - 1]:
-                cuts[:] = -1
-                return cuts
-        while lo < hi:  # binary search, valid because the segment is increasing
+        while lo < hi:
             m = (lo + hi) // 2
             if rows[m] < mid:
                 lo = m + 1
             else:
                 hi = m
         cuts[s] = lo
-    return cuts
+        total += lo - starts[s]
+    return total
+
+
+@numba.njit(nogil=True, cache=True)
+def _balanced_cut(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, num_rows: int,
+                  rows_weight: int) -> tuple[int, np.ndarray]:
+    """The row `mid` where the pairs below it, plus rows_weight per row below it, first reach half of the
+    whole, and each segment's cut there; mid = -1 when some segment's rows are not strictly increasing."""
+    cuts = np.empty(starts.shape[0], np.int64)
+    pairs = 0
+    for s in range(starts.shape[0]):
+        pairs += ends[s] - starts[s]
+        for p in range(starts[s] + 1, ends[s]):
+            if rows[p] <= rows[p - 1]:
+                return -1, cuts
+    half = (pairs + rows_weight * num_rows) // 2
+    lo, hi = 1, num_rows - 1
+    while lo < hi:  # the cost below mid grows with mid
+        m = (lo + hi) // 2
+        if _count_below(rows, starts, ends, m, cuts) + rows_weight * m < half:
+            lo = m + 1
+        else:
+            hi = m
+    _count_below(rows, starts, ends, lo, cuts)
+    return lo, cuts
 
 
 def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -68,14 +118,17 @@ def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, n
     return arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].copy()
 
 
-def split_points(rows: torch.Tensor, segments: list[tuple[int, int, int]], mid: int) -> list[int] | None:
-    """Where each (offset, start, end) segment of `rows` crosses row `mid`, or None when a segment's rows are not
-    strictly increasing (then a row split would need a sort; the caller runs unsplit)."""
+def balanced_cut(rows: torch.Tensor, segments: list[tuple[int, int, int]], num_rows: int,
+                 rows_weight: int) -> tuple[int, list[int]] | None:
+    """Where to cut the result rows in two so that both sides get about the same work: (mid, where each (offset,
+    start, end) segment of `rows` crosses mid). The work is a pair each, plus rows_weight per result row (the
+    dense centre offset of a SubM layer). None when a segment's rows are not strictly increasing (then a row
+    split would need a sort; the caller splits otherwise). Needs num_rows >= 2."""
     _, starts, ends = _segment_arrays(segments)
-    cuts = _split_points(rows.numpy(), starts, ends, mid)
-    if len(cuts) and cuts[0] < 0:
+    mid, cuts = _balanced_cut(rows.numpy(), starts, ends, num_rows, rows_weight)
+    if mid < 0:
         return None
-    return cuts.tolist()
+    return mid, cuts.tolist()
 
 
 @numba.njit(nogil=True, cache=True)

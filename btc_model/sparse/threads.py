@@ -1,10 +1,47 @@
-"""Intra-op thread control for the CPU engine (see conv.py for why coarse two-way splitting is used)."""
+"""CPU threading of the engine: one intra-op thread per Python thread, and one helper thread for two-way splits
+(see conv.py for why coarse two-way splitting is used instead of torch's per-op parallelism)."""
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import Callable, TypeVar
 
 import torch
+
+T = TypeVar("T")
+U = TypeVar("U")
+_helper: ThreadPoolExecutor | None = None
+
+
+def _forget_helper() -> None:
+    global _helper
+    _helper = None  # a forked child (a DataLoader worker, say) has no copy of the helper thread
+
+
+os.register_at_fork(after_in_child=_forget_helper)
+
+
+def helper_started() -> bool:
+    return _helper is not None
+
+
+def run_two(first: Callable[[], T], second: Callable[[], U]) -> tuple[T, U]:
+    """(first(), second()), second run on the helper thread (one intra-op thread, no autograd recording) while
+    the calling thread runs first."""
+    global _helper
+    if _helper is None:
+        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="btc-sparse",
+                                     initializer=torch.set_num_threads, initargs=(1,))
+
+    def helper_work() -> U:
+        with torch.no_grad():  # grad mode is per thread; the helper must not record a graph
+            return second()
+
+    future = _helper.submit(helper_work)
+    mine = first()
+    return mine, future.result()
 
 
 @contextmanager
