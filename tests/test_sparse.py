@@ -499,12 +499,14 @@ def assert_same_rulebook(a, b):
     assert torch.equal(a.out_indices, b.out_indices)
 
 
+@pytest.mark.parametrize("shape", [(7, 9, 8), (300, 400, 16)])
 @pytest.mark.parametrize("shuffle", [False, True])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_numba_rulebooks_equal_torch_rulebooks(seed, shuffle):
+def test_numba_rulebooks_equal_torch_rulebooks(seed, shuffle, shape):
     """The CPU (numba) builders give exactly the torch builders' pairs, counts and output sites, in the same order,
-    for sorted and unsorted sites, every layer kind and several kernel / stride / padding geometries."""
-    x = random_sparse(40 + seed, batch=2, per_sample=[90, 25, 1][seed], channels=1, shape=(7, 9, 8), shuffle=shuffle)
+    for sorted and unsorted sites, every layer kind and several kernel / stride / padding geometries. The big
+    grid holds so few sites that the strided builder sorts output keys by comparison instead of by grid row."""
+    x = random_sparse(40 + seed, batch=2, per_sample=[90, 25, 1][seed], channels=1, shape=shape, shuffle=shuffle)
     for kernel in ((3, 3, 3), (3, 1, 3), (5, 5, 5), (1, 1, 1)):
         assert_same_rulebook(build_subm(x.indices, x.spatial_shape, kernel),
                              build_subm(x.indices, x.spatial_shape, kernel, cpu_builder=False))

@@ -199,7 +199,7 @@ def _build_strided(
                         _empty_pairs(device), _empty_pairs(device), (0,) * num_k, None)
     idx = indices.long()
     if device.type == "cpu" and cpu_builder:
-        geometry = [np.array(v, np.int64) for v in (kernel_size, stride, padding, out_shape)]
+        geometry = [np.array(v, np.int64) for v in (in_shape, kernel_size, stride, padding, out_shape)]
         pin, pout, counts, out_indices = rulebook_cpu.strided_pairs(idx.numpy(), *geometry, kind == "transpose")
         return Rulebook(kind, kernel_size, stride, padding, indices, torch.from_numpy(out_indices), in_shape,
                         out_shape, torch.from_numpy(pin), torch.from_numpy(pout), tuple(counts.tolist()), None)

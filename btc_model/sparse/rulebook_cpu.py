@@ -3,8 +3,7 @@
 The torch builders issue 3-5 vectorised ops per kernel offset (searchsorted, gathers, compares, a unique over
 all pairs); on CPU those ~100 small ops cost 5-7 ms per layer for a KITTI frame. Here a SubM neighbour search
 is one merge per kernel row (dz, dy) of the sorted keys with themselves shifted, and a strided layer's output
-sites come from merging the per-offset key runs (each already sorted when the input sites are) instead of
-sorting all pairs.
+sites come from a two-digit radix sort of the pairs' output keys (position in the grid row, then the row).
 """
 
 from __future__ import annotations
@@ -79,109 +78,105 @@ def subm_pairs(keys: np.ndarray, kernel: np.ndarray, row_stride: int, plane_stri
 
 
 @numba.njit(cache=True)
-def _axis_output(coord: int, i: int, s: int, p: int, out: int, transpose: bool) -> int:
-    """Output coordinate along one axis for kernel index i, or -1 when that kernel tap gives none."""
-    if transpose:
-        o = coord * s - p + i
-        return o if 0 <= o < out else -1
-    num = coord + p - i
-    if num < 0 or num % s != 0:
-        return -1
-    o = num // s
-    return o if o < out else -1
+def _axis_table(size: int, k: int, s: int, p: int, out: int, transpose: bool) -> np.ndarray:
+    """table[i, c]: the output coordinate along one axis of input coordinate c through kernel index i, or -1
+    where that kernel tap gives none (a lookup instead of a division per site and tap)."""
+    table = np.full((k, size), -1, np.int64)
+    for i in range(k):
+        for c in range(size):
+            if transpose:
+                o = c * s - p + i
+                if 0 <= o < out:
+                    table[i, c] = o
+            else:
+                num = c + p - i
+                if num >= 0 and num % s == 0 and num // s < out:
+                    table[i, c] = num // s
+    return table
 
 
 @numba.njit(cache=True)
-def _merge_runs(keys: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Stable order of positions sorting `keys`, given that keys[bounds[r]:bounds[r + 1]] are each sorted."""
-    n = keys.shape[0]
-    order = np.arange(n)
-    scratch = np.empty(n, np.int64)
-    runs = bounds.copy()
-    num_runs = runs.shape[0] - 1
-    while num_runs > 1:
-        merged = np.empty((num_runs + 1) // 2 + 1, np.int64)
-        merged[0] = 0
-        m = 0
-        for r in range(0, num_runs, 2):
-            lo, mid = runs[r], runs[r + 1]
-            hi = runs[r + 2] if r + 1 < num_runs else mid
-            a, b, t = lo, mid, lo
-            while a < mid and b < hi:
-                if keys[order[b]] < keys[order[a]]:
-                    scratch[t] = order[b]
-                    b += 1
-                else:
-                    scratch[t] = order[a]
-                    a += 1
-                t += 1
-            while a < mid:
-                scratch[t] = order[a]
-                a += 1
-                t += 1
-            while b < hi:
-                scratch[t] = order[b]
-                b += 1
-                t += 1
-            m += 1
-            merged[m] = hi
-        order, scratch = scratch, order
-        runs = merged[: m + 1]
-        num_runs = m
-    return order
+def _counting_pass(keys: np.ndarray, order: np.ndarray, divisor: int, modulus: int) -> np.ndarray:
+    """`order` stably re-sorted by the digit (keys // divisor) % modulus."""
+    count = np.zeros(modulus + 1, np.int64)
+    for t in range(order.shape[0]):
+        count[(keys[order[t]] // divisor) % modulus + 1] += 1
+    for d in range(modulus):
+        count[d + 1] += count[d]
+    out = np.empty_like(order)
+    for t in range(order.shape[0]):
+        p = order[t]
+        d = (keys[p] // divisor) % modulus
+        out[count[d]] = p
+        count[d] += 1
+    return out
 
 
 @numba.njit(cache=True)
-def strided_pairs(indices: np.ndarray, kernel: np.ndarray, stride: np.ndarray, padding: np.ndarray,
-                  out_shape: np.ndarray, transpose: bool):
+def _order_by_rows(keys: np.ndarray, row_width: int, num_rows: int) -> np.ndarray:
+    """Stable order of positions sorting `keys` (< num_rows * row_width): a two-digit radix sort, by the
+    position in the grid row (key % row_width), then by the row. Faster than merging a strided layer's 27
+    sorted runs, whose indirect loads miss the cache."""
+    order = _counting_pass(keys, np.arange(keys.shape[0]), 1, row_width)
+    return _counting_pass(keys, order, row_width, num_rows)
+
+
+@numba.njit(cache=True)
+def strided_pairs(indices: np.ndarray, in_shape: np.ndarray, kernel: np.ndarray, stride: np.ndarray,
+                  padding: np.ndarray, out_shape: np.ndarray, transpose: bool):
     """Pairs of a strided (or transposed) conv of sites `indices` (n, 4) int64, offsets z-major, inputs in row
     order within each offset; output sites = the sorted unique output keys, decoded to (M, 4) int32."""
     n = indices.shape[0]
     kz, ky, kx = kernel[0], kernel[1], kernel[2]
     num_k = kz * ky * kx
     oz_n, oy_n, ox_n = out_shape[0], out_shape[1], out_shape[2]
-    # Output coordinate of every site for every kernel index, per axis: 3 * k divisions per site, not 3 * k^3.
-    axis_out = np.empty((3, max(kz, ky, kx), n), np.int64)
-    for a in range(3):
-        for i in range(kernel[a]):
-            for row in range(n):
-                axis_out[a, i, row] = _axis_output(indices[row, a + 1], i, stride[a], padding[a], out_shape[a],
-                                                   transpose)
+    tz = _axis_table(in_shape[0], kz, stride[0], padding[0], oz_n, transpose)
+    ty = _axis_table(in_shape[1], ky, stride[1], padding[1], oy_n, transpose)
+    tx = _axis_table(in_shape[2], kx, stride[2], padding[2], ox_n, transpose)
+    # Site-major passes (each site's taps looked up once), counting then writing each offset's pairs at its
+    # own cursor, so every offset still lists its inputs in row order.
     counts = np.zeros(num_k, np.int64)
-    total = 0
-    pin = np.empty(0, np.int64)
-    keys = np.empty(0, np.int64)
-    for fill in (False, True):
-        if fill:
-            total = counts.sum()
-            pin = np.empty(total, np.int64)
-            keys = np.empty(total, np.int64)
-        at = 0
+    for row in range(n):
+        z, y, x = indices[row, 1], indices[row, 2], indices[row, 3]
         for iz in range(kz):
+            if tz[iz, z] < 0:
+                continue
             for iy in range(ky):
+                if ty[iy, y] < 0:
+                    continue
                 for ix in range(kx):
-                    k = (iz * ky + iy) * kx + ix
-                    c = 0
-                    for row in range(n):
-                        oz = axis_out[0, iz, row]
-                        oy = axis_out[1, iy, row]
-                        ox = axis_out[2, ix, row]
-                        if oz < 0 or oy < 0 or ox < 0:
-                            continue
-                        if fill:
-                            pin[at] = row
-                            keys[at] = ((indices[row, 0] * oz_n + oz) * oy_n + oy) * ox_n + ox
-                            at += 1
-                        c += 1
-                    counts[k] = c
-    bounds = np.zeros(num_k + 1, np.int64)
-    sorted_runs = True
-    for k in range(num_k):
-        bounds[k + 1] = bounds[k] + counts[k]
-        for p in range(bounds[k] + 1, bounds[k + 1]):
-            if keys[p] < keys[p - 1]:
-                sorted_runs = False
-    order = _merge_runs(keys, bounds) if sorted_runs else np.argsort(keys, kind="mergesort")
+                    if tx[ix, x] >= 0:
+                        counts[(iz * ky + iy) * kx + ix] += 1
+    total = counts.sum()
+    cursor = np.zeros(num_k, np.int64)
+    for k in range(1, num_k):
+        cursor[k] = cursor[k - 1] + counts[k - 1]
+    pin = np.empty(total, np.int64)
+    keys = np.empty(total, np.int64)
+    for row in range(n):
+        b, z, y, x = indices[row, 0], indices[row, 1], indices[row, 2], indices[row, 3]
+        for iz in range(kz):
+            oz = tz[iz, z]
+            if oz < 0:
+                continue
+            for iy in range(ky):
+                oy = ty[iy, y]
+                if oy < 0:
+                    continue
+                base = ((b * oz_n + oz) * oy_n + oy) * ox_n
+                for ix in range(kx):
+                    ox = tx[ix, x]
+                    if ox >= 0:
+                        k = (iz * ky + iy) * kx + ix
+                        at = cursor[k]
+                        pin[at] = row
+                        keys[at] = base + ox
+                        cursor[k] = at + 1
+    num_rows = (indices[:, 0].max() + 1 if n else 1) * oz_n * oy_n
+    if num_rows <= 8 * total + 4096:
+        order = _order_by_rows(keys, ox_n, num_rows)
+    else:  # an output grid too big for a count per row (few sites in a huge grid)
+        order = np.argsort(keys, kind="mergesort")
     pout = np.empty(total, np.int64)
     uniq = np.empty(total, np.int64)
     m = -1
