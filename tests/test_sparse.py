@@ -419,12 +419,63 @@ def test_two_thread_split_equals_single_pass(monkeypatch, mode):
         torch.set_num_threads(threads)
 
 
+@pytest.mark.parametrize("shares", [(1, 1), (7, 3, 3, 7)])
+def test_row_blocks_do_not_depend_on_thread_timing(monkeypatch, shares):
+    """The two threads take the row blocks from either end; when the helper starts late the calling thread
+    takes more of them, and the outputs and all gradients stay bitwise the same."""
+    import threading
+    import time
+
+    import btc_model.sparse.conv as conv_module
+
+    monkeypatch.setattr(conv_module, "_ROW_BLOCK_SHARES", shares)
+
+    x = random_sparse(70, batch=2, per_sample=150, channels=5, shuffle=False)
+    layer = init_layer(SubMConv3d(5, 6, 3, bias=True), 71)
+    probe = torch.randn(x.num_sites, 6, generator=torch.Generator().manual_seed(72))
+    force_split(monkeypatch, "rows")
+    run_two, run_parts = conv_module.run_two, conv_module._run_parts
+    runners = []  # the thread of every part run
+
+    def late_helper(first, second):
+        def second_late():
+            time.sleep(0.05)
+            return second()
+        return run_two(first, second_late)
+
+    def recording_run_parts(work, parts):
+        def logged(part):
+            runners.append(threading.get_ident())
+            return work(part)
+        return run_parts(logged, parts)
+
+    monkeypatch.setattr(conv_module, "_run_parts", recording_run_parts)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    results = []
+    try:
+        for late in (False, True):
+            monkeypatch.setattr(conv_module, "run_two", late_helper if late else run_two)
+            runners.clear()
+            layer.zero_grad()
+            feats = x.features.clone().requires_grad_(True)
+            out = layer(x.replace_feature(feats)).features
+            (out * probe).sum().backward()
+            results.append([out.detach(), feats.grad, layer.weight.grad.clone(), layer.bias.grad.clone()])
+            assert len(runners) == 2 * len(shares)  # every block, forward and backward
+        assert runners.count(threading.get_ident()) > len(shares)  # late helper: this thread ran more blocks
+    finally:
+        torch.set_num_threads(threads)
+    for timed, late in zip(*results):
+        assert torch.equal(timed, late)
+
+
 @pytest.mark.parametrize("seed", range(6))
-def test_balanced_cut_matches_brute_force(seed):
-    """The row where a SubM layer's work (a pair each, plus one per row for the centre offset) is cut in half,
-    and each offset's cut position, against counting every candidate row."""
+def test_balanced_cuts_match_brute_force(seed):
+    """The rows where a SubM layer's work (a pair each, plus one per row for the centre offset) is cut into
+    blocks of given shares of the work, and each offset's cut positions, against counting every candidate row."""
     from btc_model.sparse.conv import _segments
-    from btc_model.sparse.cpu_kernels import balanced_cut
+    from btc_model.sparse.cpu_kernels import balanced_cuts
 
     x = random_sparse(50 + seed, batch=1 + seed % 2, per_sample=[200, 40, 3, 120, 2, 80][seed], channels=1,
                       shuffle=False)
@@ -433,16 +484,23 @@ def test_balanced_cut_matches_brute_force(seed):
     rows = rb.pair_out
     n = x.num_sites
     for weight in (0, 1):
-        mid, cuts = balanced_cut(rows, segs, n, weight)
         cost = [int((rows < m).sum()) + weight * m for m in range(n + 1)]
-        half = cost[n] // 2
-        assert mid == next((m for m in range(1, n - 1) if cost[m] >= half), n - 1)  # both sides keep a row
-        assert cuts == [start + int((rows[start:end] < mid).sum()) for _, start, end in segs]
+        for shares in ((1, 1), (7, 3, 3, 7), (1, 2, 3, 4, 5)):
+            if len(shares) > n:
+                continue
+            bounds, cuts = balanced_cuts(rows, segs, n, weight, shares)
+            expected = [0]
+            for j in range(1, len(shares)):  # the first row reaching the shares before block j; all keep a row
+                lo, hi = expected[-1] + 1, n - (len(shares) - j)
+                target = cost[n] * sum(shares[:j]) // sum(shares)
+                expected.append(next((m for m in range(lo, hi) if cost[m] >= target), hi))
+            assert bounds == expected + [n]
+            assert cuts == [[start + int((rows[start:end] < b).sum()) for _, start, end in segs] for b in bounds]
     longest = max(segs, key=lambda seg: seg[2] - seg[1], default=(0, 0, 0))
     if longest[2] - longest[1] > 1:
         unsorted = rows.clone()
         unsorted[longest[1]:longest[2]] = unsorted[longest[1]:longest[2]].flip(0)
-        assert balanced_cut(unsorted, segs, n, 1) is None
+        assert balanced_cuts(unsorted, segs, n, 1, (1, 1)) is None
 
 
 def test_steps_within_offsets_equal_whole_offsets(monkeypatch):
@@ -464,7 +522,7 @@ def test_steps_within_offsets_equal_whole_offsets(monkeypatch):
                                 lambda d, w: F.conv3d(d, w.permute(4, 3, 0, 1, 2), None, stride=2, padding=1))
     finally:
         torch.set_num_threads(threads)
-    assert len(conv_module._steps([(0, 0, 5), (3, 5, 6)], torch.device("cpu"), 1)) == 4
+    assert len(conv_module._size_steps([(0, 0, 5), (3, 5, 6)], 1)) == 4
 
 
 def test_forked_child_gets_its_own_helper_thread(monkeypatch):

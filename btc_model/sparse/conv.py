@@ -10,6 +10,7 @@ the (Cin, Cout) matrix of kernel offset k. The dense equivalents are
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from typing import Callable
 
@@ -18,7 +19,7 @@ from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
 from .norm import batch_norm_relu, fusable
-from .cpu_kernels import balanced_cut, gather_add_offsets_, row_gather, row_scatter, scatter_offsets_
+from .cpu_kernels import balanced_cuts, gather_add_offsets_, row_gather, row_scatter, scatter_offsets_
 from .tensor import Shape3, SparseTensor
 from .threads import run_two, single_intra_op_thread
 
@@ -72,11 +73,13 @@ _STEP_BYTES = 1 << 20
 _MIN_STEP_PAIRS = 1024  # below this the per-op overhead outweighs the cache gain
 
 
-def _steps(segs: Segments, device: torch.device, row_bytes: int) -> Segments:
-    """The segments cut into steps of at most _STEP_BYTES of rows each (CPU only; a GPU wants big ops)."""
-    if device.type != "cpu":
-        return segs
-    size = max(_MIN_STEP_PAIRS, _STEP_BYTES // max(1, row_bytes))
+def _pairs_per_step(row_bytes: int) -> int:
+    return max(_MIN_STEP_PAIRS, _STEP_BYTES // max(1, row_bytes))
+
+
+def _size_steps(segs: Segments, row_bytes: int) -> Segments:
+    """The segments cut into consecutive steps of at most _STEP_BYTES of rows each."""
+    size = _pairs_per_step(row_bytes)
     return [(k, s, min(s + size, e)) for k, start, e in segs for s in range(start, e, size)]
 
 
@@ -86,7 +89,7 @@ def _most_pairs(steps: Segments) -> int:
 
 @dataclass(frozen=True)
 class _Part:
-    """One thread's share of a layer: the result rows lo:hi and the steps of pairs that land there.
+    """A share of a layer: the result rows lo:hi and the steps of pairs that land there.
 
     private: the part writes into a zeroed full-size buffer of its own (returned, for the caller to add)
     instead of into rows lo:hi of the result; it then also leaves the dense centre offset and the bias to the
@@ -98,34 +101,48 @@ class _Part:
     private: bool = False
 
 
+# The row cut makes blocks of rows with these shares of the work. The two threads start at either end and take
+# the next block inward when done, so when the helper starts late (the other core busy, or an OpenMP worker of
+# an earlier torch op still spinning there: up to 3 ms measured) the calling thread goes on with its blocks.
+# Every block runs the same ops whichever thread takes it, so the result does not depend on the timing. More,
+# smaller blocks would also even out threads of unequal speed, but four (shares 7, 3, 3, 7) measured 3-5 %
+# slower than two on the batch-1 KITTI backbone: each offset's ops get smaller.
+_ROW_BLOCK_SHARES = (1, 1)
+
+
 def _plan_parts(rows: torch.Tensor, segs: Segments, num_rows: int, identity: bool, device: torch.device,
                 threads: int, row_bytes: int, numbers_per_pair: int) -> list[_Part]:
-    """The parts to run: two when the CPU caller allowed `threads` >= 2 and there is enough work, else one.
+    """The parts to run: blocks of result rows (for two threads sharing them), two offset halves (one per
+    thread), or the whole layer. On CPU the pairs run in cache-sized steps; a GPU gets whole offsets.
     rows: the result row of every pair; identity: whether a dense centre offset (num_rows pairs) comes on top;
-    row_bytes: the size of the widest feature row the steps move (see _steps); numbers_per_pair: how many
-    feature numbers one pair reads and writes."""
-    whole = [_Part(0, num_rows, _steps(segs, device, row_bytes))]
-    if device.type != "cpu" or threads < 2 or not segs or num_rows < 2:
+    row_bytes: the size of the widest feature row a step moves; numbers_per_pair: how many feature numbers one
+    pair reads and writes."""
+    if device.type != "cpu" or not segs:
+        return [_Part(0, num_rows, segs)]
+    whole = [_Part(0, num_rows, _size_steps(segs, row_bytes))]
+    if threads < 2:
         return whole
     pairs = segs[-1][2]
-    if pairs >= _MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS * len(segs):
-        row_cut = balanced_cut(rows, segs, num_rows, int(identity))
-        if row_cut is not None:
-            mid, cuts = row_cut
-            low = [(k, s, c) for (k, s, _), c in zip(segs, cuts) if c > s]
-            high = [(k, c, e) for (k, _, e), c in zip(segs, cuts) if e > c]
-            return [_Part(0, mid, _steps(low, device, row_bytes)),
-                    _Part(mid, num_rows, _steps(high, device, row_bytes))]
+    if pairs >= _MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS * len(segs) and num_rows >= len(_ROW_BLOCK_SHARES):
+        row_cuts = balanced_cuts(rows, segs, num_rows, int(identity), _ROW_BLOCK_SHARES)
+        if row_cuts is not None:
+            bounds, cuts = row_cuts
+            return [_Part(bounds[j], bounds[j + 1], _size_steps(
+                        [(k, cuts[j][s], cuts[j + 1][s]) for s, (k, _, _) in enumerate(segs)
+                         if cuts[j + 1][s] > cuts[j][s]], row_bytes))
+                    for j in range(len(_ROW_BLOCK_SHARES))]
     if len(segs) < 2 or pairs * numbers_per_pair < _MIN_NUMBERS_TO_SPLIT_OFFSETS:
         return whole
-    # the shared part also runs the centre offset; cut the offsets where the two parts' pair counts meet
-    shared_cost = num_rows if identity else 0
-    total = shared_cost + pairs
+    # Cut the offsets where the two parts' work meets. Besides its pairs the shared part runs the centre offset
+    # (about a pair's work per row), and the private part zeroes its buffer, which the caller adds afterwards
+    # (measured as about a pair per row as well: without it the helper ran 1.4x as long as the caller).
+    shared_extra = num_rows if identity else 0
+    private_extra = num_rows
     cut = 1
-    while cut < len(segs) - 1 and shared_cost + segs[cut][2] <= total // 2:
+    while cut < len(segs) - 1 and 2 * (shared_extra + segs[cut][2]) <= pairs + shared_extra + private_extra:
         cut += 1
-    return [_Part(0, num_rows, _steps(segs[:cut], device, row_bytes)),
-            _Part(0, num_rows, _steps(segs[cut:], device, row_bytes), private=True)]
+    return [_Part(0, num_rows, _size_steps(segs[:cut], row_bytes)),
+            _Part(0, num_rows, _size_steps(segs[cut:], row_bytes), private=True)]
 
 
 def _part_target(part: _Part, result: torch.Tensor, source: torch.Tensor,
@@ -143,10 +160,33 @@ def _part_target(part: _Part, result: torch.Tensor, source: torch.Tensor,
 
 
 def _run_parts(work: Callable[[_Part], object], parts: list[_Part]) -> list[object]:
-    """work(part) for every part; the second (if any) on the helper thread, concurrently with the first."""
+    """[work(part) for part in parts]: one part in this thread; an offset half (private part) on the helper
+    thread while this one runs the other; row blocks taken from both ends by the two threads until none is
+    left."""
     if len(parts) == 1:
         return [work(parts[0])]
-    return list(run_two(lambda: work(parts[0]), lambda: work(parts[1])))
+    if parts[1].private:
+        return list(run_two(lambda: work(parts[0]), lambda: work(parts[1])))
+    results: list[object] = [None] * len(parts)
+    bounds = [0, len(parts)]  # the next block from the front, one past the next from the back
+    lock = threading.Lock()
+
+    def take(front: bool) -> int | None:
+        with lock:
+            if bounds[0] >= bounds[1]:
+                return None
+            if front:
+                bounds[0] += 1
+                return bounds[0] - 1
+            bounds[1] -= 1
+            return bounds[1]
+
+    def drain(front: bool) -> None:
+        while (j := take(front)) is not None:
+            results[j] = work(parts[j])
+
+    run_two(lambda: drain(True), lambda: drain(False))
+    return results
 
 
 class _PairConv(torch.autograd.Function):
@@ -263,8 +303,10 @@ class _PairConv(torch.autograd.Function):
             for gw, private in results:
                 if private is not None:
                     grad_x += private
-            if need_w:
-                grad_w = results[0][0] if len(results) == 1 else results[0][0] + results[1][0]
+            if need_w:  # summed in part order, whichever thread ran which part
+                grad_w = results[0][0]
+                for gw, _ in results[1:]:
+                    grad_w += gw
         return grad_x, grad_w, grad_b, None, None, None, None, None
 
     @staticmethod
@@ -519,8 +561,7 @@ class SparseSequential(nn.Sequential):
             if isinstance(module, SparseModule):
                 x = module(x)
             elif i + 1 < len(modules) and fusable(module, modules[i + 1]):
-                with single_intra_op_thread(x.features.device):
-                    x = x.replace_feature(batch_norm_relu(x.features, module))
+                x = x.replace_feature(batch_norm_relu(x.features, module))  # splits its own work in two
                 i += 1
             else:
                 with single_intra_op_thread(x.features.device):

@@ -90,27 +90,42 @@ def _count_below(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, mid: in
 
 
 @numba.njit(nogil=True, cache=True)
-def _balanced_cut(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, num_rows: int,
-                  rows_weight: int) -> tuple[int, np.ndarray]:
-    """The row `mid` where the pairs below it, plus rows_weight per row below it, first reach half of the
-    whole, and each segment's cut there; mid = -1 when some segment's rows are not strictly increasing."""
-    cuts = np.empty(starts.shape[0], np.int64)
+def _balanced_cuts(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, num_rows: int, rows_weight: int,
+                   shares: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row bounds mids[0] = 0 < mids[1] < ... < mids[blocks] = num_rows such that block j of rows gets about
+    shares[j] / sum(shares) of the work (a pair each, plus rows_weight per row), and cuts[j, s]: segment s's
+    first position with row >= mids[j]. mids[0] = -1 when some segment's rows are not strictly increasing.
+    Needs num_rows >= blocks."""
+    blocks = shares.shape[0]
+    num_segs = starts.shape[0]
+    mids = np.zeros(blocks + 1, np.int64)
+    cuts = np.empty((blocks + 1, num_segs), np.int64)
     pairs = 0
-    for s in range(starts.shape[0]):
+    for s in range(num_segs):
         pairs += ends[s] - starts[s]
         for p in range(starts[s] + 1, ends[s]):
             if rows[p] <= rows[p - 1]:
-                return -1, cuts
-    half = (pairs + rows_weight * num_rows) // 2
-    lo, hi = 1, num_rows - 1
-    while lo < hi:  # the cost below mid grows with mid
-        m = (lo + hi) // 2
-        if _count_below(rows, starts, ends, m, cuts) + rows_weight * m < half:
-            lo = m + 1
-        else:
-            hi = m
-    _count_below(rows, starts, ends, lo, cuts)
-    return lo, cuts
+                mids[0] = -1
+                return mids, cuts
+    total = pairs + rows_weight * num_rows
+    cuts[0] = starts
+    mids[blocks] = num_rows
+    cuts[blocks] = ends
+    share_sum = shares.sum()
+    below = 0
+    for j in range(1, blocks):
+        below += shares[j - 1]
+        target = total * below // share_sum
+        lo, hi = mids[j - 1] + 1, num_rows - (blocks - j)  # every block keeps at least one row
+        while lo < hi:  # the work below a row grows with the row
+            m = (lo + hi) // 2
+            if _count_below(rows, starts, ends, m, cuts[j]) + rows_weight * m < target:
+                lo = m + 1
+            else:
+                hi = m
+        mids[j] = lo
+        _count_below(rows, starts, ends, lo, cuts[j])
+    return mids, cuts
 
 
 def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -118,17 +133,18 @@ def _segment_arrays(segments: list[tuple[int, int, int]]) -> tuple[np.ndarray, n
     return arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].copy()
 
 
-def balanced_cut(rows: torch.Tensor, segments: list[tuple[int, int, int]], num_rows: int,
-                 rows_weight: int) -> tuple[int, list[int]] | None:
-    """Where to cut the result rows in two so that both sides get about the same work: (mid, where each (offset,
-    start, end) segment of `rows` crosses mid). The work is a pair each, plus rows_weight per result row (the
-    dense centre offset of a SubM layer). None when a segment's rows are not strictly increasing (then a row
-    split would need a sort; the caller splits otherwise). Needs num_rows >= 2."""
+def balanced_cuts(rows: torch.Tensor, segments: list[tuple[int, int, int]], num_rows: int, rows_weight: int,
+                  shares: tuple[int, ...]) -> tuple[list[int], list[list[int]]] | None:
+    """Where to cut the result rows into blocks whose work is in the proportions `shares`: (row bounds, one more
+    than blocks, from 0 to num_rows; per bound, where each (offset, start, end) segment of `rows` crosses it).
+    The work is a pair each, plus rows_weight per result row (the dense centre offset of a SubM layer). None
+    when a segment's rows are not strictly increasing (then cutting by rows would need a sort). Needs
+    num_rows >= len(shares)."""
     _, starts, ends = _segment_arrays(segments)
-    mid, cuts = _balanced_cut(rows.numpy(), starts, ends, num_rows, rows_weight)
-    if mid < 0:
+    mids, cuts = _balanced_cuts(rows.numpy(), starts, ends, num_rows, rows_weight, np.array(shares, np.int64))
+    if mids[0] < 0:
         return None
-    return mid, cuts.tolist()
+    return mids.tolist(), cuts.tolist()
 
 
 @numba.njit(nogil=True, cache=True)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .threads import run_two
+from .threads import run_two, single_intra_op_thread
 
 _DTYPES = (torch.float32, torch.float64)
 
@@ -150,7 +150,8 @@ def batch_norm_relu(features: torch.Tensor, norm: nn.BatchNorm1d) -> torch.Tenso
     batch_stats = norm.training or norm.running_mean is None
     if (features.device.type != "cpu" or features.dtype not in _DTYPES or features.dim() != 2
             or (batch_stats and features.shape[0] < 2)):
-        return torch.relu(norm(features))
+        with single_intra_op_thread(features.device):
+            return torch.relu(norm(features))
     threads = torch.get_num_threads()
     x = features.contiguous()
     if batch_stats:
