@@ -33,6 +33,19 @@ DEVICES = [
 SHAPE = (5, 6, 7)
 
 
+@pytest.fixture(autouse=True, params=["direct", "torch-loop"])
+def cpu_pair_loop(request, monkeypatch):
+    """Every test runs with both CPU pair loops: the GIL-free numba kernels calling torch's BLAS, and the torch
+    ops loop that builds without MKL use."""
+    import btc_model.sparse.conv as conv_module
+    from btc_model.sparse import cpu_pairs
+
+    if request.param == "direct" and not cpu_pairs.available(torch.float32):
+        pytest.skip("this torch build exports no MKL sgemm_/dgemm_; the torch loop runs instead")
+    monkeypatch.setattr(conv_module, "_USE_DIRECT_KERNELS", request.param == "direct")
+    return request.param
+
+
 def random_sparse(seed: int, batch: int, per_sample: int, channels: int, shape=SHAPE, device="cpu",
                   dtype=torch.float32, shuffle: bool = True) -> SparseTensor:
     """Distinct random sites per sample, rows shuffled across samples (exercises the unsorted path), or with
@@ -468,6 +481,31 @@ def test_row_blocks_do_not_depend_on_thread_timing(monkeypatch, shares):
         torch.set_num_threads(threads)
     for timed, late in zip(*results):
         assert torch.equal(timed, late)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_direct_kernels_equal_the_torch_loop(monkeypatch, cpu_pair_loop, dtype):
+    """The GIL-free kernels call the BLAS that torch.mm calls, on the same steps in the same order: outputs and
+    all gradients equal the torch-ops loop's bitwise, for SubM (centre offset), strided and transposed layers."""
+    import btc_model.sparse.conv as conv_module
+
+    if cpu_pair_loop != "direct":
+        pytest.skip("compares the direct kernels with the torch loop once")
+    x = random_sparse(80, batch=2, per_sample=120, channels=5, shuffle=False, dtype=dtype)
+    layers = [SubMConv3d(5, 7, 3, bias=True), SparseConv3d(5, 7, 3, 2, 1, bias=True),
+              SparseConvTranspose3d(5, 7, 3, 2, 1, bias=False)]
+    for seed, layer in enumerate(layers):
+        layer = init_layer(layer.to(dtype), 81 + seed)
+        results = []
+        for direct in (True, False):
+            monkeypatch.setattr(conv_module, "_USE_DIRECT_KERNELS", direct)
+            layer.zero_grad()
+            feats = x.features.clone().requires_grad_(True)
+            out = layer(x.replace_feature(feats)).features
+            (out * torch.sin(torch.arange(out.numel(), dtype=dtype)).view(out.shape)).sum().backward()
+            results.append([out.detach(), feats.grad] + [p.grad for p in layer.parameters()])
+        for a, b in zip(*results):
+            assert torch.equal(a, b)
 
 
 @pytest.mark.parametrize("seed", range(6))

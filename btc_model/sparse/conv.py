@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from .rulebook import Rulebook, build_conv, build_subm, build_transpose, same_indices, transpose_output_shape
+from . import cpu_pairs
 from .norm import batch_norm_relu, fusable
 from .cpu_kernels import balanced_cuts, gather_add_offsets_, row_gather, row_scatter, scatter_offsets_
 from .tensor import Shape3, SparseTensor
@@ -63,13 +64,14 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
 # Either way the cut is where both parts get the same work (pairs, plus the centre offset's rows): halving the
 # rows instead left 58 % of a stage-2 layer's pairs on one side.
 _MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS = 4000
-_MIN_NUMBERS_TO_SPLIT_OFFSETS = 8_000_000
+_MIN_NUMBERS_TO_SPLIT_OFFSETS = 2_000_000
 
 Segments = list[tuple[int, int, int]]
-# Bytes of gathered rows (and of products) per gather -> matmul -> scatter step on CPU: at ~1 MB both stay in
-# a core's L2 (2 MB here) between the three ops; a whole offset of a big layer (70k pairs of 32 channels, 9 MB,
-# in Omega's last stage) does not.
-_STEP_BYTES = 1 << 20
+# Bytes of gathered rows (and of products) per gather -> matmul -> scatter step on CPU: at ~256 KB both stay in
+# a core's L2 (2 MB here) next to the rows being scattered into; a whole offset of a big layer (70k pairs of 32
+# channels, 9 MB, in Omega's last stage) does not. With the GIL-free loop (cpu_pairs.py) 256 KB measured 4-9 %
+# faster on the KITTI backbone than 1 MB, at one and at two threads.
+_STEP_BYTES = 1 << 18
 _MIN_STEP_PAIRS = 1024  # below this the per-op overhead outweighs the cache gain
 
 
@@ -217,7 +219,16 @@ class _PairConv(torch.autograd.Function):
 
         w = weight.unbind(0)
 
+        direct = _direct_kernels(features)
+
         def rows(part: _Part) -> torch.Tensor | None:
+            if direct:
+                dst = torch.empty_like(out) if part.private else out[part.lo:part.hi]
+                cpu_pairs.forward_part(features.detach(), weight.detach(),
+                                       None if bias is None or part.private else bias.detach(), pair_in, pair_out,
+                                       part.steps, dst, 0 if part.private else part.lo,
+                                       None if part.private else identity)
+                return dst if part.private else None
             dst = _part_target(part, out, features, None if identity is None else w[identity])
             add = row_scatter(dst, pair_out, part.lo)
             most = _most_pairs(part.steps)
@@ -272,9 +283,19 @@ class _PairConv(torch.autograd.Function):
 
         w_t = weight.transpose(1, 2).unbind(0)
 
+        direct = _direct_kernels(features)
+
         def rows(part: _Part) -> tuple[torch.Tensor | None, torch.Tensor | None]:
             """This part's share of grad_w, and its private grad_x buffer (None when it wrote grad_x rows)."""
             gw = torch.zeros_like(weight) if need_w else None
+            if direct:
+                dst = None
+                if need_x:
+                    dst = torch.empty_like(features) if part.private else grad_x[part.lo:part.hi]
+                cpu_pairs.backward_part(features.detach(), grad_out.detach(), weight.detach(), pair_in, pair_out,
+                                        part.steps, dst, 0 if part.private else part.lo,
+                                        None if part.private else identity, gw)
+                return gw, dst if part.private else None
             gw_k = gw.unbind(0) if need_w else None
             dst = None
             if need_x:
@@ -322,6 +343,14 @@ class _PairConv(torch.autograd.Function):
         grad_x = flat @ weight.permute(1, 0, 2).reshape(cin, num_k * cout).t() if need_x else None
         grad_w = (features.t() @ flat).view(cin, num_k, cout).permute(1, 0, 2).contiguous() if need_w else None
         return grad_x, grad_w
+
+
+def _direct_kernels(features: torch.Tensor) -> bool:
+    """Whether the pair loops run as one GIL-free numba call per part (cpu_pairs.py) instead of torch ops."""
+    return _USE_DIRECT_KERNELS and features.device.type == "cpu" and cpu_pairs.available(features.dtype)
+
+
+_USE_DIRECT_KERNELS = True  # tests switch it off to compare the two loops
 
 
 def _multiply_first(weight: torch.Tensor) -> bool:
