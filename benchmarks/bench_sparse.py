@@ -257,7 +257,7 @@ class Row:
 
 
 def peak_rss_mb(case: str, engine: str, frames: str, batch: int) -> float | None:
-    """Peak RSS growth (MB) over one fwd+bwd (first call: rulebooks included), in a fresh process."""
+    """Peak RSS growth (MB) over one fwd+bwd (rulebooks included), in a fresh process after a warm-up pass."""
     cmd = [sys.executable, __file__, "--_memory", f"{case},{engine},{batch}", "--frames", frames,
            "--threads", str(OUR_THREADS)]
     res = subprocess.run(cmd, capture_output=True, text=True)
@@ -277,6 +277,9 @@ def memory_probe(spec: str, frames: list[str]) -> None:
     net = backbone(lib) if case == "backbone" else single(lib, case)
     if case != "backbone":
         feats = torch.randn(len(coords), 16, generator=torch.Generator().manual_seed(0))
+    # A pass over a few sites first, so that JIT compilation (numba, for ours) and library start-up are not
+    # counted as the engine's memory; the measured pass still builds all its rulebooks.
+    run_once(net, engine, sp, coords[:256], feats[:256], 1, True)
     base = _reset_peak_rss_kb()
     run_once(net, engine, sp, coords, feats, batch, True)
     print(f"PEAK_MB {(_status_kb('VmHWM') - base) / 1024:.1f}")
