@@ -508,6 +508,27 @@ def test_direct_kernels_equal_the_torch_loop(monkeypatch, cpu_pair_loop, dtype):
             assert torch.equal(a, b)
 
 
+def test_direct_kernels_refuse_a_blas_that_disagrees_with_torch(monkeypatch, cpu_pair_loop):
+    """available() runs a small conv through the kernels and compares it with torch ops: a BLAS that computes
+    something else (wrong integer width, say) turns the direct path off instead of giving wrong features."""
+    from btc_model.sparse import cpu_pairs
+
+    if cpu_pair_loop != "direct":
+        pytest.skip("checks the direct kernels' self-test once")
+
+    def wrong_forward(*args):
+        args[5].fill(1.0)  # dst
+
+    monkeypatch.setattr(cpu_pairs, "_kernels", lambda dtype: (wrong_forward, None))
+    cpu_pairs.available.cache_clear()
+    try:
+        assert not cpu_pairs.available(torch.float32)
+    finally:
+        monkeypatch.undo()
+        cpu_pairs.available.cache_clear()
+    assert cpu_pairs.available(torch.float32)
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_balanced_cuts_match_brute_force(seed):
     """The rows where a SubM layer's work (a pair each, plus one per row for the centre offset) is cut into

@@ -33,8 +33,22 @@ def _blas_function(name: str):
     return function
 
 
+@lru_cache(maxsize=None)
 def available(dtype: torch.dtype) -> bool:
-    return dtype in _GEMM_NAMES and _blas_function(_GEMM_NAMES[dtype]) is not None
+    """Whether the kernels run for this dtype: the BLAS symbol is there and, called through them, gives what
+    torch.mm gives on a small check (guarding against a build whose symbol takes other integer widths)."""
+    if dtype not in _GEMM_NAMES or _blas_function(_GEMM_NAMES[dtype]) is None:
+        return False
+    g = torch.Generator().manual_seed(0)
+    features = torch.randn(7, 3, generator=g, dtype=dtype)
+    weight = torch.randn(2, 3, 5, generator=g, dtype=dtype)
+    pair_in, pair_out = torch.tensor([0, 2, 6, 1, 5]), torch.tensor([1, 3, 4, 0, 2])
+    out = torch.empty(5, 5, dtype=dtype)
+    forward_part(features, weight, None, pair_in, pair_out, [(0, 0, 3), (1, 3, 5)], out, 0, None)
+    expected = torch.zeros(5, 5, dtype=dtype)
+    expected.index_add_(0, pair_out[:3], features[pair_in[:3]] @ weight[0])
+    expected.index_add_(0, pair_out[3:], features[pair_in[3:]] @ weight[1])
+    return bool(torch.allclose(out, expected))
 
 
 _GEMM_NAMES = {torch.float32: "sgemm_", torch.float64: "dgemm_"}
