@@ -529,6 +529,18 @@ def test_direct_kernels_refuse_a_blas_that_disagrees_with_torch(monkeypatch, cpu
     assert cpu_pairs.available(torch.float32)
 
 
+def test_non_contiguous_weight_matches_dense():
+    """A weight parameter stored (kz, ky, kx, Cout, Cin) and transposed into place still runs right: its
+    (K, Cin, Cout) reshape is a view with swapped strides, and the CPU kernels index the weight densely, so
+    the layer hands them a copy."""
+    x = random_sparse(90, batch=1, per_sample=80, channels=3, shuffle=False)
+    layer = SubMConv3d(3, 4, 3, bias=True)
+    g = torch.Generator().manual_seed(91)
+    layer.weight = torch.nn.Parameter(torch.randn(3, 3, 3, 4, 3, generator=g).transpose(3, 4))
+    assert not layer.weight.reshape(27, 3, 4).is_contiguous()
+    check_against_dense(x, layer, lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1))
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_balanced_cuts_match_brute_force(seed):
     """The rows where a SubM layer's work (a pair each, plus one per row for the centre offset) is cut into

@@ -372,7 +372,7 @@ def pair_conv(
     identity: int | None,
 ) -> torch.Tensor:
     """Features (num_out, Cout) of a sparse conv given its pairs; weight (kz, ky, kx, Cin, Cout)."""
-    w = weight.reshape(-1, weight.shape[-2], weight.shape[-1])
+    w = weight.reshape(-1, weight.shape[-2], weight.shape[-1]).contiguous()  # the CPU kernels index it densely
     if features.shape[1] != w.shape[1]:
         raise ValueError(f"features have {features.shape[1]} channels, the layer expects {w.shape[1]}")
     return _PairConv.apply(features, w, bias, pair_in, pair_out, counts, num_out, identity)
