@@ -57,10 +57,11 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
 #   threads measured 0.45-0.95x of one, with >= 6.7k pairs per offset (stages 2 and 3) 1.4-1.5x.
 # - by kernel offsets, for the smaller layers: each thread runs whole offsets, as many ops as one thread would
 #   run for them, the helper into a result buffer of its own that is added at the end (cheap when the layer is
-#   small). Row order does not matter. It pays from about 8M numbers moved (pairs x the channels each pair
-#   reads and writes, counted once per gradient in the backward): stage 1's 16-channel layers (1-6M) measured
-#   up to 2x slower on two threads than on one, the forward passes of stage 4 (7.4M) 0.8-1.0x, the backward
-#   passes of stages 3 and 4 (9-15M) 1.2-1.5x faster.
+#   small). Row order does not matter. It pays from about 2M numbers moved (pairs x the channels each pair
+#   reads and writes, counted once per gradient in the backward) with the GIL-free loop of cpu_pairs.py (the
+#   batch-1 backbone 3-9 % faster than with 8M). Driven from Python the loop needed 8M: stage 1's 16-channel
+#   layers (1-6M) then measured up to 2x slower on two threads than on one, the backward passes of stages 3
+#   and 4 (9-15M) 1.2-1.5x faster.
 # Either way the cut is where both parts get the same work (pairs, plus the centre offset's rows): halving the
 # rows instead left 58 % of a stage-2 layer's pairs on one side.
 _MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS = 4000
@@ -83,10 +84,6 @@ def _size_steps(segs: Segments, row_bytes: int) -> Segments:
     """The segments cut into consecutive steps of at most _STEP_BYTES of rows each."""
     size = _pairs_per_step(row_bytes)
     return [(k, s, min(s + size, e)) for k, start, e in segs for s in range(start, e, size)]
-
-
-def _most_pairs(steps: Segments) -> int:
-    return max((end - start for _, start, end in steps), default=0)
 
 
 @dataclass(frozen=True)
@@ -231,7 +228,7 @@ class _PairConv(torch.autograd.Function):
                 return dst if part.private else None
             dst = _part_target(part, out, features, None if identity is None else w[identity])
             add = row_scatter(dst, pair_out, part.lo)
-            most = _most_pairs(part.steps)
+            most = cpu_pairs.most_pairs(part.steps)
             take = row_gather(features, pair_in, most)
             product = features.new_empty(most, weight.shape[2])
             for k, start, end in part.steps:
@@ -303,7 +300,7 @@ class _PairConv(torch.autograd.Function):
                 add = row_scatter(dst, pair_in, part.lo)
             if need_w and identity is not None and not part.private:
                 torch.mm(features[part.lo:part.hi].t(), grad_out[part.lo:part.hi], out=gw_k[identity])
-            most = _most_pairs(part.steps)
+            most = cpu_pairs.most_pairs(part.steps)
             take_grad = row_gather(grad_out, pair_out, most)
             take_features = row_gather(features, pair_in, most) if need_w else None
             product = features.new_empty(most, features.shape[1]) if need_x else None

@@ -155,6 +155,11 @@ def _kernels(dtype: torch.dtype):
     return _compile(_blas_function(_GEMM_NAMES[dtype]))
 
 
+def most_pairs(steps: list[tuple[int, int, int]]) -> int:
+    """The pairs of the longest (offset, start, end) step: what a step's buffers must hold."""
+    return max((end - start for _, start, end in steps), default=0)
+
+
 def _steps_array(steps: list[tuple[int, int, int]]) -> np.ndarray:
     return np.array(steps, np.int64).reshape(-1, 3)
 
@@ -165,7 +170,7 @@ def forward_part(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tenso
     """Writes dst (contiguous; rows row_offset.. of the layer's output, or a private full-size buffer with
     row_offset 0, centre None and no bias): the steps' pair products, the centre offset and the bias.
     features (N, Cin) and weight (K, Cin, Cout) contiguous, not requiring grad."""
-    most = max((end - start for _, start, end in steps), default=0)
+    most = most_pairs(steps)
     x = features.numpy()
     no_bias = np.zeros(0, x.dtype)
     _kernels(features.dtype)[0](
@@ -179,7 +184,7 @@ def backward_part(features: torch.Tensor, grad_out: torch.Tensor, weight: torch.
                   row_offset: int, centre: int | None, grad_w: torch.Tensor | None) -> None:
     """Writes grad_x (rows row_offset.. of the input gradient, or a private full-size buffer with row_offset 0
     and centre None) and adds this part's weight gradient into grad_w (K, Cin, Cout); either may be None."""
-    most = max((end - start for _, start, end in steps), default=0)
+    most = most_pairs(steps)
     x, g = features.numpy(), grad_out.numpy()
     nothing = np.zeros((0, x.shape[1]), x.dtype)
     _kernels(features.dtype)[1](

@@ -42,7 +42,7 @@ def _shifted_sums(x: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 @numba.njit(nogil=True, cache=True)
-def _affine_relu(x: np.ndarray, scale: np.ndarray, shift: np.ndarray, out: np.ndarray) -> None:
+def _affine_relu(x: np.ndarray, out: np.ndarray, scale: np.ndarray, shift: np.ndarray) -> None:
     n, channels = x.shape
     for i in range(n):
         for c in range(channels):
@@ -68,8 +68,8 @@ def _masked_sums(grad: np.ndarray, x: np.ndarray, scale: np.ndarray,
 
 
 @numba.njit(nogil=True, cache=True)
-def _masked_affine(grad: np.ndarray, x: np.ndarray, scale: np.ndarray, shift: np.ndarray, a: np.ndarray,
-                   b: np.ndarray, d: np.ndarray, out: np.ndarray) -> None:
+def _masked_affine(grad: np.ndarray, x: np.ndarray, out: np.ndarray, scale: np.ndarray, shift: np.ndarray,
+                   a: np.ndarray, b: np.ndarray, d: np.ndarray) -> None:
     """out = a * dz + b * x + d per channel (the input gradient, its coefficients folded per channel)."""
     n, channels = x.shape
     for i in range(n):
@@ -108,8 +108,7 @@ class _BatchNormReLU(torch.autograd.Function):
         scale, shift = scale64.to(x.dtype), (beta - mean * scale64).to(x.dtype)
         x = x.detach()
         out = torch.empty_like(x)
-        _over_rows(lambda xs, os_, sc, sh: _affine_relu(xs, sc, sh, os_), (x.numpy(), out.numpy()),
-                   (scale.numpy(), shift.numpy()), threads)
+        _over_rows(_affine_relu, (x.numpy(), out.numpy()), (scale.numpy(), shift.numpy()), threads)
         ctx.save_for_backward(x, mean, invstd, gamma, scale, shift)
         ctx.batch_stats = batch_stats
         ctx.affine = (weight is not None, bias is not None)
@@ -137,8 +136,7 @@ class _BatchNormReLU(torch.autograd.Function):
             d = gain * (mean * invstd * mean_dz_xhat - mean_dz)
             grad_x = torch.empty_like(x)
             coefficients = tuple(v.to(x.dtype).numpy() for v in (gain, b, d))
-            _over_rows(lambda g, xs, out, *pc: _masked_affine(g, xs, *pc, out),
-                       (grad_out.numpy(), x.numpy(), grad_x.numpy()), mask + coefficients, threads)
+            _over_rows(_masked_affine, (grad_out.numpy(), x.numpy(), grad_x.numpy()), mask + coefficients, threads)
         has_weight, has_bias = ctx.affine
         grad_w = sum_dz_xhat.to(x.dtype) if has_weight and ctx.needs_input_grad[1] else None
         grad_b = sum_dz.to(x.dtype) if has_bias and ctx.needs_input_grad[2] else None
