@@ -4,7 +4,8 @@ Sources of the defaults, marked at each field: "paper" = the AAAI-22 paper (Sec.
 "released" = the authors' released code (Xharlie/BtcDet, `btcdet_kitti_car.yaml`, OpenPCDet 0.3.0), used
 where the paper is silent. `load_config(path)` reads a TOML file whose tables mirror the dataclasses
 (`[data]`, `[data.augment]`, `[model.rpn]`, `[[model.rpn.anchors]]`, ...); missing keys keep their defaults,
-unknown keys and wrongly typed values are rejected with the file and the full dotted key. A top-level
+unknown keys, wrongly typed values and numbers outside their field's range (declared at the field, `_range`)
+are rejected with the file and the full dotted key. A top-level
 `variant = "BtcDet_3"` applies one of the ablation variants of the paper's Tables 4 and 5 (`VARIANTS`).
 """
 
@@ -41,6 +42,49 @@ def _choices(*names: str) -> dict[str, tuple[str, ...]]:
     return {"choices": names}
 
 
+class _Range(typing.NamedTuple):
+    """Bounds of a number, or of every number in a tuple field; None leaves that side open."""
+
+    ge: float | None
+    gt: float | None
+    le: float | None
+    lt: float | None
+
+    def describe(self) -> str:
+        """'> 0', '>= 1', 'in [0, 1)', ..."""
+        def num(b: float) -> str:
+            return f"{b:g}" if isinstance(b, float) else str(b)
+
+        lo = ("[", ">=", self.ge) if self.ge is not None else ("(", ">", self.gt) if self.gt is not None else None
+        hi = ("]", "<=", self.le) if self.le is not None else (")", "<", self.lt) if self.lt is not None else None
+        if lo and hi:
+            return f"in {lo[0]}{num(lo[2])}, {num(hi[2])}{hi[0]}"
+        _, op, bound = lo or hi
+        return f"{op} {num(bound)}"
+
+    def contains(self, x: float) -> bool:
+        return ((self.ge is None or x >= self.ge) and (self.gt is None or x > self.gt)
+                and (self.le is None or x <= self.le) and (self.lt is None or x < self.lt))
+
+
+def _range(ge: float | None = None, gt: float | None = None, le: float | None = None,
+           lt: float | None = None) -> dict[str, _Range]:
+    """Field metadata: the valid range of a number (or of each number of a tuple), checked when loading."""
+    if (ge is not None and gt is not None) or (le is not None and lt is not None) or \
+            (ge is None and gt is None and le is None and lt is None):
+        raise TypeError("give at most one lower and one upper bound, and at least one of them (else _unbounded)")
+    return {"range": _Range(ge, gt, le, lt)}
+
+
+def _unbounded(why: str) -> dict[str, str]:
+    """Field metadata for a number with no range; `why` is required so that every open field says so."""
+    return {"unbounded": why}
+
+
+# One full turn either way: larger angles only repeat these.
+_ANGLE = _range(ge=-2 * math.pi, le=2 * math.pi)
+
+
 # ----------------------------------------------------------------------------------------------- data
 
 
@@ -51,11 +95,16 @@ class AugmentConfig:
     gt_sampling: bool = True
     # (class, count) pairs, TOML [["Car", 15], ...]; only the classes in data.classes are sampled.
     # Released: Car 15; Pedestrian / Cyclist 10 follow OpenPCDet's 3-class KITTI configs.
-    gt_sample_counts: tuple[tuple[str, int], ...] = (("Car", 15), ("Pedestrian", 10), ("Cyclist", 10))
-    gt_min_points: int = 5  # released: database objects with fewer points are never pasted
-    flip_probability: float = 0.5  # released: random flip about the x axis (y -> -y) with p = 0.5
-    rotation_range: tuple[float, float] = (-math.pi / 4, math.pi / 4)  # released: about the sensor's z axis
-    scale_range: tuple[float, float] = (0.95, 1.05)  # released: uniform global scaling
+    gt_sample_counts: tuple[tuple[str, int], ...] = field(
+        default=(("Car", 15), ("Pedestrian", 10), ("Cyclist", 10)), metadata=_range(ge=0))
+    # released: database objects with fewer points are never pasted
+    gt_min_points: int = field(default=5, metadata=_range(ge=0))
+    # released: random flip about the x axis (y -> -y) with p = 0.5
+    flip_probability: float = field(default=0.5, metadata=_range(ge=0, le=1))
+    # released: about the sensor's z axis
+    rotation_range: tuple[float, float] = field(default=(-math.pi / 4, math.pi / 4), metadata=_ANGLE)
+    # released: uniform global scaling
+    scale_range: tuple[float, float] = field(default=(0.95, 1.05), metadata=_range(gt=0))
 
 
 @dataclass(frozen=True)
@@ -63,11 +112,10 @@ class DataConfig:
     """Point-cloud range, detection voxels and classes (released kitti_dataset.yaml / btcdet_kitti_car.yaml)."""
 
     classes: tuple[str, ...] = ("Car",)  # released: the only published model config is Car-only
-    point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
-    voxel_size: tuple[float, float, float] = (0.05, 0.05, 0.1)
-    max_points_per_voxel: int = 5
-    max_voxels_train: int = 16000
-    max_voxels_test: int = 40000
+    point_cloud_range: tuple[float, float, float, float, float, float] = field(
+        default=(0.0, -40.0, -3.0, 70.4, 40.0, 1.0),
+        metadata=_unbounded("metres in the sensor frame, any sign; validate() orders each min / max pair"))
+    voxel_size: tuple[float, float, float] = field(default=(0.05, 0.05, 0.1), metadata=_range(gt=0))
     fov_only: bool = True  # released: only points that project into the camera image
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -92,7 +140,8 @@ class OccupancyConfig:
     """Shape occupancy network Omega, its loss L_shape (paper Sec. 3.1) and its fusion into Psi (Sec. 3.2)."""
 
     grid: str = "kitti"  # spherical grid preset (paper Sec. 4: 0.32 m x 0.52 deg x 0.42 deg)
-    channels: tuple[int, ...] = (16, 32, 64, 32, 32)  # paper App. D: output dims of Omega's five layers
+    # paper App. D: output dims of Omega's five layers
+    channels: tuple[int, ...] = field(default=(16, 32, 64, 32, 32), metadata=_range(ge=1))
     # What is fused: "learned" P(O_S) from Omega; "region_map" = the binary R_OC u R_SM map (BtcDet_2,
     # no Omega); "none" = no occupancy at all (BtcDet_1, the base detector).
     source: str = field(default="learned", metadata=_choices("learned", "region_map", "none"))
@@ -100,8 +149,9 @@ class OccupancyConfig:
     coords: str = field(default="spherical", metadata=_choices("spherical", "cartesian"))
     # "soft" fuses the probability (paper main); "hard" fuses 1(P >= hard_threshold) (BtcDet_4).
     integration: str = field(default="soft", metadata=_choices("soft", "hard"))
-    hard_threshold: float = 0.5  # paper Table 4
-    fusion_layers: tuple[int, ...] = (1, 2)  # paper Table 5: Psi layers whose inputs get P(O_S)
+    hard_threshold: float = field(default=0.5, metadata=_range(gt=0, lt=1))  # paper Table 4
+    # paper Table 5: Psi layers whose inputs get P(O_S) (Psi has four)
+    fusion_layers: tuple[int, ...] = field(default=(1, 2), metadata=_range(ge=1, le=4))
     fuse_fgeo: bool = True  # paper Table 5: P(O_S) also forms f_geo for the proposal refinement
     # The paper says only "end-to-end optimized" and never whether the detection loss reaches Omega;
     # the released code detaches P(O_S) (PASS_GRAD False), so Omega learns from L_shape alone.
@@ -113,29 +163,34 @@ class OccupancyConfig:
     # Spherical voxels fused into Psi: P >= fusion_min_probability (released OCC_THRESH 0.3; lower values add
     # mostly near-zero voxels that cost sites), at most max_fused_voxels per sample, most probable first
     # (released keeps 40000 at test time).
-    fusion_min_probability: float = 0.3
-    max_fused_voxels: int = 40000
-    delta: float = 0.2  # paper Sec. 4: weight w_v of shape-miss voxels in L_shape
-    focal_gamma: float = 2.0  # paper Sec. 4: gamma of the shape focal loss
-    loss_weight: float = 0.3  # paper Sec. 3.4: L_total = 0.3 L_shape + L_rpn + L_pr
+    fusion_min_probability: float = field(default=0.3, metadata=_range(ge=0, le=1))
+    max_fused_voxels: int = field(default=40000, metadata=_range(ge=1))
+    # paper Sec. 4: weight w_v of shape-miss voxels in L_shape (the other region voxels weigh 1)
+    delta: float = field(default=0.2, metadata=_range(ge=0, le=1))
+    focal_gamma: float = field(default=2.0, metadata=_range(ge=0))  # paper Sec. 4: gamma of the shape focal loss
+    # paper Sec. 3.4: L_total = 0.3 L_shape + L_rpn + L_pr
+    loss_weight: float = field(default=0.3, metadata=_range(ge=0))
 
 
 @dataclass(frozen=True)
 class BackboneConfig:
     """Sparse 3-D backbone Psi (paper App. D gives no widths; released VoxelBackBone8xOcc)."""
 
-    channels: tuple[int, int, int, int, int] = (16, 32, 64, 64, 128)  # conv1..conv4, conv_out
+    # conv1..conv4, conv_out
+    channels: tuple[int, int, int, int, int] = field(default=(16, 32, 64, 64, 128), metadata=_range(ge=1))
 
 
 @dataclass(frozen=True)
 class BevConfig:
     """2-D BEV network (OpenPCDet BaseBEVBackbone; paper App. D: 128-channel intermediate maps)."""
 
-    layer_nums: tuple[int, ...] = (5, 5)  # extra 3x3 convs per block after its (strided) first conv
-    layer_strides: tuple[int, ...] = (1, 2)
-    num_filters: tuple[int, ...] = (128, 128)
-    upsample_strides: tuple[int, ...] = (1, 2)
-    num_upsample_filters: tuple[int, ...] = (128, 128)  # concatenated: 256 channels into the RPN
+    # extra 3x3 convs per block after its (strided) first conv
+    layer_nums: tuple[int, ...] = field(default=(5, 5), metadata=_range(ge=0))
+    layer_strides: tuple[int, ...] = field(default=(1, 2), metadata=_range(ge=1))
+    num_filters: tuple[int, ...] = field(default=(128, 128), metadata=_range(ge=1))
+    upsample_strides: tuple[int, ...] = field(default=(1, 2), metadata=_range(ge=1))
+    # concatenated: 256 channels into the RPN
+    num_upsample_filters: tuple[int, ...] = field(default=(128, 128), metadata=_range(ge=1))
 
 
 @dataclass(frozen=True)
@@ -143,20 +198,22 @@ class AnchorClassConfig:
     """Anchors of one class (paper App. C: average object size, yaws 0 and 90 deg; matching thresholds)."""
 
     name: str
-    size: tuple[float, float, float]  # (l, w, h), metres
-    bottom_height: float  # z of the anchor's bottom face; its centre is at bottom_height + h / 2
-    matched_threshold: float  # BEV IoU >= this -> positive
-    unmatched_threshold: float  # BEV IoU < this -> negative; in between -> ignored
-    rotations: tuple[float, ...] = (0.0, math.pi / 2)
+    size: tuple[float, float, float] = field(metadata=_range(gt=0))  # (l, w, h), metres
+    # z of the anchor's bottom face; its centre is at bottom_height + h / 2
+    bottom_height: float = field(metadata=_unbounded("a height in the sensor frame, above or below it"))
+    matched_threshold: float = field(metadata=_range(ge=0, le=1))  # BEV IoU >= this -> positive
+    # BEV IoU < this -> negative; in between -> ignored
+    unmatched_threshold: float = field(metadata=_range(ge=0, le=1))
+    rotations: tuple[float, ...] = field(default=(0.0, math.pi / 2), metadata=_ANGLE)
 
 
 @dataclass(frozen=True)
 class NmsConfig:
     """Proposal selection: top `pre_max` by score, rotated BEV NMS at `iou_threshold`, keep `post_max`."""
 
-    pre_max: int
-    post_max: int
-    iou_threshold: float
+    pre_max: int = field(metadata=_range(ge=1))
+    post_max: int = field(metadata=_range(ge=1))
+    iou_threshold: float = field(metadata=_range(gt=0, le=1))
 
 
 @dataclass(frozen=True)
@@ -172,16 +229,19 @@ class RpnConfig:
     # Overlap used for matching: "rotated" = exact rotated BEV IoU (the paper says "IoU"); "nearest_bev" =
     # OpenPCDet's axis-aligned approximation (each box snapped to the nearer of 0 / 90 deg).
     assign_iou: str = field(default="rotated", metadata=_choices("rotated", "nearest_bev"))
-    focal_alpha: float = 0.25  # paper App. C
-    focal_gamma: float = 2.0  # paper App. C
-    cls_weight: float = 1.0  # paper Eq. 13
-    loc_weight: float = 2.0  # paper Eq. 13: 2 (L_theta + L_reg)
-    dir_weight: float = 0.2  # paper Eq. 13
-    code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7  # released
-    smooth_l1_beta: float = 1.0 / 9.0  # released
-    num_dir_bins: int = 2  # released
-    dir_offset: float = math.pi / 4  # released (0.78539): bin 0 holds yaws in [pi/4, 5pi/4)
-    prior_probability: float = 0.01  # released: cls bias -log((1 - pi) / pi)
+    focal_alpha: float = field(default=0.25, metadata=_range(ge=0, le=1))  # paper App. C
+    focal_gamma: float = field(default=2.0, metadata=_range(ge=0))  # paper App. C
+    cls_weight: float = field(default=1.0, metadata=_range(ge=0))  # paper Eq. 13
+    loc_weight: float = field(default=2.0, metadata=_range(ge=0))  # paper Eq. 13: 2 (L_theta + L_reg)
+    dir_weight: float = field(default=0.2, metadata=_range(ge=0))  # paper Eq. 13
+    code_weights: tuple[float, float, float, float, float, float, float] = field(
+        default=(1.0,) * 7, metadata=_range(ge=0))  # released
+    smooth_l1_beta: float = field(default=1.0 / 9.0, metadata=_range(gt=0))  # released; the loss divides by it
+    num_dir_bins: int = field(default=2, metadata=_range(ge=2))  # released
+    # released (0.78539): bin 0 holds yaws in [pi/4, 5pi/4)
+    dir_offset: float = field(default=math.pi / 4, metadata=_ANGLE)
+    # released: cls bias -log((1 - pi) / pi)
+    prior_probability: float = field(default=0.01, metadata=_range(gt=0, lt=1))
     # Released ROI-head proposal layer; OpenPCDet's PV-RCNN keeps 512 after training NMS.
     nms_train: NmsConfig = NmsConfig(pre_max=9000, post_max=256, iou_threshold=0.8)
     nms_test: NmsConfig = NmsConfig(pre_max=1024, post_max=100, iou_threshold=0.7)
@@ -191,47 +251,55 @@ class RpnConfig:
 class RoiConfig:
     """Proposal refinement (paper Sec. 3.3, App. C "Proposal Refinement", App. D; sampling from released)."""
 
-    grid_size: tuple[int, int, int] = (12, 4, 2)  # paper App. D: cells along the proposal's local x, y, z
-    shift_lambda: float = 0.25  # paper App. D: 3x3x3 local grids shifted by {-lambda, 0, +lambda} x size
-    size_factor: float = 1.05  # paper Sec. 3.3 (mu): local grid = mu x proposal size
-    rois_per_image: int = 128  # released
-    fg_ratio: float = 0.5  # released
-    reg_fg_threshold: float = 0.55  # paper App. C: regression only on proposals with 3-D IoU >= 0.55
-    cls_fg_threshold: float = 0.75  # paper App. C: IoU-based confidence target is 1 above
-    cls_bg_threshold: float = 0.25  # paper App. C: ... and 0 at or below (2 IoU - 0.5 between)
-    hard_bg_ratio: float = 0.8  # released
-    bg_low_threshold: float = 0.1  # released: "easy" backgrounds have IoU below this
+    # paper App. D: cells along the proposal's local x, y, z
+    grid_size: tuple[int, int, int] = field(default=(12, 4, 2), metadata=_range(ge=1))
+    # paper App. D: 3x3x3 local grids shifted by {-lambda, 0, +lambda} x size
+    shift_lambda: float = field(default=0.25, metadata=_range(ge=0))
+    # paper Sec. 3.3 (mu): local grid = mu x proposal size
+    size_factor: float = field(default=1.05, metadata=_range(gt=0))
+    rois_per_image: int = field(default=128, metadata=_range(ge=1))  # released
+    fg_ratio: float = field(default=0.5, metadata=_range(gt=0, le=1))  # released
+    # paper App. C: regression only on proposals with 3-D IoU >= 0.55
+    reg_fg_threshold: float = field(default=0.55, metadata=_range(ge=0, le=1))
+    # paper App. C: IoU-based confidence target is 1 above
+    cls_fg_threshold: float = field(default=0.75, metadata=_range(ge=0, le=1))
+    # paper App. C: ... and 0 at or below (2 IoU - 0.5 between)
+    cls_bg_threshold: float = field(default=0.25, metadata=_range(ge=0, le=1))
+    hard_bg_ratio: float = field(default=0.8, metadata=_range(ge=0, le=1))  # released
+    # released: "easy" backgrounds have IoU below this
+    bg_low_threshold: float = field(default=0.1, metadata=_range(ge=0, le=1))
     # Final detections. Released uses 0.60 (0.78 before a late commit); R11 AP is very sensitive to a
     # hard cut (reference notes sec. 5), so keep a low threshold and let the AP curve rank the boxes.
-    score_threshold: float = 0.1
-    nms_iou_threshold: float = 0.1  # released: class-agnostic final NMS
-    nms_pre_max: int = 4096  # released
-    nms_post_max: int = 500  # released
+    score_threshold: float = field(default=0.1, metadata=_range(ge=0, le=1))
+    nms_iou_threshold: float = field(default=0.1, metadata=_range(gt=0, le=1))  # released: class-agnostic final NMS
+    nms_pre_max: int = field(default=4096, metadata=_range(ge=1))  # released
+    nms_post_max: int = field(default=500, metadata=_range(ge=1))  # released
     # The refinement network (App. D gives the structure, not the widths; these follow the released ConvHead).
     enabled: bool = True  # false: a one-stage detector whose final boxes are the RPN's proposals
-    channels: int = 128  # f_geo and local-grid feature channels
+    channels: int = field(default=128, metadata=_range(ge=1))  # f_geo and local-grid feature channels
     # f_geo's grid: "paper" (App. D: 400 x 352 x 5 on KITTI, 0.2 x 0.2 x 0.8 m cells) or "released" (the
     # authors' x_combine on Psi's stride-8 grid, 200 x 176 x 5, 0.4 x 0.4 x 0.8 m).
-    fgeo_layout: str = "paper"
+    fgeo_layout: str = field(default="paper", metadata=_choices("paper", "released"))
     # Point branches (paper App. D: "we also aggregate the nearby points of the proposal"; released notes
     # sec. 4.3): ball-query pooling of the raw points and of the P(O_S)_perp voxel centres at the 27 grid
     # centres, concatenated with the pooled f_geo. On CPU they add about a third to the refinement's time
     # (docs/detector.md), so the tiny CPU config turns them off.
     point_branches: bool = True
-    raw_point_radii: tuple[float, ...] = (0.4, 0.8, 1.2, 2.4)  # released
-    raw_point_samples: tuple[int, ...] = (16, 16, 32, 64)  # released
-    occupancy_point_radii: tuple[float, ...] = (0.8, 1.2, 2.4)  # released
-    occupancy_point_samples: tuple[int, ...] = (16, 16, 32)  # released
-    point_mlp: tuple[int, ...] = (16, 16)  # released: 4 -> 16 -> 16 per radius
+    raw_point_radii: tuple[float, ...] = field(default=(0.4, 0.8, 1.2, 2.4), metadata=_range(gt=0))  # released
+    raw_point_samples: tuple[int, ...] = field(default=(16, 16, 32, 64), metadata=_range(ge=1))  # released
+    occupancy_point_radii: tuple[float, ...] = field(default=(0.8, 1.2, 2.4), metadata=_range(gt=0))  # released
+    occupancy_point_samples: tuple[int, ...] = field(default=(16, 16, 32), metadata=_range(ge=1))  # released
+    # released: 4 -> 16 -> 16 per radius
+    point_mlp: tuple[int, ...] = field(default=(16, 16), metadata=_range(ge=1))
     # The local-grid aggregation convs: "sparse" over the non-empty cells (paper Sec. 3.3 and the released
     # head) or "dense" over all cells (empty cells then take BatchNorm's shift). Dense is faster on CPU, where
     # it runs as a few large oneDNN calls (docs/detector.md), so the tiny CPU config uses it.
-    aggregation: str = "sparse"
-    shared_fc: tuple[int, ...] = (256, 128)
-    branch_fc: tuple[int, ...] = (64,)
-    dropout: float = 0.3
+    aggregation: str = field(default="sparse", metadata=_choices("sparse", "dense"))
+    shared_fc: tuple[int, ...] = field(default=(256, 128), metadata=_range(ge=1))
+    branch_fc: tuple[int, ...] = field(default=(64,), metadata=_range(ge=1))
+    dropout: float = field(default=0.3, metadata=_range(ge=0, lt=1))
     add_gt_boxes: bool = True  # training: GT boxes join the proposals, so every frame has foreground RoIs
-    smooth_l1_beta: float = 1.0 / 9.0
+    smooth_l1_beta: float = field(default=1.0 / 9.0, metadata=_range(gt=0))
 
 
 @dataclass(frozen=True)
@@ -243,7 +311,7 @@ class ModelConfig:
     roi: RoiConfig = field(default_factory=RoiConfig)
     # Momentum of every BatchNorm's running statistics (released: 0.01). Short runs need more (tiny config
     # 0.1): after n steps the running averages hold only 1 - (1 - momentum)^n of the recent statistics.
-    bn_momentum: float = 0.01
+    bn_momentum: float = field(default=0.01, metadata=_range(gt=0, le=1))
 
 
 # ------------------------------------------------------------------------------------------ optimiser
@@ -253,18 +321,25 @@ class ModelConfig:
 class OptimConfig:
     """Adam with a one-cycle schedule (paper Sec. 4: Adam from scratch, 40 epochs, batch 8; rest released)."""
 
-    lr: float = 0.01  # released OPTIMIZATION (detector modules)
-    weight_decay: float = 0.01  # released, decoupled ("true") weight decay
-    occ_lr: float = 0.003  # released OCC_OPTIMIZATION (Omega has its own optimiser)
-    occ_weight_decay: float = 0.001  # released
-    betas: tuple[float, float] = (0.9, 0.99)  # released
-    moms: tuple[float, float] = (0.95, 0.85)  # released: beta1 follows the cycle from moms[0] to moms[1]
-    pct_start: float = 0.4  # released
-    div_factor: float = 10.0  # released: the cycle starts at lr / div_factor
-    final_div_factor: float = 1e4  # released (fastai one-cycle): it ends at lr / div_factor / 1e4
-    grad_clip: float = 10.0  # released: gradient-norm clip, per optimiser
-    epochs: int = 40  # paper Sec. 4
-    batch_size: int = 8  # paper Sec. 4: total over all processes (4 GPUs x 2)
+    lr: float = field(default=0.01, metadata=_range(gt=0))  # released OPTIMIZATION (detector modules)
+    # released, decoupled ("true") weight decay
+    weight_decay: float = field(default=0.01, metadata=_range(ge=0))
+    # released OCC_OPTIMIZATION (Omega has its own optimiser)
+    occ_lr: float = field(default=0.003, metadata=_range(gt=0))
+    occ_weight_decay: float = field(default=0.001, metadata=_range(ge=0))  # released
+    betas: tuple[float, float] = field(default=(0.9, 0.99), metadata=_range(ge=0, lt=1))  # released
+    # released: beta1 follows the cycle from moms[0] to moms[1]
+    moms: tuple[float, float] = field(default=(0.95, 0.85), metadata=_range(ge=0, lt=1))
+    pct_start: float = field(default=0.4, metadata=_range(gt=0, lt=1))  # released
+    # released: the cycle starts at lr / div_factor (below the peak, hence >= 1)
+    div_factor: float = field(default=10.0, metadata=_range(ge=1))
+    # released (fastai one-cycle): it ends at lr / div_factor / 1e4 (not above its start)
+    final_div_factor: float = field(default=1e4, metadata=_range(ge=1))
+    # released: gradient-norm clip, per optimiser
+    grad_clip: float = field(default=10.0, metadata=_range(gt=0))
+    epochs: int = field(default=40, metadata=_range(ge=1))  # paper Sec. 4
+    # paper Sec. 4: total over all processes (4 GPUs x 2)
+    batch_size: int = field(default=8, metadata=_range(ge=1))
 
 
 @dataclass(frozen=True)
@@ -272,7 +347,8 @@ class BtcDetConfig:
     # "" = no named variant: model.occupancy is as written (its defaults are the paper's main model).
     # A name from VARIANTS fixes the occupancy/fusion fields of that ablation; the file may not contradict it.
     variant: str = ""
-    seed: int = 0
+    # numpy's global seed (np.random.seed) takes 0 .. 2**32 - 1
+    seed: int = field(default=0, metadata=_range(ge=0, lt=2**32))
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -309,6 +385,7 @@ def _convert(tp: Any, value: Any, key: str, meta: typing.Mapping[str, Any], base
     """Check `value` (from TOML or a plain dict) against the annotation `tp`; tuples come back as tuples.
 
     A table for a dataclass field starts from `base` (the value it replaces), so it may set only some keys.
+    A range in `meta` applies to the number, or to every number of a tuple.
     """
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
@@ -325,7 +402,7 @@ def _convert(tp: Any, value: Any, key: str, meta: typing.Mapping[str, Any], base
             if len(value) != len(args):
                 raise _bad(key, f"expected an array of {len(args)} values, got {len(value)}")
             elem_types = list(args)
-        return tuple(_convert(t, v, f"{key}[{i}]", {}) for i, (t, v) in enumerate(zip(elem_types, value)))
+        return tuple(_convert(t, v, f"{key}[{i}]", meta) for i, (t, v) in enumerate(zip(elem_types, value)))
     if tp is bool:
         if not isinstance(value, bool):
             raise _bad(key, f"expected a boolean, got {_type_name(value)} {value!r}")
@@ -333,11 +410,13 @@ def _convert(tp: Any, value: Any, key: str, meta: typing.Mapping[str, Any], base
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise _bad(key, f"expected an integer, got {_type_name(value)} {value!r}")
-        return value
+        return _in_range(value, key, meta)
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _bad(key, f"expected a number, got {_type_name(value)} {value!r}")
-        return float(value)
+        if not math.isfinite(value):  # TOML has inf and nan; no field means either
+            raise _bad(key, f"must be finite, got {value!r}")
+        return _in_range(float(value), key, meta)
     if tp is str:
         if not isinstance(value, str):
             raise _bad(key, f"expected a string, got {_type_name(value)} {value!r}")
@@ -346,6 +425,13 @@ def _convert(tp: Any, value: Any, key: str, meta: typing.Mapping[str, Any], base
             raise _bad(key, f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
         return value
     raise TypeError(f"{key}: unsupported annotation {tp!r}")  # a bug in this module, not in the input
+
+
+def _in_range(value: float, key: str, meta: typing.Mapping[str, Any]) -> Any:
+    bounds = meta.get("range")
+    if bounds is not None and not bounds.contains(value):
+        raise _bad(key, f"must be {bounds.describe()}, got {value!r}")
+    return value
 
 
 def _build(cls: type, data: dict[str, Any], prefix: str, base: Any = None) -> Any:
@@ -388,10 +474,10 @@ def config_from_dict(data: dict[str, Any]) -> BtcDetConfig:
 
     Raises ConfigError naming the dotted key.
     """
-    variant = data.get("variant", "")
-    if not isinstance(variant, str) or (variant and variant not in VARIANTS):
-        raise _bad("variant", f"{variant!r} is not one of {', '.join(VARIANTS)} (or \"\" for none)")
     config = _build(BtcDetConfig, data, "", BtcDetConfig())
+    variant = config.variant
+    if variant and variant not in VARIANTS:
+        raise _bad("variant", f"{variant!r} is not one of {', '.join(VARIANTS)} (or \"\" for none)")
     occ_raw = data.get("model", {}).get("occupancy", {})
     overrides = VARIANTS.get(variant, {})
     for name, want in overrides.items():
@@ -436,12 +522,11 @@ def anchor_classes(config: BtcDetConfig) -> tuple[AnchorClassConfig, ...]:
 
 
 def validate(config: BtcDetConfig) -> None:
-    """Cross-field checks that the types alone cannot express."""
+    """Cross-field checks that the types and the fields' ranges alone cannot express."""
     data, model = config.data, config.model
     r, v = data.point_cloud_range, data.voxel_size
     for i, axis in enumerate("xyz"):
         _check(r[i + 3] > r[i], "data.point_cloud_range", f"{axis} max must exceed {axis} min")
-        _check(v[i] > 0, "data.voxel_size", "voxel sizes must be positive")
         cells = (r[i + 3] - r[i]) / v[i]
         _check(abs(cells - round(cells)) < 1e-4, "data.voxel_size",
                f"the {axis} extent {r[i + 3] - r[i]:g} m is not a whole number of {v[i]:g} m voxels")
@@ -458,28 +543,18 @@ def validate(config: BtcDetConfig) -> None:
         _check(c in names, "data.classes", f"class {c!r} has no entry in model.rpn.anchors ({', '.join(names)})")
     for i, a in enumerate(model.rpn.anchors):
         key = f"model.rpn.anchors[{i}]"
-        _check(all(s > 0 for s in a.size), f"{key}.size", "sizes must be positive")
-        _check(0.0 <= a.unmatched_threshold <= a.matched_threshold <= 1.0, key,
-               "need 0 <= unmatched_threshold <= matched_threshold <= 1")
+        _check(a.unmatched_threshold <= a.matched_threshold, key, "need unmatched_threshold <= matched_threshold")
         _check(len(a.rotations) > 0, f"{key}.rotations", "at least one rotation is needed")
     aug = data.augment
     for name in ("rotation_range", "scale_range"):
         lo, hi = getattr(aug, name)
         _check(lo <= hi, f"data.augment.{name}", "min must not exceed max")
-    _check(aug.scale_range[0] > 0, "data.augment.scale_range", "scales must be positive")
-    _check(0.0 <= aug.flip_probability <= 1.0, "data.augment.flip_probability", "must be in [0, 1]")
-    for i, (_, count) in enumerate(aug.gt_sample_counts):
-        _check(count >= 0, f"data.augment.gt_sample_counts[{i}][1]", "counts must be >= 0")
     occ = model.occupancy
-    _check(list(occ.fusion_layers) == sorted(set(occ.fusion_layers)) and all(1 <= k <= 4 for k in occ.fusion_layers),
-           "model.occupancy.fusion_layers", "layers must be distinct, increasing, each in 1..4")
+    _check(list(occ.fusion_layers) == sorted(set(occ.fusion_layers)), "model.occupancy.fusion_layers",
+           "layers must be distinct and increasing")
     if occ.source == "none":
         _check(not occ.fusion_layers and not occ.fuse_fgeo, "model.occupancy.source",
                "'none' fuses nothing: fusion_layers must be empty and fuse_fgeo false")
-    _check(0.0 < occ.hard_threshold < 1.0, "model.occupancy.hard_threshold", "must be in (0, 1)")
-    _check(0.0 <= occ.fusion_min_probability <= 1.0, "model.occupancy.fusion_min_probability", "must be in [0, 1]")
-    _check(occ.max_fused_voxels > 0, "model.occupancy.max_fused_voxels", "must be > 0")
-    _check(0.0 < model.bn_momentum <= 1.0, "model.bn_momentum", "must be in (0, 1]")
     _check(len(occ.channels) == 5, "model.occupancy.channels", "Omega has five layers (App. D)")
     bev = model.bev
     n = len(bev.layer_nums)
@@ -492,19 +567,11 @@ def validate(config: BtcDetConfig) -> None:
         down *= bev.layer_strides[i]
         _check(bev.upsample_strides[i] == down, f"model.bev.upsample_strides[{i}]",
                f"must equal the cumulative layer stride {down} so every block returns to the input resolution")
-    rpn = model.rpn
-    _check(rpn.num_dir_bins >= 2, "model.rpn.num_dir_bins", "must be >= 2")
-    for name in ("nms_train", "nms_test"):
-        nms = getattr(rpn, name)
-        _check(nms.pre_max > 0 and nms.post_max > 0, f"model.rpn.{name}", "pre_max and post_max must be > 0")
-        _check(0.0 < nms.iou_threshold <= 1.0, f"model.rpn.{name}.iou_threshold", "must be in (0, 1]")
     roi = model.roi
-    _check(0.0 <= roi.cls_bg_threshold < roi.cls_fg_threshold <= 1.0, "model.roi",
-           "need 0 <= cls_bg_threshold < cls_fg_threshold <= 1")
-    _check(0.0 < roi.fg_ratio <= 1.0, "model.roi.fg_ratio", "must be in (0, 1]")
-    _check(roi.channels > 0 and 0.0 <= roi.dropout < 1.0, "model.roi", "need channels > 0 and dropout in [0, 1)")
-    _check(roi.fgeo_layout in ("paper", "released"), "model.roi.fgeo_layout",
-           f"must be 'paper' or 'released', got {roi.fgeo_layout!r}")
+    _check(roi.cls_bg_threshold < roi.cls_fg_threshold, "model.roi", "need cls_bg_threshold < cls_fg_threshold")
+    # Hard backgrounds are the RoIs with IoU in [bg_low_threshold, the lower foreground threshold).
+    _check(roi.bg_low_threshold <= min(roi.reg_fg_threshold, roi.cls_fg_threshold), "model.roi.bg_low_threshold",
+           "must not exceed reg_fg_threshold or cls_fg_threshold")
     if roi.fgeo_layout == "paper":  # its z-only window (kernel 3, no padding) needs 3 z cells at stage 3
         z_stage3 = ((data.grid_size[2] - 1) // 2 + 1 - 1) // 2 + 1
         _check(z_stage3 >= 3, "model.roi.fgeo_layout",
@@ -512,11 +579,6 @@ def validate(config: BtcDetConfig) -> None:
                f"{z_stage3}; use 'released' or more z voxels")
     for kind in ("raw_point", "occupancy_point"):
         radii, samples = getattr(roi, f"{kind}_radii"), getattr(roi, f"{kind}_samples")
-        _check(len(radii) == len(samples) > 0 and min(radii) > 0 and min(samples) > 0, f"model.roi.{kind}_radii",
-               f"needs one positive sample count per positive radius, got {list(radii)} and {list(samples)}")
-    _check(len(roi.point_mlp) > 0 and min(roi.point_mlp) > 0, "model.roi.point_mlp", "needs positive widths")
-    _check(roi.aggregation in ("dense", "sparse"), "model.roi.aggregation",
-           f"must be 'dense' or 'sparse', got {roi.aggregation!r}")
-    opt = config.optim
-    _check(opt.epochs > 0 and opt.batch_size > 0, "optim", "epochs and batch_size must be > 0")
-    _check(0.0 < opt.pct_start < 1.0, "optim.pct_start", "must be in (0, 1)")
+        _check(len(radii) == len(samples) > 0, f"model.roi.{kind}_radii",
+               f"needs one sample count per radius, got {list(radii)} and {list(samples)}")
+    _check(len(roi.point_mlp) > 0, "model.roi.point_mlp", "needs at least one layer")

@@ -104,10 +104,11 @@ def test_unknown_key_names_file_and_dotted_key(tmp_path):
     ("[data]\npoint_cloud_range = [0, -40, -3, 70.0, 40, 1]\n", r"divisible by 16"),
     ("[data]\nvoxel_size = [0.07, 0.05, 0.1]\n", r"not a whole number of 0\.07 m voxels"),
     ("variant = 'BtcDet_9'\n", r"variant: 'BtcDet_9' is not one of"),
-    ("[model.roi]\nfgeo_layout = 'stride4'\n", r"model\.roi\.fgeo_layout: must be 'paper' or 'released'"),
+    ("[model.roi]\nfgeo_layout = 'stride4'\n", r"model\.roi\.fgeo_layout: 'stride4' is not one of 'paper', 'released'"),
     ("[data]\npoint_cloud_range = [0, -40, -3, 70.4, 40, -2.2]\n", r"'paper' needs at least 3 z cells"),
-    ("[model.roi]\naggregation = 'mixed'\n", r"model\.roi\.aggregation: must be 'dense' or 'sparse'"),
-    ("[model.roi]\nraw_point_samples = [16, 16]\n", r"model\.roi\.raw_point_radii: needs one positive sample"),
+    ("[model.roi]\naggregation = 'mixed'\n", r"model\.roi\.aggregation: 'mixed' is not one of 'sparse', 'dense'"),
+    ("[model.roi]\nraw_point_samples = [16, 16]\n", r"model\.roi\.raw_point_radii: needs one sample count per radius"),
+    ("[data]\nmax_voxels_train = 16000\n", r"unknown key data\.max_voxels_train"),
     ("[optim\n", r"invalid TOML"),
 ])
 def test_bad_values_rejected_with_file_and_key(tmp_path, text, pattern):
@@ -115,6 +116,95 @@ def test_bad_values_rejected_with_file_and_key(tmp_path, text, pattern):
     with pytest.raises(InputError, match=pattern) as err:
         load_config(path)
     assert str(err.value).startswith(f"{path}: ")
+
+
+def test_negative_learning_rate_is_refused_naming_the_file(tmp_path):
+    path = write(tmp_path, "[optim]\nlr = -1\n")
+    with pytest.raises(InputError) as err:
+        load_config(path)
+    assert str(err.value) == f"{path}: optim.lr: must be > 0, got -1.0"
+
+
+CAR = {"name": "Car", "size": [3.9, 1.6, 1.56], "bottom_height": -1.78, "matched_threshold": 0.6,
+       "unmatched_threshold": 0.45}
+
+
+def nested(dotted: str, value) -> dict:
+    """{"a": {"b": value}} for "a.b"."""
+    *path, last = dotted.split(".")
+    out = node = {}
+    for key in path:
+        node = node.setdefault(key, {})
+    node[last] = value
+    return out
+
+
+# (dotted key set, value, the key the error names, its reason): one or more per section, element keys included.
+@pytest.mark.parametrize("dotted,value,key,reason", [
+    ("data.voxel_size", [0.1, 0.1, -0.1], "data.voxel_size[2]", "must be > 0, got -0.1"),
+    ("data.voxel_size", [0.1, 0.1, float("nan")], "data.voxel_size[2]", "must be finite, got nan"),
+    ("data.augment.flip_probability", 1.5, "data.augment.flip_probability", "must be in [0, 1], got 1.5"),
+    ("data.augment.gt_sample_counts", [["Car", -1]], "data.augment.gt_sample_counts[0][1]", "must be >= 0, got -1"),
+    ("data.augment.gt_min_points", -1, "data.augment.gt_min_points", "must be >= 0, got -1"),
+    ("data.augment.rotation_range", [-7, 0], "data.augment.rotation_range[0]",
+     "must be in [-6.28319, 6.28319], got -7.0"),
+    ("data.augment.scale_range", [0, 1.05], "data.augment.scale_range[0]", "must be > 0, got 0.0"),
+    ("data.augment.scale_range", [1.05, 0.95], "data.augment.scale_range", "min must not exceed max"),
+    ("model.occupancy.hard_threshold", 1, "model.occupancy.hard_threshold", "must be in (0, 1), got 1.0"),
+    ("model.occupancy.fusion_layers", [1, 5], "model.occupancy.fusion_layers[1]", "must be in [1, 4], got 5"),
+    ("model.occupancy.fusion_layers", [2, 1], "model.occupancy.fusion_layers",
+     "layers must be distinct and increasing"),
+    ("model.occupancy.channels", [16, 0, 64, 32, 32], "model.occupancy.channels[1]", "must be >= 1, got 0"),
+    ("model.occupancy.max_fused_voxels", 0, "model.occupancy.max_fused_voxels", "must be >= 1, got 0"),
+    ("model.occupancy.focal_gamma", -0.5, "model.occupancy.focal_gamma", "must be >= 0, got -0.5"),
+    ("model.occupancy.delta", 2, "model.occupancy.delta", "must be in [0, 1], got 2.0"),
+    ("model.backbone.channels", [16, 32, 64, 64, 0], "model.backbone.channels[4]", "must be >= 1, got 0"),
+    ("model.bev.layer_strides", [0, 2], "model.bev.layer_strides[0]", "must be >= 1, got 0"),
+    ("model.bev.layer_nums", [-1, 5], "model.bev.layer_nums[0]", "must be >= 0, got -1"),
+    ("model.bn_momentum", 0, "model.bn_momentum", "must be in (0, 1], got 0.0"),
+    ("model.rpn.focal_alpha", -0.1, "model.rpn.focal_alpha", "must be in [0, 1], got -0.1"),
+    ("model.rpn.num_dir_bins", 1, "model.rpn.num_dir_bins", "must be >= 2, got 1"),
+    ("model.rpn.prior_probability", 0, "model.rpn.prior_probability", "must be in (0, 1), got 0.0"),
+    ("model.rpn.smooth_l1_beta", 0, "model.rpn.smooth_l1_beta", "must be > 0, got 0.0"),
+    ("model.rpn.code_weights", [1, 1, 1, 1, 1, 1, -1], "model.rpn.code_weights[6]", "must be >= 0, got -1.0"),
+    ("model.rpn.nms_test.iou_threshold", 0, "model.rpn.nms_test.iou_threshold", "must be in (0, 1], got 0.0"),
+    ("model.rpn.nms_train.post_max", 0, "model.rpn.nms_train.post_max", "must be >= 1, got 0"),
+    ("model.rpn.anchors", [{**CAR, "size": [3.9, 0, 1.56]}], "model.rpn.anchors[0].size[1]", "must be > 0, got 0.0"),
+    ("model.rpn.anchors", [{**CAR, "matched_threshold": 1.2}], "model.rpn.anchors[0].matched_threshold",
+     "must be in [0, 1], got 1.2"),
+    ("model.rpn.anchors", [{**CAR, "unmatched_threshold": 0.7}], "model.rpn.anchors[0]",
+     "need unmatched_threshold <= matched_threshold"),
+    ("model.rpn.anchors", [{**CAR, "rotations": [0, 7]}], "model.rpn.anchors[0].rotations[1]",
+     "must be in [-6.28319, 6.28319], got 7.0"),
+    ("model.roi.dropout", 1, "model.roi.dropout", "must be in [0, 1), got 1.0"),
+    ("model.roi.fg_ratio", 0, "model.roi.fg_ratio", "must be in (0, 1], got 0.0"),
+    ("model.roi.grid_size", [12, 0, 2], "model.roi.grid_size[1]", "must be >= 1, got 0"),
+    ("model.roi.raw_point_radii", [0.4, -1, 1.2, 2.4], "model.roi.raw_point_radii[1]", "must be > 0, got -1.0"),
+    ("model.roi.bg_low_threshold", 0.6, "model.roi.bg_low_threshold",
+     "must not exceed reg_fg_threshold or cls_fg_threshold"),
+    ("model.roi.cls_bg_threshold", 0.75, "model.roi", "need cls_bg_threshold < cls_fg_threshold"),
+    ("optim.lr", -1, "optim.lr", "must be > 0, got -1.0"),
+    ("optim.lr", float("inf"), "optim.lr", "must be finite, got inf"),
+    ("optim.betas", [0.9, 1], "optim.betas[1]", "must be in [0, 1), got 1.0"),
+    ("optim.div_factor", 0.5, "optim.div_factor", "must be >= 1, got 0.5"),
+    ("optim.grad_clip", 0, "optim.grad_clip", "must be > 0, got 0.0"),
+    ("optim.epochs", 0, "optim.epochs", "must be >= 1, got 0"),
+    ("optim.pct_start", 1, "optim.pct_start", "must be in (0, 1), got 1.0"),
+    ("seed", -1, "seed", "must be in [0, 4294967296), got -1"),
+    ("seed", 2**32, "seed", "must be in [0, 4294967296), got 4294967296"),
+])
+def test_out_of_range_values_name_the_dotted_key(dotted, value, key, reason):
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(nested(dotted, value))
+    assert err.value.key == key
+    assert str(err.value) == f"{key}: {reason}"
+
+
+def test_range_boundaries_are_accepted():
+    c = config_from_dict({"seed": 2**32 - 1, "data": {"augment": {"flip_probability": 1, "gt_min_points": 0,
+                                                                  "rotation_range": [-2 * math.pi, 2 * math.pi]}},
+                          "model": {"roi": {"dropout": 0}, "occupancy": {"fusion_layers": [1, 2, 3, 4]}}})
+    assert c.seed == 2**32 - 1 and c.data.augment.flip_probability == 1.0 and c.model.roi.dropout == 0.0
 
 
 def test_missing_file_is_an_input_error(tmp_path):
