@@ -136,7 +136,8 @@ def write_pool(path: Path, pools: list[ObjectSet]) -> None:
         "points": list_column(column("p", lambda p: rows(p, p.own_values, p.own_offsets))),
         "mirrored": list_column(column("m", lambda p: rows(p, p.mir_values, p.mir_offsets))),
     })
-    write_table_atomic(with_metadata(table, {"schema": GTDB_SCHEMA, "table": "objects", "split": "train"}), path)
+    write_table_atomic(with_metadata(table, {"schema": GTDB_SCHEMA, "table": "objects", "split": "train",
+                                                 "fingerprint": "bench-pool"}), path)
 
 
 # ---------------------------------------------------------------------------------------------- measurements

@@ -71,7 +71,9 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
                                                      progress=progress))
     log(baked.format())
     sources = DataSources(data, gtdb, "train", shapes)
-    run = stage("train", lambda: train(config, sources, out_dir / "run", progress=progress))
+    # A rerun on the same --out continues (or, when finished, reuses) the earlier run instead of refusing it.
+    resume = (out_dir / "run" / "latest.pt").is_file()
+    run = stage("train", lambda: train(config, sources, out_dir / "run", resume=resume, progress=progress))
     val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
     result, _ = stage("evaluate", lambda: evaluate_model(run.model.eval(), val, out_dir=out_dir / "predictions_val",
                                                          progress=progress))

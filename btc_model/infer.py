@@ -12,6 +12,7 @@ from tqdm import tqdm
 from btc_prep.geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
 from btc_prep.kitti import Calib, KittiLayout, Labels, read_label, write_label
 from btc_prep.occupancy_metrics import OccupancyEvaluator, OccupancyMetrics
+from btc_prep.runtime import OutputStage, check_writable_dir
 
 from .boxes import Boxes, iou3d
 from .config import load_config
@@ -19,7 +20,7 @@ from .data.collate import collate
 from .data.dataset import BtcDataset, DataSources
 from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
-from .train import dataset_from_config, model_from_checkpoint
+from .train import dataset_from_config, model_from_checkpoint, require_frames
 
 RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
 
@@ -143,9 +144,12 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir:
     """btc-eval --checkpoint: the checkpoint's model over a split, predictions to out_dir (default
     <checkpoint dir>/predictions_<split>), then evaluate_model."""
     model = model_from_checkpoint(checkpoint, device, load_config(config_path) if config_path else None)
+    out_dir = check_writable_dir(out_dir if out_dir else Path(checkpoint).parent / f"predictions_{split}")
     sources = DataSources(Path(data_root), Path(gtdb_dir), split, Path(shapes_dir) if shapes_dir else None)
-    dataset = dataset_from_config(model.config, sources, training=False)
-    out_dir = Path(out_dir) if out_dir else Path(checkpoint).parent / f"predictions_{split}"
-    result, _ = evaluate_model(model, dataset, device=device, out_dir=out_dir, classes=classes,
-                               overlap_sets=overlap_sets, progress=progress)
+    inputs = [Path(checkpoint), Path(data_root) / "training", *Path(gtdb_dir).glob(f"*_{split}.parquet")]
+    with OutputStage(out_dir, inputs=inputs):
+        dataset = dataset_from_config(model.config, sources, training=False)
+        require_frames(dataset)
+        result, _ = evaluate_model(model, dataset, device=device, out_dir=out_dir, classes=classes,
+                                   overlap_sets=overlap_sets, progress=progress)
     return result

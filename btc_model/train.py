@@ -19,9 +19,10 @@ from tqdm import tqdm
 
 from btc_prep.errors import InputError
 from btc_prep.labels import LabelConfig
+from btc_prep.runtime import OutputStage, atomic_path, check_writable_dir, write_bytes_atomic
 from btc_prep.spherical import SphericalGrid
 
-from .config import BtcDetConfig, config_from_dict, config_to_dict
+from .config import BtcDetConfig, ConfigError, config_from_dict, config_to_dict
 from .data.augment import GlobalAugConfig, SamplerConfig
 from .data.collate import collate
 from .data.dataset import BtcDataset, DataSources
@@ -40,7 +41,8 @@ def dataset_from_config(config: BtcDetConfig, sources: DataSources, training: bo
     global_aug = GlobalAugConfig(aug.flip_probability, tuple(aug.scale_range), tuple(aug.rotation_range))
     return BtcDataset(sources, tuple(data.classes), VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size)),
                       SphericalGrid.named(occ.grid), LabelConfig(delta=occ.delta), training=training,
-                      sampler=sampler, global_aug=global_aug, with_labels=occ.source == "learned", seed=config.seed)
+                      sampler=sampler, global_aug=global_aug, with_labels=occ.source == "learned", seed=config.seed,
+                      fov_only=data.fov_only)
 
 
 class EpochSampler(torch.utils.data.Sampler):
@@ -105,22 +107,58 @@ def _set_rng_state(state: dict) -> None:
 
 
 def save_checkpoint(path: Path, model: BtcDet, optimizer, scheduler, state: TrainState, config: BtcDetConfig) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save({"format": CHECKPOINT_FORMAT, "config": config_to_dict(config), "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "epoch": state.epoch, "step": state.step, "rng": _rng_state()}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({"format": CHECKPOINT_FORMAT, "config": config_to_dict(config), "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "epoch": state.epoch, "step": state.step, "rng": _rng_state()}, tmp)
+
+
+def _load_failure(err: Exception) -> str:
+    """A one-line reason from torch.load's error (torch appends paragraphs of advice to the first sentence)."""
+    text = str(err).splitlines()[0] if str(err) else ""
+    return f"{type(err).__name__}: {text.split('. ')[0].rstrip('.')}" if text else type(err).__name__
+
+
+# What train() and model_from_checkpoint read, with the types they need.
+_CHECKPOINT_KEYS = {"config": dict, "model": dict, "optimizer": dict, "scheduler": dict, "epoch": int, "step": int,
+                    "rng": dict}
+_RNG_KEYS = ("torch", "numpy", "python")
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """A checkpoint written by save_checkpoint; InputError naming the file for anything else (an empty,
+    truncated or foreign file, or one with parts missing)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    if path.stat().st_size == 0:
+        raise InputError(path, "empty file, not a checkpoint")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # unpickling arbitrary bytes raises nearly any type (OSError, OverflowError, ...)
+        raise InputError(path, f"not a readable torch checkpoint ({_load_failure(err)})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(path, f"not a btcdet checkpoint (expected format {CHECKPOINT_FORMAT})")
+    missing = [k for k in _CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise InputError(path, f"incomplete checkpoint: no {', '.join(missing)}")
+    wrong = [k for k, kind in _CHECKPOINT_KEYS.items() if not isinstance(ckpt[k], kind) or isinstance(ckpt[k], bool)]
+    if wrong:
+        raise InputError(path, f"corrupt checkpoint: wrong type for {', '.join(wrong)}")
+    if ckpt["epoch"] < 0 or ckpt["step"] < 0:
+        raise InputError(path, f"corrupt checkpoint: epoch {ckpt['epoch']}, step {ckpt['step']}")
+    if any(k not in ckpt["rng"] for k in _RNG_KEYS):
+        raise InputError(path, f"corrupt checkpoint: rng needs {', '.join(_RNG_KEYS)}")
     return ckpt
+
+
+def checkpoint_config(path: str | Path, ckpt: dict) -> BtcDetConfig:
+    """The config saved in a checkpoint; InputError naming the checkpoint if it no longer parses (e.g. a key
+    renamed since it was written)."""
+    try:
+        return config_from_dict(ckpt["config"])
+    except ConfigError as err:
+        raise InputError(path, f"the saved config does not parse: {err}") from None
 
 
 def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
@@ -128,12 +166,46 @@ def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "
     """The model of a checkpoint, built from the config saved inside it (or `config`, whose model part must
     fit the weights), in eval mode."""
     ckpt = load_checkpoint(path, map_location)
-    model = BtcDet(config or config_from_dict(ckpt["config"])).to(map_location)
+    model = BtcDet(config or checkpoint_config(path, ckpt)).to(map_location)
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as err:
         raise InputError(path, f"weights do not fit the config: {str(err).splitlines()[0]}") from None
     return model.eval()
+
+
+def require_frames(dataset: BtcDataset) -> None:
+    """InputError naming the frames table of an empty split: training on it would write untrained
+    checkpoints, and evaluating it would print an all-zero table."""
+    if len(dataset) == 0:
+        src = dataset.sources
+        raise InputError(src.gtdb_dir / f"frames_{src.split}.parquet", f"no frames in split {src.split}")
+
+
+def _cut_log(path: Path, step: int) -> None:
+    """Cut log.jsonl back to the checkpoint being resumed: a killed run logged the steps after its last
+    checkpoint, and the resumed run logs them again. A torn last line (killed mid-write) goes too."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    lines = data.splitlines()
+    kept = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record_step = json.loads(line)["step"]
+        except (ValueError, KeyError, TypeError):
+            if number == len(lines):
+                break
+            raise InputError(path, "not a training log record", line=number) from None
+        if not isinstance(record_step, int):
+            raise InputError(path, f"step {record_step!r} is not an integer", line=number)
+        if record_step <= step:
+            kept.append(line + b"\n")
+    cut = b"".join(kept)
+    if cut != data:
+        write_bytes_atomic(path, cut)
 
 
 @dataclass
@@ -160,14 +232,32 @@ def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resum
 
     With resume, training continues from out_dir/latest.pt: model, optimizer, schedule, step count and
     RNG states are restored and the data order follows from (seed, epoch), so the next step's loss equals
-    that of an uninterrupted run.
+    that of an uninterrupted run; log.jsonl is first cut back to the checkpoint's step, so it too ends up
+    as an uninterrupted run's (timings aside). Without resume, an out_dir that holds a run is refused.
     """
-    out_dir = Path(out_dir)
+    out_dir = check_writable_dir(out_dir)
     rank, world = _distributed()
+    latest, log_path = out_dir / "latest.pt", out_dir / "log.jsonl"
+    if rank != 0:
+        return _train(config, sources, out_dir, resume, device, workers, max_steps, progress, rank, world)
+    if not resume and (latest.exists() or log_path.exists()):
+        raise InputError(out_dir, "holds a training run (latest.pt, log.jsonl): continue it with --resume or "
+                                  "choose another output directory")
+    inputs = [Path(sources.data_root) / "training", Path(sources.gtdb_dir) / f"frames_{sources.split}.parquet",
+              *(Path(sources.gtdb_dir) / f"objects_{s}.parquet" for s in {sources.split, "train"}),
+              *([Path(sources.shapes_dir) / f"shapes_{s}.parquet" for s in {sources.split, "train"}]
+                if sources.shapes_dir else [])]
+    with OutputStage(out_dir, inputs=inputs, outputs=[latest, log_path]):
+        return _train(config, sources, out_dir, resume, device, workers, max_steps, progress, rank, world)
+
+
+def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bool, device: str, workers: int,
+           max_steps: int | None, progress: bool, rank: int, world: int) -> TrainResult:
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     random.seed(config.seed)
     dataset = dataset_from_config(config, sources, training=True)
+    require_frames(dataset)
     per_rank_batch = max(1, config.optim.batch_size // world)
     sampler = EpochSampler(len(dataset), config.seed, rank, world)
     # The loader gets its own generator: each new iterator draws a seed from it, and drawing from the global
@@ -180,17 +270,22 @@ def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resum
     optimizer, scheduler = build_optimizer(model, config, steps_per_epoch * config.optim.epochs)
     state = TrainState()
     latest = out_dir / "latest.pt"
+    log_path = out_dir / "log.jsonl"
     if resume:
         ckpt = load_checkpoint(latest, device)
-        if config_to_dict(config_from_dict(ckpt["config"])) != config_to_dict(config):
+        if config_to_dict(checkpoint_config(latest, ckpt)) != config_to_dict(config):
             raise InputError(latest, "the checkpoint was trained with a different config; resume needs the same one")
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
+        try:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            scheduler.load_state_dict(ckpt["scheduler"])
+            _set_rng_state(ckpt["rng"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as err:
+            raise InputError(latest, f"corrupt checkpoint: {str(err).splitlines()[0]}") from None
         state = TrainState(ckpt["epoch"], ckpt["step"])
-        _set_rng_state(ckpt["rng"])
+        if rank == 0:
+            _cut_log(log_path, state.step)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    log_path = out_dir / "log.jsonl"
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
     last: dict[str, float] = {}

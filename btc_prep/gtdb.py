@@ -6,20 +6,23 @@ non-DontCare object in objects_{split}.parquet, both sorted by frame id (then ob
 
 from __future__ import annotations
 
-import multiprocessing
+import hashlib
+import json
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from tqdm import tqdm
 
+from . import __version__
 from .errors import InputError
 from .geometry import camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical
-from .kitti import KITTI_LABEL_CLASSES, Calib, KittiLayout, Labels, difficulty, fov_mask, read_calib, \
-    read_image_set, read_label, read_velodyne
-from .parquet_io import list_column, read_table, row_list, with_metadata, write_table_atomic
+from .kitti import OBJECT_CLASSES, Calib, KittiLayout, Labels, difficulty, fov_mask, read_calib, \
+    read_image_set, read_label, read_text_lines, read_velodyne, require_object_classes
+from .parquet_io import list_column, read_table, row_list, table_metadata, with_metadata, write_table
+from .provenance import ScanRecord, check_scan_sizes, file_sha256, table_fingerprint, verify_scan
+from .runtime import OutputStage, map_frames
 
 GTDB_SCHEMA = "btcdet.gtdb/1"
 
@@ -36,15 +39,19 @@ class GtdbConfig:
     velodyne_dir: "velodyne" or "velodyne_reduced".
     """
 
-    classes: tuple[str, ...] = tuple(c for c in KITTI_LABEL_CLASSES if c != "DontCare")
+    classes: tuple[str, ...] = OBJECT_CLASSES
     mirror_classes: tuple[str, ...] = ("Car", "Cyclist")
     mirror_tolerance: float = 0.05
     velodyne_dir: str = "velodyne"
 
     def __post_init__(self):
-        unknown = [c for c in self.classes if c not in KITTI_LABEL_CLASSES or c == "DontCare"]
-        if unknown:
-            raise ValueError(f"unknown or excluded class(es) in GtdbConfig.classes: {unknown}")
+        # Named after the settings, as `btc-prep build-gtdb --classes/--mirror-classes` spells them.
+        require_object_classes(self.classes, "classes")
+        require_object_classes(self.mirror_classes, "mirror-classes")
+        if not self.classes:
+            raise InputError("classes", "no classes to keep")
+        if not 0 <= self.mirror_tolerance < 1:
+            raise InputError("mirror-tolerance", f"must be in [0, 1) m, got {self.mirror_tolerance}")
 
 
 @dataclass
@@ -74,6 +81,7 @@ class _FrameResult:
     objects: dict  # column name -> list of per-object values
     points: list[np.ndarray]
     mirrored: list[np.ndarray]
+    inputs_digest: str  # label and calib file contents: a change there must change the gtdb's fingerprint
 
 
 _OBJECT_SCALARS = ("frame_id", "object_index", "class", "truncated", "occluded", "alpha",
@@ -157,15 +165,11 @@ def _process_frame(layout: KittiLayout, frame_id: str, config: GtdbConfig) -> _F
         Tr_velo_to_cam=calib.Tr_velo_to_cam.ravel().tolist(),
         image_width=image_size[0], image_height=image_size[1],
         num_points=len(points), num_points_fov=int(fov_mask(points, calib, image_size).sum()),
+        scan_bytes=layout.velodyne(frame_id).stat().st_size, scan_sha256=file_sha256(layout.velodyne(frame_id)),
     )
-    return _FrameResult(frame, cols, own, mirrored)
-
-
-def _worker_init() -> None:
-    # One process per core already; numba's own threads inside each worker would oversubscribe.
-    import numba
-
-    numba.set_num_threads(1)
+    inputs_digest = hashlib.sha256((file_sha256(layout.label(frame_id)) + file_sha256(layout.calib(frame_id))
+                                    ).encode()).hexdigest()
+    return _FrameResult(frame, cols, own, mirrored, inputs_digest)
 
 
 def _worker(args: tuple[KittiLayout, str, GtdbConfig]) -> _FrameResult:
@@ -175,7 +179,9 @@ def _worker(args: tuple[KittiLayout, str, GtdbConfig]) -> _FrameResult:
 def _check_frames(layout: KittiLayout, split: str) -> list[str]:
     image_set = layout.image_set(split)
     ids = read_image_set(image_set)
-    lines = {fid: i for i, fid in enumerate(image_set.read_text().splitlines(), start=1)}
+    if not ids:
+        raise InputError(image_set, "lists no frames: an empty split would give empty tables")
+    lines = {fid: i for i, fid in enumerate(read_text_lines(image_set), start=1)}
     for fid in ids:
         for path in (layout.velodyne(fid), layout.label(fid), layout.calib(fid)):
             if not path.is_file():
@@ -190,7 +196,8 @@ _FRAME_SCHEMA = pa.schema([
     ("frame_id", pa.string()), ("velodyne_path", pa.string()), ("label_path", pa.string()),
     ("calib_path", pa.string()), ("P2", pa.list_(pa.float64())), ("R0_rect", pa.list_(pa.float64())),
     ("Tr_velo_to_cam", pa.list_(pa.float64())), ("image_width", pa.int32()), ("image_height", pa.int32()),
-    ("num_points", pa.int64()), ("num_points_fov", pa.int64()),
+    ("num_points", pa.int64()), ("num_points_fov", pa.int64()), ("scan_bytes", pa.int64()),
+    ("scan_sha256", pa.string()),
 ])
 _OBJECT_TYPES = {"frame_id": pa.string(), "object_index": pa.int32(), "class": pa.string(),
                  "occluded": pa.int8(), "difficulty": pa.int8(), "num_points": pa.int32(),
@@ -199,41 +206,39 @@ _OBJECT_TYPES = {"frame_id": pa.string(), "object_index": pa.int32(), "class": p
 
 def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: GtdbConfig = GtdbConfig(),
                workers: int = 1, progress: bool = False) -> GtdbSummary:
-    """Read every frame of ImageSets/{split}.txt and write frames_{split}.parquet and objects_{split}.parquet."""
+    """Read every frame of ImageSets/{split}.txt and write frames_{split}.parquet and objects_{split}.parquet.
+
+    The two tables appear together or not at all, and carry the same fingerprint of what they were made from.
+    """
     layout = KittiLayout(Path(data_root).resolve(), velodyne_dir=config.velodyne_dir)
-    ids = _check_frames(layout, split)
-    tasks = [(layout, fid, config) for fid in ids]
-    results: list[_FrameResult] = []
-    # The context manager closes the bar (ending its line) also when a frame raises.
-    with tqdm(total=len(ids), desc=f"build-gtdb {split}", unit="frame", disable=not progress) as bar:
-        if workers > 1 and len(ids) > 1:
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(workers, initializer=_worker_init) as pool:
-                for res in pool.imap(_worker, tasks, chunksize=max(1, min(16, len(ids) // (4 * workers)))):
-                    results.append(res)
-                    bar.update()
-        else:
-            for task in tasks:
-                results.append(_worker(task))
-                bar.update()
-
-    frames = pa.Table.from_pylist([r.frame for r in results], schema=_FRAME_SCHEMA)
-    columns = {name: [v for r in results for v in r.objects[name]] for name in _OBJECT_SCALARS}
-    arrays = {name: pa.array(values, type=_OBJECT_TYPES.get(name, pa.float64())) for name, values in columns.items()}
-    arrays["points"] = list_column([p for r in results for p in r.points])
-    arrays["mirrored"] = list_column([m for r in results for m in r.mirrored])
-    order = ["frame_id", "object_index", "class", "truncated", "occluded", "alpha", "bbox_left", "bbox_top",
-             "bbox_right", "bbox_bottom", "dim_h", "dim_w", "dim_l", "loc_x", "loc_y", "loc_z", "rotation_y",
-             "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw", "difficulty", "num_points",
-             "points", "num_mirrored", "mirrored"]
-    objects = pa.table({name: arrays[name] for name in order})
-
-    meta = dict(schema=GTDB_SCHEMA, split=split, data_root=str(layout.root), **_config_meta(config))
     out_dir = Path(out_dir)
     frames_path = out_dir / f"frames_{split}.parquet"
     objects_path = out_dir / f"objects_{split}.parquet"
-    write_table_atomic(with_metadata(objects, {**meta, "table": "objects"}), objects_path)
-    write_table_atomic(with_metadata(frames, {**meta, "table": "frames"}), frames_path)
+    subset = layout.root / layout.subset
+    inputs = [layout.image_set(split)] + [subset / d for d in (config.velodyne_dir, "label_2", "calib", "image_2")]
+    with OutputStage(out_dir, inputs=inputs, outputs=[frames_path, objects_path]) as stage:
+        ids = _check_frames(layout, split)
+        results = list(map_frames(_worker, [(layout, fid, config) for fid in ids], workers,
+                                  desc=f"build-gtdb {split}", progress=progress))
+
+        frames = pa.Table.from_pylist([r.frame for r in results], schema=_FRAME_SCHEMA)
+        columns = {name: [v for r in results for v in r.objects[name]] for name in _OBJECT_SCALARS}
+        arrays = {name: pa.array(values, type=_OBJECT_TYPES.get(name, pa.float64()))
+                  for name, values in columns.items()}
+        arrays["points"] = list_column([p for r in results for p in r.points])
+        arrays["mirrored"] = list_column([m for r in results for m in r.mirrored])
+        order = ["frame_id", "object_index", "class", "truncated", "occluded", "alpha", "bbox_left", "bbox_top",
+                 "bbox_right", "bbox_bottom", "dim_h", "dim_w", "dim_l", "loc_x", "loc_y", "loc_z", "rotation_y",
+                 "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw", "difficulty", "num_points",
+                 "points", "num_mirrored", "mirrored"]
+        objects = pa.table({name: arrays[name] for name in order})
+
+        config_meta = _config_meta(config)
+        fingerprint = _fingerprint(split, config_meta, results)
+        meta = dict(schema=GTDB_SCHEMA, split=split, data_root=str(layout.root), fingerprint=fingerprint,
+                    **config_meta)
+        write_table(with_metadata(objects, {**meta, "table": "objects"}), stage.file(objects_path))
+        write_table(with_metadata(frames, {**meta, "table": "frames"}), stage.file(frames_path))
 
     names = columns["class"]
     per_class_points: Counter = Counter()
@@ -245,6 +250,15 @@ def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: G
                        frames_path=frames_path, objects_path=objects_path, per_class_points=dict(per_class_points))
 
 
+def _fingerprint(split: str, config_meta: dict, results: list[_FrameResult]) -> str:
+    """What a gtdb was made from: the split, the settings, the code version and every frame's scan, label and
+    calib contents. The data root's path is left out, so a moved dataset keeps its fingerprint."""
+    doc = {"schema": GTDB_SCHEMA, "split": split, "config": config_meta, "version": __version__,
+           "frames": [[r.frame["frame_id"], r.frame["scan_bytes"], r.frame["scan_sha256"], r.inputs_digest,
+                       r.frame["image_width"], r.frame["image_height"]] for r in results]}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
 def _config_meta(config: GtdbConfig) -> dict:
     meta = asdict(config)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in meta.items()}
@@ -252,6 +266,58 @@ def _config_meta(config: GtdbConfig) -> dict:
 
 def read_objects(path: str | Path) -> pa.Table:
     return read_table(path, GTDB_SCHEMA)
+
+
+@dataclass
+class GtdbSplit:
+    """The frames and objects tables of one split, checked to come from the same build."""
+
+    frames_path: Path
+    objects_path: Path
+    frames: pa.Table
+    objects: pa.Table
+    fingerprint: str
+    data_root: str  # where the build read the scans (for messages; a moved dataset is fine)
+
+
+def _checked_meta(path: Path, table: str, split: str) -> dict:
+    meta = table_metadata(path)
+    if meta.get("schema") != GTDB_SCHEMA or meta.get("table") != table or meta.get("split") != split:
+        raise InputError(path, f"expected the gtdb {table} table of split {split!r}, found {meta.get('schema')!r} "
+                               f"table {meta.get('table')!r} of split {meta.get('split')!r}")
+    table_fingerprint(path, meta)
+    return meta
+
+
+def objects_fingerprint(path: Path, split: str) -> str:
+    """The fingerprint of an objects table of `split` (what shapes tables record they were made from)."""
+    return _checked_meta(path, "objects", split)["fingerprint"]
+
+
+def open_split(gtdb_dir: str | Path, split: str) -> GtdbSplit:
+    """Read frames_{split} and objects_{split}; refuse a pair that did not come from one build-gtdb run."""
+    gtdb_dir = Path(gtdb_dir)
+    frames_path, objects_path = gtdb_dir / f"frames_{split}.parquet", gtdb_dir / f"objects_{split}.parquet"
+    frames_meta = _checked_meta(frames_path, "frames", split)
+    if objects_fingerprint(objects_path, split) != frames_meta["fingerprint"]:
+        raise InputError(objects_path, f"comes from another build-gtdb run than {frames_path}; rebuild the split")
+    return GtdbSplit(frames_path, objects_path, read_table(frames_path, GTDB_SCHEMA),
+                     read_table(objects_path, GTDB_SCHEMA), frames_meta["fingerprint"],
+                     str(frames_meta.get("data_root")))
+
+
+def scan_records(split: GtdbSplit) -> list[ScanRecord]:
+    return [ScanRecord(f, v, b, h) for f, v, b, h in zip(*(split.frames.column(c).to_pylist() for c in (
+        "frame_id", "velodyne_path", "scan_bytes", "scan_sha256")))]
+
+
+def verify_data_root(data_root: Path, split: GtdbSplit) -> None:
+    """Every scan the frames table lists is under `data_root` with the recorded size and content (sizes first:
+    a wrong data root fails at once, before any scan is hashed)."""
+    records = scan_records(split)
+    check_scan_sizes(data_root, records, split.frames_path, split.data_root)
+    for rec in records:
+        verify_scan(data_root / rec.velodyne_path, rec, split.frames_path, split.data_root)
 
 
 def object_points(table: pa.Table, index: int) -> np.ndarray:

@@ -6,7 +6,6 @@ Frames and box conventions are written down in docs/conventions.md.
 from __future__ import annotations
 
 import math
-import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,11 +13,22 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .runtime import write_bytes_atomic
 
 # Classes that may appear in a KITTI label file (DontCare included).
 KITTI_LABEL_CLASSES = (
     "Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare",
 )
+OBJECT_CLASSES = tuple(c for c in KITTI_LABEL_CLASSES if c != "DontCare")
+
+
+def require_object_classes(classes: tuple[str, ...], where: str | Path) -> None:
+    """InputError naming `where` (the table the classes select from) for a name that is not a KITTI class."""
+    unknown = [c for c in classes if c not in OBJECT_CLASSES]
+    if unknown:
+        raise InputError(where, f"class {unknown[0]!r} is not a KITTI class ({', '.join(OBJECT_CLASSES)})")
+
+
 # Used when image_2 is absent: the most common KITTI image size (width, height).
 DEFAULT_IMAGE_SIZE = (1242, 375)
 
@@ -28,6 +38,16 @@ MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.3, 0.5)
 DIFFICULTY_NAMES = ("easy", "moderate", "hard")
 UNKNOWN_DIFFICULTY = -1
+
+
+def read_text_lines(path: Path) -> list[str]:
+    """The lines of a text input; bytes that are not UTF-8 are an InputError naming the line they are on."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8").splitlines()
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        raise InputError(path, f"not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start})", line) from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -54,7 +74,7 @@ def write_velodyne(path: str | Path, points: np.ndarray) -> None:
     points = np.ascontiguousarray(points, dtype="<f4")
     if points.ndim != 2 or points.shape[1] != 4:
         raise ValueError(f"points must be (N, 4), got {points.shape}")
-    _atomic_write_bytes(Path(path), points.tobytes())
+    write_bytes_atomic(path, points.tobytes())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -105,7 +125,7 @@ def read_calib(path: str | Path) -> Calib:
     if not path.is_file():
         raise InputError(path, "calib file not found")
     values: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_lines(path), start=1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -139,7 +159,7 @@ def write_calib(path: str | Path, calib: Calib) -> None:
     lines.append(f"R0_rect: {fmt(calib.R0_rect)}")
     lines.append(f"Tr_velo_to_cam: {fmt(calib.Tr_velo_to_cam)}")
     lines.append(f"Tr_imu_to_velo: {fmt(np.eye(4)[:3])}")
-    _atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -188,7 +208,7 @@ def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
     if not path.is_file():
         raise InputError(path, "label file not found")
     rows: list[list[str]] = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_lines(path), start=1):
         fields = line.split()
         if not fields:
             continue
@@ -206,6 +226,11 @@ def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
             raise InputError(path, "non-numeric field", lineno) from None
         if not all(math.isfinite(v) for v in nums):
             raise InputError(path, "NaN/inf field", lineno)
+        # DontCare regions carry -1 placeholders; any other object with a zero or negative size would get no
+        # points and silently vanish from training.
+        if fields[0] != "DontCare" and min(nums[7:10]) <= 0:
+            h, w, l = nums[7:10]
+            raise InputError(path, f"{fields[0]} with non-positive dimensions h {h:g}, w {w:g}, l {l:g}", lineno)
         rows.append([lineno, fields])
     if not rows:
         return Labels.empty(with_score=bool(with_score))
@@ -239,7 +264,7 @@ def format_label(labels: Labels) -> str:
 
 
 def write_label(path: str | Path, labels: Labels) -> None:
-    _atomic_write_bytes(Path(path), format_label(labels).encode())
+    write_bytes_atomic(path, format_label(labels).encode())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,7 +274,7 @@ def read_image_set(path: str | Path) -> list[str]:
     if not path.is_file():
         raise InputError(path, "ImageSets file not found")
     ids = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_lines(path), start=1):
         token = line.strip()
         if not token:
             continue
@@ -330,17 +355,3 @@ class KittiLayout:
     def image_size(self, frame_id: str) -> tuple[int, int]:
         path = self.image(frame_id)
         return png_size(path) if path.is_file() else DEFAULT_IMAGE_SIZE
-
-
-# ----------------------------------------------------------------------------------------------
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temp file in the same directory, then rename: readers never see a partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()

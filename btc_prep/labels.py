@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -20,22 +18,20 @@ import numba
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from . import __version__
 from .errors import InputError
 from .geometry import from_canonical
-from .gtdb import GTDB_SCHEMA
-from .kitti import read_velodyne
-from .parquet_io import METADATA_KEY, flat_list_column, list_column, read_table
+from .gtdb import GtdbSplit, open_split, scan_records
+from .kitti import read_velodyne, require_object_classes
+from .parquet_io import METADATA_KEY, flat_list_column, list_column, read_table, table_metadata, table_writer
+from .provenance import ScanRecord, check_scan_sizes, read_shapes, table_fingerprint, verify_scan
+from .runtime import OutputStage, map_frames
 
 from .spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, Regions, SphericalGrid,
                         _NO_OUT, _NO_VALUES, _box_voxel_op, _height_filter, _surface_band, _voxel_of, centre_tables,
                         regions_from_indices,
                         voxel_indices)
-
-SHAPES_SCHEMA = "btcdet.shapes/1"  # written by assemble-shapes (read here by its schema, docs/data_formats.md)
 
 # Flag bits of a labelled voxel, on top of the region bits OCCLUDED (1), SIGNAL_MISS (2), OCCUPIED (4).
 IN_BOX = np.uint8(8)      # voxel centre inside a GT box (faces inclusive)
@@ -334,12 +330,18 @@ class SceneTask:
 
     frame_id: str
     velodyne_path: Path
+    scan: ScanRecord           # what the gtdb recorded of the scan, checked before it is used
+    gtdb: GtdbSplit            # the tables the scan record comes from (named when the scan does not match)
     boxes: np.ndarray          # (M, 7)
     names: list[str]
     object_index: np.ndarray   # (M,) int32
     shapes: list[np.ndarray]   # M canonical (K_i, 3)
     num_own: np.ndarray        # (M,) int64
     from_shapes_table: np.ndarray  # (M,) bool: S-bar from the shapes table, else the own + mirrored fallback
+
+    def read_scan(self) -> np.ndarray:
+        verify_scan(self.velodyne_path, self.scan, self.gtdb.frames_path, self.gtdb.data_root)
+        return read_velodyne(self.velodyne_path, allow_empty=True)
 
 
 class SceneSource:
@@ -352,19 +354,20 @@ class SceneSource:
     def __init__(self, data_root: str | Path, gtdb_dir: str | Path, split: str, shapes_dir: str | Path | None = None,
                  classes: tuple[str, ...] | None = DEFAULT_CLASSES):
         self.data_root = Path(data_root)
-        gtdb_dir = Path(gtdb_dir)
-        frames_path = gtdb_dir / f"frames_{split}.parquet"
-        objects_path = gtdb_dir / f"objects_{split}.parquet"
-        frames = read_table(frames_path, GTDB_SCHEMA)
-        objects = read_table(objects_path, GTDB_SCHEMA)
-        _require_columns(frames_path, frames, ("frame_id", "velodyne_path"))
-        _require_columns(objects_path, objects, ("frame_id", "object_index", "class", "points", "mirrored",
-                                                 "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw"))
+        self.gtdb = open_split(gtdb_dir, split)
+        frames, objects = self.gtdb.frames, self.gtdb.objects
+        _require_columns(self.gtdb.objects_path, objects, ("frame_id", "object_index", "class", "points", "mirrored",
+                                                           "box_x", "box_y", "box_z", "box_l", "box_w", "box_h",
+                                                           "box_yaw"))
         self.frame_ids = frames.column("frame_id").to_pylist()
-        self.velodyne = dict(zip(self.frame_ids, frames.column("velodyne_path").to_pylist()))
+        self.scans = {rec.frame_id: rec for rec in scan_records(self.gtdb)}
+        check_scan_sizes(self.data_root, list(self.scans.values()), self.gtdb.frames_path, self.gtdb.data_root)
+        self.velodyne = {fid: rec.velodyne_path for fid, rec in self.scans.items()}
         # label / calib paths (relative to the data root) for commands that copy a split
         self.frame_files = {name: dict(zip(self.frame_ids, frames.column(f"{name}_path").to_pylist()))
                             for name in ("label", "calib") if f"{name}_path" in frames.column_names}
+        if classes is not None:
+            require_object_classes(classes, self.gtdb.objects_path)
         names = objects.column("class").to_pylist()
         keep = np.array([classes is None or n in classes for n in names], dtype=bool)
         self.classes = classes
@@ -381,12 +384,20 @@ class SceneSource:
         self._mir, self._mir_off = flat_list_column(objects, "mirrored", 4)
         self._shapes: dict[tuple[str, int], tuple[np.ndarray, int]] = {}
         self.shapes_path: Path | None = None
+        self.shapes_fingerprint: str | None = None
         if shapes_dir is not None:
             self.shapes_path = Path(shapes_dir) / f"shapes_{split}.parquet"
             self._read_shapes(self.shapes_path)
 
+    def input_paths(self) -> list[Path]:
+        """What commands reading this source must not write into: the scan folders and the tables."""
+        scan_dirs = {(self.data_root / rel).parent for rel in self.velodyne.values()}
+        tables = [self.gtdb.frames_path, self.gtdb.objects_path] + ([self.shapes_path] if self.shapes_path else [])
+        return sorted(scan_dirs) + tables
+
     def _read_shapes(self, path: Path) -> None:
-        table = read_table(path, SHAPES_SCHEMA)
+        table = read_shapes(path, self.gtdb.fingerprint, self.gtdb.objects_path)
+        self.shapes_fingerprint = table_fingerprint(path, table_metadata(path))
         _require_columns(path, table, ("frame_id", "object_index", "num_own", "points"))
         values, offsets = flat_list_column(table, "points", 3) if table.num_rows else (np.zeros((0, 3)), [0])
         lengths = pc.list_value_length(table.column("points")).to_numpy(zero_copy_only=False) \
@@ -417,7 +428,8 @@ class SceneSource:
             shapes.append(hit[0])
             num_own.append(hit[1])
             from_table.append((fid, int(self._index[r])) in self._shapes)
-        return SceneTask(frame_id=fid, velodyne_path=self.data_root / self.velodyne[fid],
+        return SceneTask(frame_id=fid, velodyne_path=self.data_root / self.velodyne[fid], scan=self.scans[fid],
+                         gtdb=self.gtdb,
                          boxes=self._boxes[rows].reshape(-1, 7), names=[self._names[r] for r in rows],
                          object_index=self._index[rows], shapes=shapes, num_own=np.asarray(num_own, dtype=np.int64),
                          from_shapes_table=np.asarray(from_table, dtype=bool))
@@ -430,7 +442,7 @@ def _require_columns(path: Path, table: pa.Table, columns: tuple[str, ...]) -> N
 
 
 def task_labels(task: SceneTask, grid: SphericalGrid, config: LabelConfig) -> OccupancyLabels:
-    points = read_velodyne(task.velodyne_path, allow_empty=True)
+    points = task.read_scan()
     return compute_labels(points, task.boxes, task.shapes, task.num_own, grid, config)
 
 
@@ -482,10 +494,6 @@ class BakeSummary:
                 f"  objects {self.objects}, without positive voxels {self.objects_without_positives}")
 
 
-def _bake_worker_init() -> None:
-    numba.set_num_threads(1)
-
-
 def _bake_worker(args: tuple[SceneTask, SphericalGrid, LabelConfig]) -> tuple[dict, int]:
     task, grid, config = args
     labels = task_labels(task, grid, config)
@@ -519,45 +527,28 @@ def bake_labels(data_root: str | Path, gtdb_dir: str | Path, split: str, out_dir
     meta = {"schema": LABELS_SCHEMA, "table": "labels", "split": split, "grid": grid.to_json(),
             "config": config.to_json(), "classes": None if classes is None else list(classes),
             "shapes": None if source.shapes_path is None else str(source.shapes_path),
-            "gtdb": str(gtdb_dir), "data_root": str(data_root), "version": __version__}
+            "gtdb": str(gtdb_dir), "data_root": str(data_root), "version": __version__,
+            "gtdb_fingerprint": source.gtdb.fingerprint, "shapes_fingerprint": source.shapes_fingerprint}
     schema = _LABELS_ARROW_SCHEMA.with_metadata({METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
     totals = dict(listed=0, positives=0, occluded=0, sm=0, objects=0, missing=0)
-    tasks = ((source.task(i), grid, config) for i in range(len(source)))
-    try:
-        with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=False, write_statistics=True) as w, \
-                tqdm(total=len(source), desc=f"bake-labels {split}", unit="frame", disable=not progress) as bar:
-            pending: list[dict] = []
-
-            def consume(result: tuple[dict, int]) -> None:
-                record, missing = result
-                pending.append(record)
-                totals["listed"] += len(record["r"])
-                totals["positives"] += record["num_positive"]
-                totals["occluded"] += record["num_occluded"]
-                totals["sm"] += record["num_signal_miss"]
-                totals["objects"] += record["num_objects"]
-                totals["missing"] += missing
-                if len(pending) == _FRAMES_PER_ROW_GROUP:
-                    w.write_table(_records_table(pending))
-                    pending.clear()
-                bar.update()
-
-            if workers > 1 and len(source) > 1:
-                ctx = multiprocessing.get_context("spawn")
-                with ctx.Pool(workers, initializer=_bake_worker_init) as pool:
-                    for result in pool.imap(_bake_worker, tasks, chunksize=4):
-                        consume(result)
-            else:
-                for t in tasks:
-                    consume(_bake_worker(t))
-            if pending or len(source) == 0:
-                w.write_table(_records_table(pending))
-        os.replace(tmp, out_path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    tasks = [(source.task(i), grid, config) for i in range(len(source))]
+    with OutputStage(out_dir, inputs=source.input_paths(), outputs=[out_path]) as stage, \
+            table_writer(stage.file(out_path), schema) as writer:
+        pending: list[dict] = []
+        for record, missing in map_frames(_bake_worker, tasks, workers, desc=f"bake-labels {split}",
+                                          progress=progress, chunksize=4):
+            pending.append(record)
+            totals["listed"] += len(record["r"])
+            totals["positives"] += record["num_positive"]
+            totals["occluded"] += record["num_occluded"]
+            totals["sm"] += record["num_signal_miss"]
+            totals["objects"] += record["num_objects"]
+            totals["missing"] += missing
+            if len(pending) == _FRAMES_PER_ROW_GROUP:
+                writer.write_table(_records_table(pending))
+                pending.clear()
+        if pending or len(source) == 0:
+            writer.write_table(_records_table(pending))
     n = max(len(source), 1)
     return BakeSummary(split=split, frames=len(source), path=out_path, listed_voxels=totals["listed"],
                        positives=totals["positives"], mean_occluded=totals["occluded"] / n,

@@ -1,9 +1,9 @@
-"""Parquet conventions shared by every table btc_prep writes: metadata, flat point lists, atomic writes."""
+"""Parquet conventions shared by every table btc_prep writes: metadata, flat point lists, fixed writer options
+with page checksums, and reads that verify them."""
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 
 from . import __version__
 from .errors import InputError
+from .runtime import atomic_path
 
 METADATA_KEY = b"btcdet"
 
@@ -22,20 +23,25 @@ def with_metadata(table: pa.Table, meta: dict) -> pa.Table:
     return table.replace_schema_metadata({METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
 
 
-def write_table_atomic(table: pa.Table, path: str | Path) -> None:
-    """Write a Parquet file under a temp name and rename it: no partial file is ever visible.
+# Fixed so the same table always gives the same bytes; page CRCs let a reader notice a corrupted data page
+# whose footer is intact (it would otherwise decode as garbage values).
+WRITE_OPTIONS = dict(compression="zstd", use_dictionary=False, write_statistics=True, write_page_checksum=True)
 
-    Statistics and dictionary choices are fixed so the same table always gives the same bytes.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=False, write_statistics=True)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+
+def write_table(table: pa.Table, path: str | Path) -> None:
+    """Write a Parquet file in place (callers stage it: `atomic_path`, `OutputStage.file`)."""
+    pq.write_table(table, path, **WRITE_OPTIONS)
+
+
+def table_writer(path: str | Path, schema: pa.Schema) -> pq.ParquetWriter:
+    """A streaming writer with the same options as write_table (one row group per write)."""
+    return pq.ParquetWriter(path, schema, **WRITE_OPTIONS)
+
+
+def write_table_atomic(table: pa.Table, path: str | Path) -> None:
+    """Write under a temp name and rename: no partial file is ever visible."""
+    with atomic_path(path) as tmp:
+        write_table(table, tmp)
 
 
 def table_metadata(path: str | Path) -> dict:
@@ -57,7 +63,15 @@ def read_table(path: str | Path, schema: str | None = None) -> pa.Table:
     meta = table_metadata(path)
     if schema is not None and meta.get("schema") != schema:
         raise InputError(path, f"schema {meta.get('schema')!r}, expected {schema!r}")
-    return pq.read_table(path)
+    return read_verified(path)
+
+
+def read_verified(path: str | Path, **kwargs) -> pa.Table:
+    """pq.read_table with page checksums verified; a damaged file is an InputError naming it."""
+    try:
+        return pq.read_table(path, page_checksum_verification=True, **kwargs)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise InputError(path, f"corrupt Parquet file ({err}); rebuild it with the stage that wrote it") from None
 
 
 def list_column(chunks: list[np.ndarray], dtype=np.float32) -> pa.Array:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .kitti import _atomic_write_bytes
+from .runtime import write_bytes_atomic
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -38,7 +38,7 @@ def encode_png(image: np.ndarray) -> bytes:
 
 def write_png(path: str | Path, image: np.ndarray) -> None:
     """Write image as a PNG file atomically (temp file + rename)."""
-    _atomic_write_bytes(Path(path), encode_png(image))
+    write_bytes_atomic(path, encode_png(image))
 
 
 def new_image(height: int, width: int, color: tuple[int, int, int] = (255, 255, 255)) -> np.ndarray:

@@ -14,18 +14,16 @@ the grid are never added.
 
 from __future__ import annotations
 
-import multiprocessing
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import numba
 import numpy as np
-from tqdm import tqdm
 
 from .geometry import from_canonical, points_in_boxes
-from .kitti import read_velodyne, write_velodyne
+from .kitti import write_velodyne
 from .labels import SceneSource, SceneTask
+from .runtime import OutputStage, map_frames
 from .spherical import OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, SphericalGrid, regions_from_indices, \
     voxel_indices
 
@@ -111,15 +109,10 @@ class RecoverSummary:
                 f"{self.out_root}\n  points added: {parts}")
 
 
-def _worker_init() -> None:
-    numba.set_num_threads(1)
-
-
-def _recover_frame(args: tuple[SceneTask, frozenset[str], SphericalGrid, Path, str]) -> tuple[dict[str, int], int]:
-    task, kinds, grid, stage, velodyne_rel = args
-    points = read_velodyne(task.velodyne_path, allow_empty=True)
-    new_points, counts = recover_scene(points, task.boxes, task.shapes, kinds, grid)
-    write_velodyne(stage / velodyne_rel, new_points)
+def _recover_frame(args: tuple[SceneTask, frozenset[str], SphericalGrid, Path]) -> tuple[dict[str, int], int]:
+    task, kinds, grid, staged_path = args
+    new_points, counts = recover_scene(task.read_scan(), task.boxes, task.shapes, kinds, grid)
+    write_velodyne(staged_path, new_points)
     return counts, len(task.boxes)
 
 
@@ -137,55 +130,37 @@ def recover_split(data_root: str | Path, gtdb_dir: str | Path, split: str, out_r
     """Write OUT/ImageSets/{split}.txt and, per frame, the recovered velodyne scan plus copies (hard links where
     possible) of label_2, calib and image_2 at the same relative paths as in the data root.
 
-    Everything is staged in OUT/.recover-{split}.tmp and moved into place only when every frame succeeded."""
+    Everything is staged and moved into place only when every frame succeeded; OUT may not be, hold or lie in
+    the data root's folders."""
     kinds = parse_mode(mode)
     data_root, out_root = Path(data_root), Path(out_root)
     source = SceneSource(data_root, gtdb_dir, split, shapes_dir, classes)
-    stage = out_root / f".recover-{split}.tmp"
-    if stage.exists():
-        shutil.rmtree(stage)
     totals = {k: 0 for k in KINDS}
     objects = 0
     rel = {fid: Path(source.velodyne[fid]) for fid in source.frame_ids}
-    tasks = ((source.task(i), kinds, grid, stage, rel[source.frame_ids[i]]) for i in range(len(source)))
-    try:
-        with tqdm(total=len(source), desc=f"recover-shapes {split}", unit="frame", disable=not progress) as bar:
-            if workers > 1 and len(source) > 1:
-                ctx = multiprocessing.get_context("spawn")
-                with ctx.Pool(workers, initializer=_worker_init) as pool:
-                    results = []
-                    for res in pool.imap(_recover_frame, tasks, chunksize=2):
-                        results.append(res)
-                        bar.update()
-            else:
-                results = []
-                for t in tasks:
-                    results.append(_recover_frame(t))
-                    bar.update()
-        for counts, n in results:
+    copies: list[Path] = []  # label_2, calib and image_2 files, relative to the data root
+    for fid in source.frame_ids:
+        for name in ("label", "calib"):
+            if name in source.frame_files:
+                copies.append(Path(source.frame_files[name][fid]))
+        if "label" in source.frame_files:
+            image = Path(source.frame_files["label"][fid]).parent.parent / "image_2" / f"{fid}.png"
+            if (data_root / image).is_file():
+                copies.append(image)
+    image_set = Path("ImageSets") / f"{split}.txt"
+    written = [image_set] + list(rel.values()) + copies
+    inputs = source.input_paths() + sorted({(data_root / c).parent for c in copies}) + [data_root / image_set]
+    outputs = sorted({(out_root / f).parent for f in written})
+    with OutputStage(out_root, inputs=inputs, outputs=outputs) as stage:
+        tasks = [(source.task(i), kinds, grid, stage.file(out_root / rel[source.frame_ids[i]]))
+                 for i in range(len(source))]
+        for counts, n in map_frames(_recover_frame, tasks, workers, desc=f"recover-shapes {split}",
+                                    progress=progress, chunksize=2):
             objects += n
             for k in KINDS:
                 totals[k] += counts[k]
-        files: list[Path] = [Path("ImageSets") / f"{split}.txt"]
-        (stage / files[0]).parent.mkdir(parents=True, exist_ok=True)
-        (stage / files[0]).write_text("".join(f"{fid}\n" for fid in source.frame_ids))
-        for fid in source.frame_ids:
-            files.append(rel[fid])
-            for name in ("label", "calib"):
-                if name in source.frame_files:
-                    r = Path(source.frame_files[name][fid])
-                    _copy(data_root / r, stage / r)
-                    files.append(r)
-            if "label" in source.frame_files:
-                image = Path(source.frame_files["label"][fid]).parent.parent / "image_2" / f"{fid}.png"
-                if (data_root / image).is_file():
-                    _copy(data_root / image, stage / image)
-                    files.append(image)
-        for f in files:
-            (out_root / f).parent.mkdir(parents=True, exist_ok=True)
-            (stage / f).replace(out_root / f)
-    finally:
-        if stage.exists():
-            shutil.rmtree(stage)
+        stage.file(out_root / image_set).write_text("".join(f"{fid}\n" for fid in source.frame_ids))
+        for r in copies:
+            _copy(data_root / r, stage.file(out_root / r))
     return RecoverSummary(split=split, mode="+".join(k for k in KINDS if k in kinds), frames=len(source),
                           objects=objects, added=totals, out_root=out_root)

@@ -27,15 +27,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from . import __version__
 from .errors import InputError
-from .gtdb import GTDB_SCHEMA
-from .kitti import _atomic_write_bytes
-from .parquet_io import flat_list_column, list_column, read_table, table_metadata, with_metadata, write_table_atomic
+from .gtdb import GTDB_SCHEMA, objects_fingerprint
+from .kitti import require_object_classes
+from .parquet_io import flat_list_column, list_column, read_table, read_verified, table_writer, with_metadata, \
+    write_table_atomic
+from .provenance import SHAPES_SCHEMA
+from .runtime import OutputStage, write_bytes_atomic
 
 FIT_MODES = ("clip", "none")
 CHAMFER_REDUCE = ("sum", "mean")
@@ -540,7 +542,6 @@ class PaperHeuristic:
 
 # ----------------------------------------------------------------------------------------------
 # Parquet in and out, resumable chunked runner
-SHAPES_SCHEMA = "btcdet.shapes/1"
 SOURCE_SPLIT = "train"
 DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
 _ABORT_ENV = "BTCDET_SHAPES_ABORT_AFTER"       # test hook: hard-exit after this many chunks (simulates a kill)
@@ -569,11 +570,8 @@ def objects_from_table(table: pa.Table, classes: tuple[str, ...] | None = None) 
 
 
 def _read_objects(path: Path, split: str) -> pa.Table:
+    objects_fingerprint(path, split)  # the right table of the right split, with provenance
     table = read_table(path, GTDB_SCHEMA)
-    meta = table_metadata(path)
-    if meta.get("table") != "objects" or meta.get("split") != split:
-        raise InputError(path, f"expected the objects table of split {split!r}, found table "
-                               f"{meta.get('table')!r} of split {meta.get('split')!r}")
     missing = {"frame_id", "object_index", "class", "box_l", "box_w", "box_h", "num_points", "points",
                "mirrored"} - set(table.column_names)
     if missing:
@@ -581,12 +579,22 @@ def _read_objects(path: Path, split: str) -> pa.Table:
     return table
 
 
-def _file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
+def resolve_classes(classes: tuple[str, ...] | None, source_path: Path, source_table: pa.Table) -> tuple[str, ...]:
+    """The classes to assemble: the given ones, each known and present among the sources, or by default those
+    of DEFAULT_CLASSES that the source table holds. A class without sources would give an empty table."""
+    present = set(source_table.column("class").to_pylist())
+    if classes is None:
+        chosen = tuple(c for c in DEFAULT_CLASSES if c in present)
+        if not chosen:
+            raise InputError(source_path, f"holds none of the default classes {', '.join(DEFAULT_CLASSES)}")
+        return chosen
+    if not classes:
+        raise InputError(source_path, "no classes given")
+    require_object_classes(classes, source_path)
+    for c in classes:
+        if c not in present:
+            raise InputError(source_path, f"holds no {c} objects (it holds {', '.join(sorted(present)) or 'none'})")
+    return tuple(classes)
 
 
 @dataclass(frozen=True)
@@ -666,94 +674,100 @@ def _prepare_work_dir(work_dir: Path, key: str, n_chunks: int) -> set[int]:
     if work_dir.exists():
         shutil.rmtree(work_dir)
     work_dir.mkdir(parents=True)
-    _atomic_write_bytes(manifest, json.dumps({"key": key, "chunks": n_chunks}, sort_keys=True).encode())
+    write_bytes_atomic(manifest, json.dumps({"key": key, "chunks": n_chunks}, sort_keys=True).encode())
     return set()
 
 
 def assemble_shapes(gtdb_dir: str | Path, out_dir: str | Path, heuristic: PaperHeuristic | object,
-                    targets: tuple[str, ...] = ("train", "val"), classes: tuple[str, ...] = DEFAULT_CLASSES,
+                    targets: tuple[str, ...] = ("train", "val"), classes: tuple[str, ...] | None = None,
                     workers: int = 1, chunk_size: int = 64, progress: bool = False,
                     stop_after_chunks: int | None = None) -> list[SplitSummary]:
     """Write out_dir/shapes_{split}.parquet for each target split; sources come from objects_train only.
 
     Resumable: chunks of `chunk_size` targets are committed to out_dir/.shapes_work/{split}/ under a key of the
     inputs and parameters; a rerun skips finished chunks, and the final table has the same bytes as an
-    uninterrupted run's. stop_after_chunks (tests) returns early after that many new chunks, leaving the work.
+    uninterrupted run's. The tables of all target splits appear together, at the end. stop_after_chunks
+    (tests) returns early after that many new chunks, leaving the work and writing no table.
+    classes: None = the default classes the gtdb holds (see resolve_classes).
     """
     global _JOB
     gtdb_dir, out_dir = Path(gtdb_dir), Path(out_dir)
     if chunk_size < 1 or workers < 1:
         raise ValueError("chunk_size and workers must be >= 1")
     train_path = gtdb_dir / f"objects_{SOURCE_SPLIT}.parquet"
-    source_table = _read_objects(train_path, SOURCE_SPLIT)
-    sources = objects_from_table(source_table, classes)
-    train_digest = _file_digest(train_path)
-    pools: dict[str, SourcePool] = {}
-    for cls in classes:
-        pools[cls] = heuristic.build_pool(cls, sources.take(np.flatnonzero(sources.cls == cls)))
-    abort_after = int(os.environ.get(_ABORT_ENV, "0")) or None
-    committed = 0
-    summaries = []
-    for split in targets:
-        path = gtdb_dir / f"objects_{split}.parquet"
-        target_set = objects_from_table(source_table if split == SOURCE_SPLIT else _read_objects(path, split),
-                                        classes)
-        n_chunks = (len(target_set) + chunk_size - 1) // chunk_size
-        params = {"schema": SHAPES_SCHEMA, "split": split, "source_split": SOURCE_SPLIT, "classes": list(classes),
-                  "chunk_size": chunk_size, **heuristic.params()}
-        key_src = {**params, "version": __version__, "objects_train": train_digest,
-                   "objects_target": train_digest if split == SOURCE_SPLIT else _file_digest(path)}
-        key = hashlib.sha256(json.dumps(key_src, sort_keys=True).encode()).hexdigest()
-        work_dir = out_dir / ".shapes_work" / split
-        done = _prepare_work_dir(work_dir, key, n_chunks)
-        todo = [i for i in range(n_chunks) if i not in done]
-        _JOB = _Job(heuristic, pools, target_set, split == SOURCE_SPLIT, work_dir, chunk_size)
-        stop = stop_after_chunks is not None and committed + len(todo) > stop_after_chunks
-        if stop:
-            todo = todo[:max(0, stop_after_chunks - committed)]
-        try:
-            with tqdm(total=n_chunks, initial=len(done), desc=f"assemble-shapes {split}", unit="chunk",
-                      disable=not progress) as bar:
-                for _ in _map_chunks(todo, workers):
-                    bar.update()
-                    committed += 1
-                    if abort_after is not None and committed >= abort_after:
-                        os._exit(75)
-        finally:
-            _JOB = None
-        if stop:
-            return summaries
-        final = out_dir / f"shapes_{split}.parquet"
-        with_sources, borrowed = _write_final(work_dir, n_chunks, final, {**params, "table": "shapes", "inputs": key})
-        shutil.rmtree(work_dir)
-        summaries.append(SplitSummary(split, final, len(target_set), n_chunks, len(done), with_sources, borrowed))
+    target_paths = {split: gtdb_dir / f"objects_{split}.parquet" for split in targets}
+    finals = {split: out_dir / f"shapes_{split}.parquet" for split in targets}
     work_root = out_dir / ".shapes_work"
+    inputs = sorted({train_path, *target_paths.values()})
+    with OutputStage(out_dir, inputs=inputs, outputs=[*finals.values(), work_root]) as stage:
+        source_table = _read_objects(train_path, SOURCE_SPLIT)
+        classes = resolve_classes(classes, train_path, source_table)
+        train_fingerprint = objects_fingerprint(train_path, SOURCE_SPLIT)
+        target_tables = {split: source_table if split == SOURCE_SPLIT else _read_objects(path, split)
+                         for split, path in target_paths.items()}
+        sources = objects_from_table(source_table, classes)
+        pools: dict[str, SourcePool] = {}
+        for cls in classes:
+            pools[cls] = heuristic.build_pool(cls, sources.take(np.flatnonzero(sources.cls == cls)))
+        abort_after = int(os.environ.get(_ABORT_ENV, "0")) or None
+        committed = 0
+        summaries = []
+        work_dirs = []
+        for split in targets:
+            target_set = objects_from_table(target_tables[split], classes)
+            n_chunks = (len(target_set) + chunk_size - 1) // chunk_size
+            params = {"schema": SHAPES_SCHEMA, "split": split, "source_split": SOURCE_SPLIT,
+                      "classes": list(classes), "chunk_size": chunk_size, **heuristic.params()}
+            fingerprints = {"gtdb_fingerprint": objects_fingerprint(target_paths[split], split),
+                            "source_fingerprint": train_fingerprint}
+            key_src = {**params, "version": __version__, **fingerprints}
+            key = hashlib.sha256(json.dumps(key_src, sort_keys=True).encode()).hexdigest()
+            work_dir = work_root / split
+            done = _prepare_work_dir(work_dir, key, n_chunks)
+            todo = [i for i in range(n_chunks) if i not in done]
+            _JOB = _Job(heuristic, pools, target_set, split == SOURCE_SPLIT, work_dir, chunk_size)
+            stop = stop_after_chunks is not None and committed + len(todo) > stop_after_chunks
+            if stop:
+                todo = todo[:max(0, stop_after_chunks - committed)]
+            try:
+                with tqdm(total=n_chunks, initial=len(done), desc=f"assemble-shapes {split}", unit="chunk",
+                          disable=not progress) as bar:
+                    for _ in _map_chunks(todo, workers):
+                        bar.update()
+                        committed += 1
+                        if abort_after is not None and committed >= abort_after:
+                            os._exit(75)
+            finally:
+                _JOB = None
+            if stop:
+                stage.discard()
+                return summaries
+            meta = {**params, "table": "shapes", "fingerprint": key, **fingerprints}
+            with_sources, borrowed = _write_final(work_dir, n_chunks, stage.file(finals[split]), meta)
+            work_dirs.append(work_dir)
+            summaries.append(SplitSummary(split, finals[split], len(target_set), n_chunks, len(done), with_sources,
+                                          borrowed))
+    for work_dir in work_dirs:
+        shutil.rmtree(work_dir)
     if work_root.is_dir() and not any(work_root.iterdir()):
         work_root.rmdir()
     return summaries
 
 
 def _write_final(work_dir: Path, n_chunks: int, path: Path, meta: dict) -> tuple[int, int]:
-    """Stream the chunk files, in order, into one Parquet file (one row group per chunk), atomically.
-
-    Streaming keeps memory at one chunk; the bytes depend only on the chunk files. Returns the number of
-    targets with a source and the number of borrowed points.
+    """Stream the chunk files, in order, into one Parquet file (one row group per chunk) at `path`, a staged
+    temp path. Streaming keeps memory at one chunk; the bytes depend only on the chunk files. Returns the
+    number of targets with a source and the number of borrowed points.
     """
     schema = with_metadata(SHAPES_ARROW_SCHEMA.empty_table(), meta).schema
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with_sources = borrowed = 0
-    try:
-        with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=False, write_statistics=True) as out:
-            for i in range(n_chunks):
-                table = pq.read_table(_chunk_path(work_dir, i), schema=SHAPES_ARROW_SCHEMA)
-                out.write_table(table.replace_schema_metadata(schema.metadata))
-                n_src = pc.list_value_length(table.column("source_frame_ids")).to_numpy(zero_copy_only=False)
-                with_sources += int((n_src > 0).sum())
-                borrowed += int(table.column("num_borrowed").to_numpy().sum())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with table_writer(path, schema) as out:
+        for i in range(n_chunks):
+            table = read_verified(_chunk_path(work_dir, i), schema=SHAPES_ARROW_SCHEMA)
+            out.write_table(table.replace_schema_metadata(schema.metadata))
+            n_src = pc.list_value_length(table.column("source_frame_ids")).to_numpy(zero_copy_only=False)
+            with_sources += int((n_src > 0).sum())
+            borrowed += int(table.column("num_borrowed").to_numpy().sum())
     return with_sources, borrowed
 
 

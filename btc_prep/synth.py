@@ -9,18 +9,19 @@ of threads or processes. The model, label definitions and timings are in docs/sy
 
 from __future__ import annotations
 
+import json
 import math
-import multiprocessing
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numba
 import numpy as np
-from tqdm import tqdm
 
+from .errors import InputError
 from .geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
-from .kitti import Calib, KittiLayout, Labels, _atomic_write_bytes, write_calib, write_label, write_velodyne
+from .kitti import Calib, KittiLayout, Labels, write_calib, write_label, write_velodyne
+from .runtime import OutputStage, map_frames
 from .synth_scene import (
     F_COS, F_DROP, F_REFL, F_SIDE_DROP, F_SIN, F_SX, F_SY, F_SZ, F_TYPE, F_X, F_Y, F_Z, PRIM_BOX,
     SceneObject, SynthConfig, sample_scene,
@@ -521,42 +522,38 @@ def _make_and_write(root: Path, config: SynthConfig, frame_index: int) -> FrameS
     return FrameStats(len(frame.points), list(frame.labels.names), [int(v) for v in frame.labels.occluded])
 
 
-def _worker_init() -> None:
-    # Processes already share the cores; threads inside each would only oversubscribe them.
-    numba.set_num_threads(1)
-
-
 def _worker_task(args: tuple[Path, SynthConfig, int]) -> FrameStats:
     return _make_and_write(*args)
+
+
+SYNTH_MARKER = "synth.json"
 
 
 def write_dataset(root: str | Path, config: SynthConfig, progress: bool = True, workers: int = 1) -> SynthSummary:
     """Generate config.frames frames into ROOT/training/{velodyne,label_2,calib} and ROOT/ImageSets.
 
-    Each file is written atomically and depends only on (config, frame index), so a re-run with the same
-    config gives identical bytes whatever `workers` is. Files of frames beyond config.frames from an
-    earlier run are left as they are (ImageSets lists only the new frames).
+    Each file depends only on (config, frame index), so a re-run with the same config gives identical bytes
+    whatever `workers` is. The frames are staged and appear together; files of frames beyond config.frames
+    from an earlier run are left as they are (ImageSets lists only the new frames). ROOT/synth.json marks the
+    folder as ours: a folder holding any other dataset is refused, so real scans are never written over.
     """
     root = Path(root)
+    if ((root / "training").exists() or (root / "ImageSets").exists()) and not (root / SYNTH_MARKER).is_file():
+        raise InputError(root, f"holds a dataset that btc-prep synth did not write (no {SYNTH_MARKER}); refusing "
+                               "to write over it, choose a new or empty --out")
     t0 = time.perf_counter()
-    tasks = [(root, config, i) for i in range(config.frames)]
-    bar = tqdm(total=config.frames, desc="synth", unit="frame", disable=not progress)
-    stats: list[FrameStats] = []
-    if workers <= 1 or config.frames <= 1:
-        for task in tasks:
-            stats.append(_worker_task(task))
-            bar.update(1)
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(workers, config.frames), initializer=_worker_init) as pool:
-            for s in pool.imap(_worker_task, tasks, chunksize=max(1, min(16, config.frames // (4 * workers)))):
-                stats.append(s)
-                bar.update(1)
-    bar.close()
-    ids = [f"{i:06d}" for i in range(config.frames)]
-    n_train = math.floor(config.frames * config.train_fraction + 0.5)
-    for split, part in (("train", ids[:n_train]), ("val", ids[n_train:])):
-        _atomic_write_bytes(root / "ImageSets" / f"{split}.txt", "".join(f"{i}\n" for i in part).encode())
+    final = KittiLayout(root)
+    with OutputStage(root) as stage:
+        tasks = [(stage.stage_dir, config, i) for i in range(config.frames)]
+        stats = list(map_frames(_worker_task, tasks, workers, desc="synth", progress=progress))
+        ids = [f"{i:06d}" for i in range(config.frames)]
+        for fid in ids:
+            for path in (final.velodyne(fid), final.label(fid), final.calib(fid)):
+                stage.file(path)  # written by the worker at this staged path already
+        n_train = math.floor(config.frames * config.train_fraction + 0.5)
+        for split, part in (("train", ids[:n_train]), ("val", ids[n_train:])):
+            stage.file(final.image_set(split)).write_text("".join(f"{i}\n" for i in part))
+        stage.file(root / SYNTH_MARKER).write_text(json.dumps(asdict(config), sort_keys=True) + "\n")
     summary = SynthSummary(root, config.frames, n_train, config.frames - n_train, sum(s.points for s in stats),
                            seconds=time.perf_counter() - t0)
     for s in stats:

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
 
 from btc_model.config import load_config
 from btc_model.demo import DEFAULT_CONFIG, DEMO_EPOCHS, DEMO_FRAMES, run_demo
-from btc_prep.errors import InputError
+from cli.errors import Command
 
 
-@click.command()
+@click.command(cls=Command)
 @click.option("--out", "out_dir", default="demo_out", show_default=True, type=click.Path(file_okay=False, path_type=Path),
               help="Everything the job writes goes here (data, tables, checkpoints, predictions).")
 @click.option("--frames", default=DEMO_FRAMES, show_default=True, type=click.IntRange(min=4),
@@ -24,12 +23,7 @@ from btc_prep.errors import InputError
               type=click.Path(dir_okay=False, path_type=Path))
 def main(out_dir: Path, frames: int, seed: int, epochs: int, config_path: Path) -> None:
     """synth -> build-gtdb -> assemble-shapes -> bake-labels -> btc-train -> evaluation, then the AP table."""
-    try:
-        result = run_demo(out_dir, frames=frames, seed=seed, epochs=epochs, config=load_config(config_path),
-                          log=click.echo)
-    except InputError as err:
-        click.echo(f"error: {err}", err=True)
-        sys.exit(1)
+    result = run_demo(out_dir, frames=frames, seed=seed, epochs=epochs, config=load_config(config_path), log=click.echo)
     click.echo(result.format(), nl=False)
 
 

@@ -5,13 +5,13 @@ Exit status: 0 success, 1 bad input (one line on stderr naming file and line), 2
 
 from __future__ import annotations
 
-import sys
-
 import click
 
 from btc_model.evaluation import CLASSES, evaluate, format_table, load_frames, write_json
+from btc_model.evaluation.kitti import missing_message
 from btc_model.evaluation.pr_plot import write_pr_png
-from btc_prep.errors import InputError
+from btc_prep.runtime import check_output_files
+from cli.errors import Command
 
 
 def _parse_classes(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str, ...]:
@@ -22,13 +22,16 @@ def _parse_classes(ctx: click.Context, param: click.Parameter, value: str) -> tu
     return names
 
 
-@click.command()
+@click.command(cls=Command)
 @click.option("--gt", "gt_dir", type=click.Path(file_okay=False), default=None,
               help="Ground-truth label_2 directory (15 fields per line).")
 @click.option("--pred", "pred_dir", type=click.Path(file_okay=False), default=None,
               help="Prediction directory: one KITTI file per frame, 16 fields (score last).")
 @click.option("--ids", "ids_file", type=click.Path(dir_okay=False), default=None,
               help="ImageSets file with the frame ids; default: every *.txt in --gt.")
+@click.option("--allow-missing", is_flag=True,
+              help="With --gt/--pred: evaluate a frame without a prediction file as a frame without detections "
+                   "(listed on stderr) instead of stopping with an error.")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
               help="Instead of --gt/--pred: run this btc-train checkpoint over a split, write its predictions "
                    "to --out-dir and evaluate them (with proposal recall and, for models with Omega, the "
@@ -50,31 +53,34 @@ def _parse_classes(ctx: click.Context, param: click.Parameter, value: str) -> tu
 @click.option("--out-json", type=click.Path(dir_okay=False), default=None, help="Write every number as JSON.")
 @click.option("--pr-png", type=click.Path(dir_okay=False), default=None, help="Write precision-recall curves (PNG).")
 @click.version_option(package_name="btcdet")
-def main(gt_dir, pred_dir, ids_file, checkpoint, config_path, data_root, gtdb_dir, shapes_dir, split, out_dir,
-         device, classes, loose, out_json, pr_png) -> None:
+def main(gt_dir, pred_dir, ids_file, allow_missing, checkpoint, config_path, data_root, gtdb_dir, shapes_dir, split,
+         out_dir, device, classes, loose, out_json, pr_png) -> None:
     """Evaluate KITTI predictions with the official devkit's protocol (R11 and R40; bbox, BEV, 3D, AOS)."""
     overlap_sets = ("strict", "loose") if loose else ("strict",)
-    try:
-        if checkpoint:
-            if gt_dir or pred_dir:
-                raise click.UsageError("use either --checkpoint or --gt/--pred")
-            if not (data_root and gtdb_dir):
-                raise click.UsageError("--checkpoint needs --data-root and --gtdb")
-            # torch is imported only here: file-based evaluation stays numpy-only.
-            from btc_model.infer import evaluate_checkpoint
+    if checkpoint:
+        if gt_dir or pred_dir:
+            raise click.UsageError("use either --checkpoint or --gt/--pred")
+        if allow_missing:
+            raise click.UsageError("--allow-missing goes with --gt/--pred, not --checkpoint")
+        if not (data_root and gtdb_dir):
+            raise click.UsageError("--checkpoint needs --data-root and --gtdb")
+        check_output_files([out_json, pr_png], inputs=[checkpoint, data_root, gtdb_dir])
+        # torch is imported only here: file-based evaluation stays numpy-only.
+        from btc_model.infer import evaluate_checkpoint
 
-            result = evaluate_checkpoint(checkpoint, data_root, gtdb_dir, split, shapes_dir=shapes_dir,
-                                         config_path=config_path, out_dir=out_dir, device=device, classes=classes,
-                                         overlap_sets=overlap_sets, progress=True)
-        else:
-            if not (gt_dir and pred_dir):
-                raise click.UsageError("give --gt and --pred (or --checkpoint)")
-            frames = load_frames(gt_dir, pred_dir, ids_file)
-            result = evaluate(frames.gt, frames.pred, classes=classes, overlap_sets=overlap_sets,
-                              frame_ids=frames.ids, missing_predictions=frames.missing_predictions)
-    except InputError as err:
-        click.echo(f"error: {err}", err=True)
-        sys.exit(1)
+        result = evaluate_checkpoint(checkpoint, data_root, gtdb_dir, split, shapes_dir=shapes_dir,
+                                     config_path=config_path, out_dir=out_dir, device=device, classes=classes,
+                                     overlap_sets=overlap_sets, progress=True)
+    else:
+        if not (gt_dir and pred_dir):
+            raise click.UsageError("give --gt and --pred (or --checkpoint)")
+        check_output_files([out_json, pr_png], inputs=[p for p in (gt_dir, pred_dir, ids_file) if p])
+        frames = load_frames(gt_dir, pred_dir, ids_file, allow_missing=allow_missing)
+        if frames.missing_predictions:
+            click.echo(f"warning: {pred_dir}: {missing_message(frames.missing_predictions, len(frames.ids))} "
+                       "(evaluated as frames without detections)", err=True)
+        result = evaluate(frames.gt, frames.pred, classes=classes, overlap_sets=overlap_sets,
+                          frame_ids=frames.ids, missing_predictions=frames.missing_predictions)
     click.echo(format_table(result), nl=False)
     if out_json:
         write_json(out_json, result)

@@ -10,12 +10,11 @@ import click
 from btc_prep.labels import DEFAULT_CLASSES, DELTA_MODES, LabelConfig, bake_labels
 from btc_prep.recover import PAPER_MODES, parse_mode, recover_split
 from btc_prep.spherical import RegionConfig, SphericalGrid
+from cli.errors import Command
+from cli.options import csv_list
 
 _R = RegionConfig()
 
-
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
 _DATA_ROOT = click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -32,7 +31,7 @@ _WORKERS = click.option("--workers", default=1, show_default=True, type=click.In
 _QUIET = click.option("--quiet", is_flag=True, help="No progress bar or summary.")
 
 
-@click.command("bake-labels")
+@click.command("bake-labels", cls=Command)
 @_DATA_ROOT
 @_GTDB
 @_SHAPES
@@ -61,7 +60,7 @@ def bake_labels_cmd(data_root, gtdb_dir, shapes_dir, split, out_dir, grid_name, 
                           ground_cut=ground_cut, surface_band=surface_band)
     config = LabelConfig(delta=delta, delta_mode=delta_mode, region=region)
     summary = bake_labels(data_root, gtdb_dir, split, out_dir, shapes_dir=shapes_dir,
-                          grid=SphericalGrid.named(grid_name), config=config, classes=_csv(classes) or None,
+                          grid=SphericalGrid.named(grid_name), config=config, classes=csv_list(classes) or None,
                           workers=workers, progress=not quiet)
     if not quiet:
         click.echo(summary.format())
@@ -75,7 +74,7 @@ def _check_mode(ctx: click.Context, param: click.Parameter, value: str) -> str:
     return value
 
 
-@click.command("recover-shapes")
+@click.command("recover-shapes", cls=Command)
 @_DATA_ROOT
 @_GTDB
 @_SHAPES
@@ -92,7 +91,7 @@ def _check_mode(ctx: click.Context, param: click.Parameter, value: str) -> str:
 def recover_shapes_cmd(data_root, gtdb_dir, shapes_dir, split, out_root, mode, classes, grid_name, workers, quiet):
     """Write a copy of a split whose scans gain S-bar points in the chosen shape-miss regions."""
     summary = recover_split(data_root, gtdb_dir, split, out_root, mode, shapes_dir=shapes_dir,
-                            classes=_csv(classes), grid=SphericalGrid.named(grid_name), workers=workers,
+                            classes=csv_list(classes), grid=SphericalGrid.named(grid_name), workers=workers,
                             progress=not quiet)
     if not quiet:
         click.echo(summary.format())

@@ -2,30 +2,19 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
 
-from btc_prep.errors import InputError
 from btc_prep.gtdb import GtdbConfig, build_gtdb
+from cli.errors import Group
+from cli.options import csv_list
 from cli.labels_cmd import bake_labels_cmd, recover_shapes_cmd
 from cli.shapes_cmd import assemble_shapes_cmd
 from cli.synth_cmd import synth
 
 
-class _Group(click.Group):
-    """Turns an InputError from any subcommand into one line on stderr and exit status 1."""
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except InputError as err:
-            click.echo(f"error: {err}", err=True)
-            sys.exit(1)
-
-
-@click.group(cls=_Group)
+@click.group(cls=Group)
 @click.version_option(package_name="btcdet")
 def main() -> None:
     """BtcDet data preparation: synth, build-gtdb, assemble-shapes, bake-labels, recover-shapes."""
@@ -49,17 +38,14 @@ def build_gtdb_cmd(data_root, split, out_dir, classes, mirror_classes, mirror_to
     """Build the ground-truth object database (Parquet) of one split."""
     defaults = GtdbConfig()
     config = GtdbConfig(
-        classes=_csv(classes) if classes else defaults.classes,
-        mirror_classes=_csv(mirror_classes),
+        classes=csv_list(classes) if classes else defaults.classes,
+        mirror_classes=csv_list(mirror_classes),
         mirror_tolerance=mirror_tolerance,
         velodyne_dir=velodyne_dir,
     )
     summary = build_gtdb(data_root, split, out_dir, config, workers=workers, progress=True)
     click.echo(summary.format())
 
-
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
 for command in (synth, assemble_shapes_cmd, bake_labels_cmd, recover_shapes_cmd):

@@ -9,11 +9,12 @@ import click
 
 from btc_prep.synth import write_dataset
 from btc_prep.synth_scene import SynthConfig
+from cli.errors import Command
 
 _DEFAULT = SynthConfig()
 
 
-@click.command("synth")
+@click.command("synth", cls=Command)
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Dataset root: writes training/{velodyne,label_2,calib} and ImageSets/{train,val}.txt.")
 @click.option("--frames", default=_DEFAULT.frames, show_default=True, type=click.IntRange(min=0))

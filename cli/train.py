@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
@@ -11,10 +10,10 @@ import torch
 from btc_model.config import load_config
 from btc_model.data.dataset import DataSources
 from btc_model.train import train
-from btc_prep.errors import InputError
+from cli.errors import Command
 
 
-@click.command()
+@click.command(cls=Command)
 @click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="TOML config file.")
 @click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--gtdb", "gtdb_dir", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -32,15 +31,11 @@ from btc_prep.errors import InputError
 @click.option("--max-steps", default=None, type=click.IntRange(min=1), help="Stop after this many optimizer steps.")
 def main(config_path, data_root, gtdb_dir, shapes_dir, split, out_dir, resume, device, workers, threads, max_steps):
     """Train BtcDet (under torchrun for several processes: DistributedDataParallel)."""
-    try:
-        if threads:
-            torch.set_num_threads(threads)
-        config = load_config(config_path)
-        result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
-                       device=device, workers=workers, max_steps=max_steps)
-    except InputError as err:
-        click.echo(f"error: {err}", err=True)
-        sys.exit(1)
+    if threads:
+        torch.set_num_threads(threads)
+    config = load_config(config_path)
+    result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
+                   device=device, workers=workers, max_steps=max_steps)
     losses = ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.last_losses.items()))
     click.echo(f"trained {result.state.step} steps ({result.state.epoch} epochs); last losses: {losses}")
     click.echo(f"checkpoint {result.checkpoint}, log {result.log}")

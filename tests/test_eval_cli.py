@@ -100,21 +100,125 @@ def test_perfect_with_enough_objects_gives_100(sample):
     assert np.all(r.ap_r11 == 100.0) and np.all(r.ap_r40 == 100.0)
 
 
-def test_missing_prediction_file_is_reported_and_counts_as_empty(sample):
+def _snapshot(root: Path) -> dict:
+    return {p.relative_to(root): p.read_bytes() if p.is_file() else None for p in sorted(root.rglob("*"))}
+
+
+def _assert_input_error(res, path) -> str:
+    """Exit 1, no traceback, nothing on stdout, and the last stderr line names `path`; returns that line."""
+    assert res.exit_code == 1, res.output
+    assert isinstance(res.exception, SystemExit) and "Traceback" not in res.output
+    assert res.stdout == ""
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {path}: "), last
+    return last
+
+
+def test_missing_prediction_file_is_an_error_naming_the_ids(sample):
+    gt_dir, pred_dir, tmp = sample
+    gone = sorted(p.stem for p in pred_dir.glob("*.txt"))[3:5]
+    for fid in gone:
+        (pred_dir / f"{fid}.txt").unlink()
+    before = _snapshot(tmp)
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(tmp / "e.json")])
+    last = _assert_input_error(res, pred_dir)
+    assert f"no prediction file for 2 of 13 frames: {gone[0]}, {gone[1]} (--allow-missing" in last
+    assert _snapshot(tmp) == before
+    with pytest.raises(InputError, match="no prediction file for 2 of 13 frames"):
+        load_frames(gt_dir, pred_dir)
+
+
+def test_allow_missing_counts_a_missing_file_as_empty_and_warns(sample):
     gt_dir, pred_dir, tmp = sample
     car_frame = max(sorted(gt_dir.glob("*.txt")), key=lambda p: read_label(p).names.count("Car")).stem
     (pred_dir / f"{car_frame}.txt").unlink()
     out_json = tmp / "e.json"
-    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(out_json)])
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(out_json),
+                                    "--allow-missing"])
     assert res.exit_code == 0, res.output
-    assert f"missing prediction files (counted as no detections): 1 [{car_frame}]" in res.output
+    assert res.stderr == (f"warning: {pred_dir}: no prediction file for 1 of 13 frames: {car_frame} "
+                          "(evaluated as frames without detections)\n")
+    assert f"missing prediction files (counted as no detections): 1 [{car_frame}]" in res.stdout
     doc = json.loads(out_json.read_text())
     assert doc["missing_predictions"] == [car_frame] and doc["n_missing_predictions"] == 1
-    full = load_frames(gt_dir, pred_dir)
+    full = load_frames(gt_dir, pred_dir, allow_missing=True)
     assert full.missing_predictions == (car_frame,) and len(full.pred[full.ids.index(car_frame)]) == 0
     # that frame's cars are false negatives now: the hard Car curve stops below recall 1
     hard = doc["classes"]["Car"]["overlap_sets"]["strict"]["results"]["bbox"]["hard"]
     assert 0 < max(hard["recall"]) < 1 and hard["n_thresholds"] < _valid_counts(gt_dir, "Car")[2]
+
+
+def test_long_missing_lists_show_20_ids_and_a_count(tmp_path):
+    gt_dir, pred_dir = tmp_path / "gt", tmp_path / "pred"
+    gt_dir.mkdir()
+    pred_dir.mkdir()
+    line = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57"
+    ids = [f"{i:06d}" for i in range(30)]
+    for fid in ids:
+        (gt_dir / f"{fid}.txt").write_text(line + "\n")
+    (pred_dir / f"{ids[0]}.txt").write_text(line + " 0.9\n")
+    listed = ", ".join(ids[1:21]) + ", ... 9 more"
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir)])
+    assert f"no prediction file for 29 of 30 frames: {listed} (" in _assert_input_error(res, pred_dir)
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--allow-missing"])
+    assert res.exit_code == 0 and f"29 of 30 frames: {listed} (evaluated" in res.stderr
+    assert f"missing prediction files (counted as no detections): 29 [{listed}]" in res.stdout
+
+
+@pytest.mark.parametrize("flags", [[], ["--allow-missing"]])
+@pytest.mark.parametrize("content", ["empty", "other ids", "gt dir"])
+def test_no_prediction_file_at_all_is_an_error_whatever_the_flags(sample, flags, content):
+    gt_dir, pred_dir, tmp = sample
+    if content == "gt dir":
+        pred_dir = tmp / "gt_copy"
+        pred_dir.mkdir()
+    for path in sorted(pred_dir.glob("*.txt")):
+        if content == "empty":
+            path.unlink()
+        else:
+            path.rename(path.with_name(f"pred_{path.name}"))
+    before = _snapshot(tmp)
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(tmp / "e.json"),
+                                    *flags])
+    n_txt = 0 if content != "other ids" else 13
+    assert (f"no prediction file for any of the 13 frames (looked for 000000.txt, ...); the directory holds "
+            f"{n_txt} *.txt files") in _assert_input_error(res, pred_dir)
+    assert _snapshot(tmp) == before
+
+
+@pytest.mark.parametrize("option", ["--out-json", "--pr-png"])
+@pytest.mark.parametrize("where", ["parent is a file", "ancestor is a file", "dangling symlink parent"])
+def test_unwritable_output_path_fails_before_evaluating(sample, option, where):
+    gt_dir, pred_dir, tmp = sample
+    blocker = tmp / "blocker"
+    if where == "dangling symlink parent":
+        blocker.symlink_to(tmp / "nowhere")
+    else:
+        blocker.write_text("a file\n")
+    target = blocker / "out" if where == "parent is a file" else blocker / "a" / "b" / "out"
+    before = _snapshot(tmp)
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), option, str(target)])
+    last = _assert_input_error(res, target)
+    assert f"cannot be created: {blocker} is not a directory" in last
+    assert _snapshot(tmp) == before
+
+
+def test_output_path_that_is_a_directory_is_refused(sample):
+    from btc_prep.runtime import check_writable_dir, check_writable_file
+
+    gt_dir, pred_dir, tmp = sample
+    (tmp / "dir.json").mkdir()
+    res = CliRunner().invoke(main, ["--gt", str(gt_dir), "--pred", str(pred_dir), "--out-json", str(tmp / "dir.json")])
+    assert res.exit_code == 2 and res.stdout == "" and str(tmp / "dir.json") in res.stderr  # click's own check
+    with pytest.raises(InputError, match="is a directory; a file path is needed"):
+        check_writable_file(tmp / "dir.json")
+    (tmp / "file").write_text("")
+    with pytest.raises(InputError, match="exists and is not a directory"):
+        check_writable_dir(tmp / "file")
+    assert check_writable_file(tmp / "new" / "deeper" / "x.json") == tmp / "new" / "deeper" / "x.json"
+    assert check_writable_dir(tmp / "new" / "deeper") == tmp / "new" / "deeper"
+    assert check_writable_file(pred_dir / "000000.txt") and check_writable_dir(pred_dir)
+    assert not (tmp / "new").exists()
 
 
 def test_repeated_spaces_and_blank_lines_are_tolerated(sample):

@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from btc_prep.geometry import from_canonical, points_in_boxes, to_canonical
-from btc_prep.gtdb import frame_objects
+from btc_prep.gtdb import frame_objects, objects_fingerprint
 from btc_prep.kitti import KittiLayout, read_velodyne
 from btc_prep.labels import (BORROWED, IN_BOX, OBSERVED, OWN, LabelConfig, SceneSource, bake_labels, compute_labels,
                              compute_labels_numpy, label_and_weight, read_labels, table_labels)
@@ -213,8 +213,10 @@ def write_shapes_table(gtdb_dir, split, out_dir, rng) -> dict:
                       "class": pa.array(rows["class"]), "num_own": pa.array(rows["num_own"], pa.int32()),
                       "num_borrowed": pa.array(rows["num_borrowed"], pa.int32()),
                       "points": list_column(rows["points"])})
-    write_table_atomic(with_metadata(table, {"schema": "btcdet.shapes/1", "split": split, "table": "shapes"}),
-                       out_dir / f"shapes_{split}.parquet")
+    made_from = objects_fingerprint(gtdb_dir / f"objects_{split}.parquet", split)
+    meta = {"schema": "btcdet.shapes/1", "split": split, "table": "shapes", "fingerprint": f"test-{split}",
+            "gtdb_fingerprint": made_from}
+    write_table_atomic(with_metadata(table, meta), out_dir / f"shapes_{split}.parquet")
     return {(f, o): (p, n) for f, o, p, n in zip(rows["frame_id"], rows["object_index"], rows["points"],
                                                   rows["num_own"])}
 

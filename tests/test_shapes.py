@@ -278,7 +278,8 @@ def write_objects(path: Path, objs: S.ObjectSet, split: str) -> None:
         "num_mirrored": pa.array(np.diff(objs.mir_offsets).astype(np.int32), pa.int32()),
         "mirrored": list_column(pts4(objs.mir_values, objs.mir_offsets)),
     })
-    write_table_atomic(with_metadata(table, {"schema": GTDB_SCHEMA, "table": "objects", "split": split}), path)
+    write_table_atomic(with_metadata(table, {"schema": GTDB_SCHEMA, "table": "objects", "split": split,
+                                                 "fingerprint": f"synthetic-{split}"}), path)
 
 
 @pytest.fixture

@@ -338,7 +338,7 @@ def test_same_seed_same_bytes_any_threads_or_workers(tmp_path):
         numba.set_num_threads(threads)
     write_dataset(tmp_path / "c", config, progress=False, workers=2)
     a = _files(tmp_path / "a")
-    assert len(a) == 3 * 3 + 2
+    assert len(a) == 3 * 3 + 2 + 1  # velodyne, label, calib per frame; two ImageSets; synth.json
     assert a == _files(tmp_path / "b") == _files(tmp_path / "c")
     write_dataset(tmp_path / "d", dataclasses.replace(config, seed=5), progress=False)
     d = _files(tmp_path / "d")
@@ -354,7 +354,7 @@ def test_cli_writes_layout_and_is_reproducible(tmp_path):
         assert result.exit_code == 0, result.output
     one = _files(tmp_path / "one")
     assert sorted(one) == sorted([
-        "ImageSets/train.txt", "ImageSets/val.txt",
+        "ImageSets/train.txt", "ImageSets/val.txt", "synth.json",
         *(f"training/{d}/00000{i}.{e}" for d, e in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt"))
           for i in range(2)),
     ])

@@ -20,10 +20,12 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from btc_prep.gtdb import GTDB_SCHEMA, lidar_boxes, object_mirrored, object_points
+from btc_prep.gtdb import GTDB_SCHEMA, GtdbSplit, lidar_boxes, object_mirrored, object_points, objects_fingerprint, \
+    open_split, verify_data_root
 from btc_prep.kitti import Calib, fov_mask, read_velodyne
 from btc_prep.labels import LabelConfig, OccupancyLabels, compute_labels
 from btc_prep.parquet_io import flat_list_column, read_table
+from btc_prep.provenance import read_shapes
 from btc_prep.spherical import Regions, SphericalGrid, SphericalVoxels, compute_regions
 from btc_prep.spherical import voxelize as spherical_voxelize
 
@@ -31,8 +33,6 @@ from .augment import (GlobalAugConfig, ObjectBank, SamplerConfig, random_flip_an
                       sample_ground_truth)
 from .scene import Scene
 from .voxelize import VoxelGrid, Voxels, voxelize
-
-SHAPES_SCHEMA = "btcdet.shapes/1"
 
 
 @dataclass(frozen=True)
@@ -100,10 +100,13 @@ class _ObjectTable:
         return out
 
 
-def _read_objects(sources: DataSources, split: str) -> _ObjectTable:
-    objects = read_table(sources.gtdb_dir / f"objects_{split}.parquet", GTDB_SCHEMA)
-    shapes_path = sources.shapes_dir / f"shapes_{split}.parquet" if sources.shapes_dir else None
-    shapes = _shape_lookup([read_table(shapes_path, SHAPES_SCHEMA)]) if shapes_path else {}
+def _read_objects(sources: DataSources, split: str, gtdb: GtdbSplit | None = None) -> _ObjectTable:
+    """The objects of a split with their shapes; the shapes table must come from this very objects table."""
+    path = Path(sources.gtdb_dir) / f"objects_{split}.parquet"
+    objects = gtdb.objects if gtdb else read_table(path, GTDB_SCHEMA)
+    fingerprint = gtdb.fingerprint if gtdb else objects_fingerprint(path, split)
+    shapes_path = Path(sources.shapes_dir) / f"shapes_{split}.parquet" if sources.shapes_dir else None
+    shapes = _shape_lookup([read_shapes(shapes_path, fingerprint, path)]) if shapes_path else {}
     return _ObjectTable(objects, shapes)
 
 
@@ -129,7 +132,8 @@ class BtcDataset(torch.utils.data.Dataset):
     def __init__(self, sources: DataSources, classes: tuple[str, ...], grid: VoxelGrid,
                  spherical_grid: SphericalGrid = SphericalGrid(), label_config: LabelConfig = LabelConfig(),
                  training: bool = False, sampler: SamplerConfig | None = SamplerConfig(),
-                 global_aug: GlobalAugConfig | None = GlobalAugConfig(), with_labels: bool = True, seed: int = 0):
+                 global_aug: GlobalAugConfig | None = GlobalAugConfig(), with_labels: bool = True, seed: int = 0,
+                 fov_only: bool = True):
         self.sources = sources
         self.classes = tuple(classes)
         self.grid = grid
@@ -140,10 +144,14 @@ class BtcDataset(torch.utils.data.Dataset):
         self.global_aug = global_aug if training else None
         self.with_labels = with_labels
         self.seed = seed
+        self.fov_only = fov_only
         self.epoch = 0
-        frames = read_table(sources.gtdb_dir / f"frames_{sources.split}.parquet", GTDB_SCHEMA)
-        self.frames = frames.to_pylist()
-        self.objects = _read_objects(sources, sources.split)
+        gtdb = open_split(sources.gtdb_dir, sources.split)
+        # Checked once here, not per read: an error raised inside a DataLoader worker reaches the user as a
+        # traceback, and every scan is read in the first epoch anyway.
+        verify_data_root(Path(sources.data_root), gtdb)
+        self.frames = gtdb.frames.to_pylist()
+        self.objects = _read_objects(sources, sources.split, gtdb)
         self._rows = self.objects.rows_of_frame()
         self.bank = build_object_bank(sources, self.classes, self.sampler) if self.sampler else None
 
@@ -162,11 +170,13 @@ class BtcDataset(torch.utils.data.Dataset):
                      np.array(f["Tr_velo_to_cam"]).reshape(3, 4))
 
     def scene(self, index: int) -> Scene:
-        """The stored frame as a Scene: FOV points and the objects of the detector's classes."""
+        """The stored frame as a Scene: its points (with fov_only, those in the camera image) and the objects
+        of the detector's classes."""
         f = self.frames[index]
         calib = self.calib(index)
         points = read_velodyne(self.sources.data_root / f["velodyne_path"])
-        points = points[fov_mask(points, calib, (f["image_width"], f["image_height"]))]
+        if self.fov_only:
+            points = points[fov_mask(points, calib, (f["image_width"], f["image_height"]))]
         rows = [i for i in self._rows.get(f["frame_id"], []) if self.objects.names[i] in self.classes]
         shapes = [self.objects.shape(i) for i in rows]
         return Scene(f["frame_id"], points, self.objects.boxes[rows], [self.objects.names[i] for i in rows],
@@ -179,8 +189,8 @@ class BtcDataset(torch.utils.data.Dataset):
         scene = self.scene(index)
         if self.sampler is not None and self.bank is not None:
             scene = sample_ground_truth(scene, self.bank, self.sampler, rng)
-            # Pasted objects come from other frames: keep only what this camera sees.
-            scene.points = scene.points[fov_mask(scene.points, calib, (f["image_width"], f["image_height"]))]
+            if self.fov_only:  # pasted objects come from other frames: keep only what this camera sees
+                scene.points = scene.points[fov_mask(scene.points, calib, (f["image_width"], f["image_height"]))]
         if self.global_aug is not None:
             scene = random_flip_and_scale(scene, self.global_aug, rng)
         spherical = spherical_voxelize(scene.points, self.spherical_grid)

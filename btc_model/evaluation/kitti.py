@@ -472,11 +472,28 @@ class Frames:
     missing_predictions: tuple[str, ...]
 
 
-def load_frames(gt_dir: str | Path, pred_dir: str | Path, ids_file: str | Path | None = None) -> Frames:
+MAX_LISTED = 20  # frame ids shown in messages and the table; the JSON has all
+
+
+def list_ids(ids: Sequence[str]) -> str:
+    """'a, b, c' for the first MAX_LISTED ids, then ', ... N more'."""
+    more = len(ids) - MAX_LISTED
+    return ", ".join(ids[:MAX_LISTED]) + (f", ... {more} more" if more > 0 else "")
+
+
+def missing_message(missing: Sequence[str], n_frames: int) -> str:
+    """'no prediction file for 2 of 13 frames: 000003, 000007'."""
+    return f"no prediction file for {len(missing)} of {n_frames} frames: {list_ids(missing)}"
+
+
+def load_frames(gt_dir: str | Path, pred_dir: str | Path, ids_file: str | Path | None = None,
+                allow_missing: bool = False) -> Frames:
     """Read GT (15 fields) and prediction (16 fields) label files.
 
-    Frames: the ids in ids_file (ImageSets format), else every *.txt in gt_dir. A missing prediction file is
-    a frame without detections and is listed in missing_predictions; a missing GT file is an error.
+    Frames: the ids in ids_file (ImageSets format), else every *.txt in gt_dir. A missing GT file is an
+    error. So is a missing prediction file, as in the devkit, unless allow_missing: then it is a frame
+    without detections, listed in missing_predictions. No prediction file at all is always an error (an
+    empty or wrong directory, not a detector that found nothing).
     """
     gt_dir, pred_dir = Path(gt_dir), Path(pred_dir)
     if not gt_dir.is_dir():
@@ -489,13 +506,16 @@ def load_frames(gt_dir: str | Path, pred_dir: str | Path, ids_file: str | Path |
         ids = sorted(p.stem for p in gt_dir.glob("*.txt"))
     if not ids:
         raise InputError(ids_file if ids_file is not None else gt_dir, "no frames to evaluate")
-    gt, pred, missing = [], [], []
-    for fid in ids:
-        gt.append(read_label(gt_dir / f"{fid}.txt", with_score=False))
-        path = pred_dir / f"{fid}.txt"
-        if path.is_file():
-            pred.append(read_label(path, with_score=True))
-        else:
-            pred.append(Labels.empty(with_score=True))
-            missing.append(fid)
-    return Frames(tuple(ids), gt, pred, tuple(missing))
+    gt = [read_label(gt_dir / f"{fid}.txt", with_score=False) for fid in ids]
+    present = [(pred_dir / f"{fid}.txt").is_file() for fid in ids]
+    if not any(present):
+        n_txt = sum(1 for _ in pred_dir.glob("*.txt"))
+        raise InputError(pred_dir, f"no prediction file for any of the {len(ids)} frames (looked for "
+                                   f"{ids[0]}.txt, ...); the directory holds {n_txt} *.txt files")
+    missing = tuple(fid for fid, ok in zip(ids, present) if not ok)
+    if missing and not allow_missing:
+        raise InputError(pred_dir, f"{missing_message(missing, len(ids))} (--allow-missing evaluates them as "
+                                   "frames without detections)")
+    pred = [read_label(pred_dir / f"{fid}.txt", with_score=True) if ok else Labels.empty(with_score=True)
+            for fid, ok in zip(ids, present)]
+    return Frames(tuple(ids), gt, pred, missing)

@@ -6,12 +6,12 @@ import json
 import math
 from pathlib import Path
 
-from btc_prep.kitti import _atomic_write_bytes
+from btc_prep.runtime import write_bytes_atomic
 
-from .kitti import (DIFFICULTIES, KINDS, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, N_SAMPLE_PTS, EvalResult)
+from .kitti import (DIFFICULTIES, KINDS, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, N_SAMPLE_PTS, EvalResult,
+                    list_ids)
 
 _ROW_LABEL = {"bbox": "bbox AP:", "bev": "bev  AP:", "3d": "3d   AP:", "aos": "aos  AP:"}
-_MAX_LISTED = 20
 
 
 def _fmt(value: float, digits: int) -> str:
@@ -22,10 +22,8 @@ def format_table(result: EvalResult) -> str:
     """Blocks 'Car AP@0.70, 0.70, 0.70:' (R11) and 'Car AP_R40@...' with bbox / bev / 3d / aos rows."""
     lines = [f"frames: {result.n_frames}"]
     if result.missing_predictions:
-        listed = ", ".join(result.missing_predictions[:_MAX_LISTED])
-        more = len(result.missing_predictions) - _MAX_LISTED
         lines.append(f"missing prediction files (counted as no detections): {len(result.missing_predictions)}"
-                     f" [{listed}{f', ... {more} more' if more > 0 else ''}]")
+                     f" [{list_ids(result.missing_predictions)}]")
     if not result.compute_aos:
         lines.append("aos: not evaluated (no detections, or a detection with alpha = -10)")
     for ci, cls in enumerate(result.classes):
@@ -108,5 +106,5 @@ def to_json_dict(result: EvalResult) -> dict:
 def write_json(path: str | Path, result: EvalResult) -> None:
     """Atomic write (temp file + rename); NaN never appears (undefined values are null)."""
     text = json.dumps(to_json_dict(result), indent=1, allow_nan=False)
-    _atomic_write_bytes(Path(path), (text + "\n").encode())
+    write_bytes_atomic(path, (text + "\n").encode())
 

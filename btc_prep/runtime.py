@@ -1,0 +1,306 @@
+"""What every stage shares when it writes: outputs kept apart from inputs and checked before the work, one
+writer per output directory, outputs committed as a set, stale temp files of killed runs removed, and the
+process pool over frames.
+
+docs/reliability.md says what a user sees when each of these refuses or recovers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import multiprocessing
+import os
+import re
+import shutil
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import TypeVar
+
+from tqdm import tqdm
+
+from .errors import InputError
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+LOCK_NAME = ".btcdet.lock"
+# Every temp file or directory we create is named `.NAME.tmpPID`, so a later run can tell whose it was.
+_TEMP_RE = re.compile(r"^\..+\.tmp(\d+)$")
+
+
+def temp_path(path: Path) -> Path:
+    """The hidden name `path` is written under before it is renamed into place."""
+    return path.with_name(f".{path.name}.tmp{os.getpid()}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temp path beside `path`; on success it replaces `path`, on any failure it is removed, so readers
+    see the old file or the new one, never a partial one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        _remove(tmp)
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+# ------------------------------------------------------------------------------------------------ apart
+def _within(inner: Path, outer: Path) -> bool:
+    return inner == outer or outer in inner.parents
+
+
+def check_apart(outputs: Iterable[str | Path], inputs: Iterable[str | Path]) -> None:
+    """Refuse an output that is an input, lies inside an input directory or holds an input.
+
+    Paths are compared after resolving symlinks, so a link to the data root counts as the data root.
+    """
+    resolved_inputs = [(Path(i), Path(i).resolve()) for i in inputs]
+    for out in outputs:
+        o = Path(out).resolve()
+        for given, i in resolved_inputs:
+            if o == i:
+                raise InputError(out, f"output is an input ({given}); choose another output path")
+            if _within(o, i):
+                raise InputError(out, f"output lies inside the input {given}; choose another output path")
+            if _within(i, o):
+                raise InputError(out, f"output would hold the input {given}; choose another output path")
+
+
+def _check_creatable(path: Path) -> None:
+    """The nearest existing ancestor of `path` must be a directory we may write into (mkdir -p does the rest)."""
+    ancestor = path.parent
+    # lexists, not exists: a dangling symlink on the way is a blocker, not something mkdir can create.
+    while not os.path.lexists(ancestor) and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(path, f"cannot be created: {ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(path, f"cannot be created: no write permission in {ancestor}")
+
+
+def check_writable_file(path: str | Path) -> Path:
+    """InputError naming `path` unless a file can be written there (an existing file may be replaced)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "is a directory; a file path is needed")
+    _check_creatable(path)
+    return path
+
+
+def check_writable_dir(path: str | Path) -> Path:
+    """InputError naming `path` unless it is, or can be created as, a directory we may write into."""
+    path = Path(path)
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise InputError(path, "no write permission in this directory")
+        return path
+    if os.path.lexists(path):
+        raise InputError(path, "exists and is not a directory")
+    _check_creatable(path)
+    return path
+
+
+def check_output_files(files: Iterable[str | Path | None], inputs: Iterable[str | Path] = ()) -> None:
+    """Before the work: each given output file is apart from the inputs and can be written."""
+    given = [Path(f) for f in files if f]
+    check_apart(given, inputs)
+    for f in given:
+        check_writable_file(f)
+
+
+# ------------------------------------------------------------------------------------------------ stage
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temps(directory: Path) -> list[Path]:
+    """Remove temp files and directories in `directory` whose writing process is dead (a kill leaves them)."""
+    removed = []
+    if not directory.is_dir():
+        return removed
+    for entry in directory.iterdir():
+        match = _TEMP_RE.match(entry.name)
+        if match and int(match.group(1)) != os.getpid() and not _pid_alive(int(match.group(1))):
+            _remove(entry)
+            removed.append(entry)
+    return removed
+
+
+class _Lock:
+    """An fcntl lock on OUT/.btcdet.lock holding the writer's pid; the kernel drops it when the process dies."""
+
+    def __init__(self, directory: Path):
+        self.path = directory / LOCK_NAME
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise InputError(self.path.parent, f"another btcdet process (pid {holder}) is writing here; wait "
+                                                   "for it to finish or choose another output directory") from None
+            # The previous holder unlinks the file when it releases; a lock on that old inode protects nothing.
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        os.close(self.fd)
+        self.fd = None
+
+
+class OutputStage:
+    """One stage's writes into an output directory, as a context manager.
+
+    On entry: the outputs are checked against the inputs (`check_apart`), the directory is created if needed
+    and locked against a second writer, and temp files left by killed runs are removed. `file(path)` gives
+    the temp path a final file is written to; on a clean exit every staged file is renamed into place, on
+    an exception none is, the temps are removed and a directory this stage created is removed again if it is
+    empty, so a failed run leaves the output directory as it found it.
+    """
+
+    def __init__(self, out_dir: str | Path, inputs: Iterable[str | Path] = (),
+                 outputs: Iterable[str | Path] | None = None):
+        self.out_dir = Path(out_dir)
+        self.inputs = list(inputs)
+        self.outputs = [self.out_dir] if outputs is None else list(outputs)
+        self._staged: list[tuple[Path, Path]] = []
+        self._created: list[Path] = []
+        self._lock = _Lock(self.out_dir)
+        self._discard = False
+        self.stale_removed: list[Path] = []
+
+    def __enter__(self) -> OutputStage:
+        check_apart(self.outputs, self.inputs)
+        self._makedirs(self.out_dir)
+        try:
+            self._lock.acquire()
+            self.stale_removed = remove_stale_temps(self.out_dir)
+        except BaseException:
+            self._rollback()
+            raise
+        return self
+
+    @property
+    def stage_dir(self) -> Path:
+        return self.out_dir / f".btcdet-stage.tmp{os.getpid()}"
+
+    def file(self, final: str | Path) -> Path:
+        """Register `final` (inside the output directory) and return the temp path to write it to."""
+        final = Path(final)
+        rel = final.resolve().relative_to(self.out_dir.resolve())
+        tmp = self.stage_dir / rel
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        self._staged.append((tmp, final))
+        return tmp
+
+    def discard(self) -> None:
+        """Leave without committing (a run stopped on purpose before its end)."""
+        self._discard = True
+
+    def _makedirs(self, directory: Path) -> None:
+        missing = []
+        d = directory
+        while not d.exists():
+            missing.append(d)
+            d = d.parent
+        if d.exists() and not d.is_dir():
+            raise InputError(directory, f"cannot create the output directory: {d} is a file")
+        for m in reversed(missing):
+            m.mkdir()
+            self._created.append(m)
+
+    def _commit(self) -> None:
+        for tmp, final in self._staged:
+            self._makedirs(final.parent)
+            os.replace(tmp, final)
+
+    def _rollback(self) -> None:
+        _remove(self.stage_dir)
+        self._lock.release()
+        for d in reversed(self._created):
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only when empty: anything else in it is not ours to remove
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None and not self._discard:
+            try:
+                self._commit()
+            except BaseException:
+                self._rollback()
+                raise
+            _remove(self.stage_dir)
+            self._lock.release()
+        else:
+            self._rollback()
+
+
+# ------------------------------------------------------------------------------------------------ pool
+def _init_worker() -> None:
+    # One process per core already; numba's own threads inside each worker would oversubscribe.
+    import numba
+
+    numba.set_num_threads(1)
+
+
+def map_frames(fn: Callable[[T], R], tasks: Sequence[T] | Iterable[T], workers: int = 1, desc: str = "",
+               progress: bool = False, total: int | None = None, chunksize: int | None = None) -> Iterator[R]:
+    """Yield fn(task) in task order, in `workers` spawned processes (numba at one thread each) or in this one.
+
+    Spawn, not fork: the parent may hold torch or numba threads that a fork would copy mid-state. An
+    InputError raised in a worker reaches the caller as itself (it pickles by its parts).
+    """
+    if total is None and hasattr(tasks, "__len__"):
+        total = len(tasks)  # type: ignore[arg-type]
+    with tqdm(total=total, desc=desc, unit="frame", disable=not progress) as bar:
+        if workers > 1 and (total is None or total > 1):
+            ctx = multiprocessing.get_context("spawn")
+            size = max(1, min(16, (total or 64) // (4 * workers))) if chunksize is None else chunksize
+            with ctx.Pool(workers if total is None else min(workers, total), initializer=_init_worker) as pool:
+                for result in pool.imap(fn, tasks, chunksize=size):
+                    bar.update()
+                    yield result
+        else:
+            for task in tasks:
+                result = fn(task)
+                bar.update()
+                yield result
+

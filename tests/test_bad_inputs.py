@@ -1,0 +1,714 @@
+"""The bad-input catalogue (docs/reliability.md): every command, given a bad, mismatched or dangerous input,
+exits 1 with one line `error: PATH[:LINE]: reason` naming the file, prints no traceback and leaves its
+output directory as it was (or absent) and its inputs untouched.
+
+Each case builds its inputs from the real KITTI sample (a private copy where it damages them) and returns
+the command to run, the path (and line) the error must name, and the directories that must not change.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from btc_model.config import load_config
+from btc_model.detector import BtcDet
+from btc_model.train import TrainState, build_optimizer, save_checkpoint
+from btc_prep.gtdb import GtdbConfig, build_gtdb
+from btc_prep.parquet_io import read_table, with_metadata, write_table_atomic
+from btc_prep.runtime import OutputStage
+from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
+from cli.eval import main as eval_cli
+from cli.prep import main as prep_cli
+from cli.train import main as train_cli
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "configs" / "synth_tiny.toml"
+
+
+@dataclass
+class Env:
+    """Inputs every case starts from, built once: never modified by a case (cases copy what they damage)."""
+
+    data: Path
+    gtdb: Path
+    shapes: Path
+    other_gtdb: Path  # the same frames built with other settings: another fingerprint
+    checkpoint: Path
+    root: Path
+
+
+@pytest.fixture(scope="module")
+def env(kitti_root, tmp_path_factory) -> Env:
+    root = tmp_path_factory.mktemp("catalogue")
+    data = root / "data"
+    shutil.copytree(kitti_root, data)
+    gtdb, other = root / "gtdb", root / "other_gtdb"
+    for split in ("train", "val"):
+        build_gtdb(data, split, gtdb)
+        build_gtdb(data, split, other, GtdbConfig(mirror_tolerance=0.1))
+    assemble_shapes(gtdb, root / "shapes", PaperHeuristic(ShapeConfig(topk=20)), classes=("Car",))
+    config = load_config(TINY)
+    model = BtcDet(config)
+    optimizer, scheduler = build_optimizer(model, config, 1)
+    save_checkpoint(root / "ckpt" / "latest.pt", model, optimizer, scheduler, TrainState(), config)
+    return Env(data, gtdb, root / "shapes", other, root / "ckpt" / "latest.pt", root)
+
+
+@dataclass
+class Case:
+    cli: Callable
+    args: list[str]
+    names: Path  # the file the error line must name
+    line: int | None = None
+    watch: list[Path] = field(default_factory=list)  # must be byte-identical afterwards (or stay absent)
+    code: int = 1
+    hold_lock: Path | None = None  # a directory another writer holds
+
+
+CASES: dict[str, Callable[[Env, Path], Case]] = {}
+
+
+def case(fn: Callable[[Env, Path], Case]) -> Callable[[Env, Path], Case]:
+    CASES[fn.__name__] = fn
+    return fn
+
+
+def _copy_data(env: Env, tmp: Path) -> Path:
+    data = tmp / "data"
+    shutil.copytree(env.data, data)
+    return data
+
+
+def _gtdb(data: Path, out: Path, split: str = "train") -> list[str]:
+    return ["build-gtdb", "--data-root", str(data), "--split", split, "--out", str(out)]
+
+
+def _label_case(env: Env, tmp: Path, line_no: int, make_line: Callable[[str], str]) -> Case:
+    """build-gtdb where line `line_no` of frame 000000's label file is replaced by make_line(old line)."""
+    data = _copy_data(env, tmp)
+    path = data / "training" / "label_2" / "000000.txt"
+    lines = path.read_text().splitlines()
+    lines[line_no - 1] = make_line(lines[line_no - 1])
+    path.write_text("\n".join(lines) + "\n")
+    out = tmp / "out"
+    return Case(prep_cli, _gtdb(data, out), path, line_no, [out, data])
+
+
+def _set_field(index: int, value: str) -> Callable[[str], str]:
+    def edit(line: str) -> str:
+        fields = line.split()
+        fields[index] = value
+        return " ".join(fields)
+    return edit
+
+
+# ---------------------------------------------------------------------------------------- label_2 files
+@case
+def label_zero_dimension(env, tmp):
+    return _label_case(env, tmp, 1, _set_field(9, "0.00"))  # w of a Pedestrian/Car line
+
+
+@case
+def label_negative_dimension(env, tmp):
+    return _label_case(env, tmp, 1, _set_field(10, "-1.5"))
+
+
+@case
+def label_too_few_fields(env, tmp):
+    return _label_case(env, tmp, 1, lambda line: " ".join(line.split()[:14]))
+
+
+@case
+def label_non_numeric(env, tmp):
+    return _label_case(env, tmp, 1, _set_field(3, "abc"))
+
+
+@case
+def label_unknown_class(env, tmp):
+    return _label_case(env, tmp, 1, _set_field(0, "Bus"))
+
+
+@case
+def label_nan(env, tmp):
+    return _label_case(env, tmp, 1, _set_field(11, "nan"))
+
+
+@case
+def label_not_utf8(env, tmp):
+    data = _copy_data(env, tmp)
+    path = data / "training" / "label_2" / "000003.txt"
+    path.write_bytes(path.read_bytes() + b"Car 0.00 0 1.9 \xff\xfe\n")
+    line = path.read_bytes().count(b"\n")
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data])
+
+
+# ------------------------------------------------------------------------------------------ calib files
+def _calib_case(env: Env, tmp: Path, edit: Callable[[list[str]], list[str]], line: int | None) -> Case:
+    data = _copy_data(env, tmp)
+    path = data / "training" / "calib" / "000003.txt"
+    path.write_text("\n".join(edit(path.read_text().splitlines())) + "\n")
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data])
+
+
+def _calib_line(lines: list[str], key: str) -> int:
+    return next(i for i, line in enumerate(lines) if line.startswith(key + ":"))
+
+
+@case
+def calib_missing_key(env, tmp):
+    return _calib_case(env, tmp, lambda lines: [ln for ln in lines if not ln.startswith("P2:")], None)
+
+
+@case
+def calib_non_numeric(env, tmp):
+    lines = (env.data / "training" / "calib" / "000003.txt").read_text().splitlines()
+    i = _calib_line(lines, "R0_rect")
+
+    def edit(ls):
+        ls[i] = "R0_rect: 1 0 0 0 x 0 0 0 1"
+        return ls
+    return _calib_case(env, tmp, edit, i + 1)
+
+
+@case
+def calib_wrong_count(env, tmp):
+    lines = (env.data / "training" / "calib" / "000003.txt").read_text().splitlines()
+    i = _calib_line(lines, "Tr_velo_to_cam")
+
+    def edit(ls):
+        ls[i] = " ".join(ls[i].split()[:-1])
+        return ls
+    return _calib_case(env, tmp, edit, i + 1)
+
+
+@case
+def calib_not_utf8(env, tmp):
+    data = _copy_data(env, tmp)
+    path = data / "training" / "calib" / "000003.txt"
+    path.write_bytes(b"\xc3\x28" + path.read_bytes())
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, 1, [tmp / "out", data])
+
+
+# ------------------------------------------------------------------------------------------- velodyne
+def _scan_case(env: Env, tmp: Path, damage: Callable[[bytes], bytes]) -> Case:
+    data = _copy_data(env, tmp)
+    path = data / "training" / "velodyne" / "000007.bin"
+    path.write_bytes(damage(path.read_bytes()))
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, None, [tmp / "out", data])
+
+
+@case
+def scan_truncated(env, tmp):
+    return _scan_case(env, tmp, lambda b: b[:-7])
+
+
+@case
+def scan_empty(env, tmp):
+    return _scan_case(env, tmp, lambda b: b"")
+
+
+@case
+def scan_nan(env, tmp):
+    return _scan_case(env, tmp, lambda b: np.full(8, np.nan, "<f4").tobytes() + b[32:])
+
+
+# ----------------------------------------------------------------------------------- ImageSets, images
+def _image_set_case(env: Env, tmp: Path, text: bytes, line: int | None, remove: str | None = None) -> Case:
+    data = _copy_data(env, tmp)
+    path = data / "ImageSets" / "train.txt"
+    path.write_bytes(text)
+    if remove:
+        (data / "training" / "velodyne" / f"{remove}.bin").unlink()
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data])
+
+
+@case
+def image_set_missing_scan(env, tmp):
+    return _image_set_case(env, tmp, b"000000\n000003\n", 2, remove="000003")
+
+
+@case
+def image_set_duplicate(env, tmp):
+    return _image_set_case(env, tmp, b"000000\n000003\n000000\n", 3)
+
+
+@case
+def image_set_not_a_number(env, tmp):
+    return _image_set_case(env, tmp, b"000000\nframe7\n", 2)
+
+
+@case
+def image_set_not_utf8(env, tmp):
+    return _image_set_case(env, tmp, b"000000\n\x80\x81\n", 2)
+
+
+@case
+def image_set_empty(env, tmp):
+    return _image_set_case(env, tmp, b"\n", None)
+
+
+@case
+def image_set_absent(env, tmp):
+    out = tmp / "out"
+    return Case(prep_cli, _gtdb(env.data, out, "test"), env.data / "ImageSets" / "test.txt", None, [out, env.data])
+
+
+@case
+def image_not_png(env, tmp):
+    data = _copy_data(env, tmp)
+    path = data / "training" / "image_2" / "000000.png"
+    path.write_bytes(b"GIF89a not a png at all")
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, None, [tmp / "out", data])
+
+
+# ----------------------------------------------------------------------------------- output locations
+@case
+def gtdb_out_under_a_file(env, tmp):
+    blocker = tmp / "file"
+    blocker.write_text("x")
+    out = blocker / "gtdb"
+    return Case(prep_cli, _gtdb(env.data, out), out, None, [tmp, env.data])
+
+
+@case
+def gtdb_out_inside_scans(env, tmp):
+    data = _copy_data(env, tmp)
+    out = data / "training" / "velodyne" / "gtdb"
+    return Case(prep_cli, _gtdb(data, out), out / "frames_train.parquet", None, [data])
+
+
+@case
+def gtdb_second_writer(env, tmp):
+    out = tmp / "out"
+    out.mkdir()
+    return Case(prep_cli, _gtdb(env.data, out), out, None, [out, env.data], hold_lock=out)
+
+
+@case
+def gtdb_unknown_class(env, tmp):
+    out = tmp / "out"
+    return Case(prep_cli, _gtdb(env.data, out) + ["--classes", "Car,Bus"], Path("classes"), None, [out])
+
+
+@case
+def gtdb_mirror_tolerance_out_of_range(env, tmp):
+    out = tmp / "out"
+    return Case(prep_cli, _gtdb(env.data, out) + ["--mirror-tolerance", "2"], Path("mirror-tolerance"), None, [out])
+
+
+@case
+def synth_over_real_data(env, tmp):
+    data = _copy_data(env, tmp)
+    return Case(prep_cli, ["synth", "--out", str(data), "--frames", "2", "--quiet"], data, None, [data])
+
+
+@case
+def synth_out_under_a_file(env, tmp):
+    blocker = tmp / "file"
+    blocker.write_text("x")
+    return Case(prep_cli, ["synth", "--out", str(blocker / "d"), "--frames", "2", "--quiet"], blocker / "d", None,
+                [tmp])
+
+
+# ------------------------------------------------------------------------------------- assemble-shapes
+def _shapes_args(gtdb: Path, out: Path, *extra: str) -> list[str]:
+    return ["assemble-shapes", "--gtdb", str(gtdb), "--out", str(out), "--topk", "20", "--quiet", *extra]
+
+
+def _gtdb_copy(env: Env, tmp: Path) -> Path:
+    gtdb = tmp / "gtdb"
+    shutil.copytree(env.gtdb, gtdb)
+    return gtdb
+
+
+@case
+def shapes_unknown_class(env, tmp):
+    out = tmp / "shapes"
+    return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Bus"), env.gtdb / "objects_train.parquet",
+                None, [out, env.gtdb])
+
+
+@case
+def shapes_class_absent_from_gtdb(env, tmp):
+    out = tmp / "shapes"
+    shutil.copytree(env.shapes, out)  # an earlier table must survive
+    return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Tram"), env.gtdb / "objects_train.parquet",
+                None, [out, env.gtdb])
+
+
+@case
+def shapes_missing_objects_table(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    (gtdb / "objects_train.parquet").unlink()
+    return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
+                [tmp / "shapes", gtdb])
+
+
+def _damage_parquet(path: Path, damage: Callable[[bytearray], bytearray]) -> None:
+    path.write_bytes(bytes(damage(bytearray(path.read_bytes()))))
+
+
+def _flip_data_page(data: bytearray) -> bytearray:
+    # The middle of the file is column data: the footer (schema, metadata) stays readable.
+    for i in range(len(data) // 3, len(data) // 3 + 64):
+        data[i] ^= 0x5A
+    return data
+
+
+@case
+def shapes_corrupt_data_page(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    _damage_parquet(gtdb / "objects_train.parquet", _flip_data_page)
+    return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
+                [tmp / "shapes", gtdb])
+
+
+@case
+def shapes_truncated_table(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    _damage_parquet(gtdb / "objects_val.parquet", lambda d: d[: len(d) // 2])
+    return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_val.parquet", None,
+                [tmp / "shapes", gtdb])
+
+
+@case
+def shapes_table_of_other_split(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    shutil.copy(gtdb / "objects_val.parquet", gtdb / "objects_train.parquet")
+    return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
+                [tmp / "shapes", gtdb])
+
+
+@case
+def shapes_text_file_as_table(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    (gtdb / "objects_train.parquet").write_text("frame_id,class\n000000,Car\n")
+    return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
+                [tmp / "shapes", gtdb])
+
+
+@case
+def shapes_second_writer(env, tmp):
+    out = tmp / "shapes"
+    shutil.copytree(env.shapes, out)
+    return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Car"), out, None, [out], hold_lock=out)
+
+
+# ----------------------------------------------------------------------------------------- bake-labels
+def _bake_args(data: Path, gtdb: Path, out: Path, *extra: str, split: str = "val") -> list[str]:
+    return ["bake-labels", "--data-root", str(data), "--gtdb", str(gtdb), "--split", split, "--out", str(out),
+            "--quiet", *extra]
+
+
+@case
+def bake_scan_changed_since_gtdb(env, tmp):
+    data = _copy_data(env, tmp)
+    scan = data / "training" / "velodyne" / "000001.bin"
+    points = np.fromfile(scan, "<f4")
+    points[0] += 0.25  # same size, other content
+    points.tofile(scan)
+    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels", data])
+
+
+@case
+def bake_scan_of_other_size(env, tmp):
+    data = _copy_data(env, tmp)
+    scan = data / "training" / "velodyne" / "000001.bin"
+    scan.write_bytes(scan.read_bytes()[:-16])
+    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels", data])
+
+
+@case
+def bake_wrong_data_root(env, tmp):
+    data = tmp / "elsewhere"
+    (data / "training" / "velodyne").mkdir(parents=True)
+    scan = data / "training" / "velodyne" / "000001.bin"
+    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels"])
+
+
+@case
+def bake_shapes_from_other_gtdb(env, tmp):
+    return Case(prep_cli, _bake_args(env.data, env.other_gtdb, tmp / "labels", "--shapes", str(env.shapes)),
+                env.shapes / "shapes_val.parquet", None, [tmp / "labels", env.shapes])
+
+
+@case
+def bake_frames_and_objects_from_two_builds(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    shutil.copy(env.other_gtdb / "objects_val.parquet", gtdb / "objects_val.parquet")
+    return Case(prep_cli, _bake_args(env.data, gtdb, tmp / "labels"), gtdb / "objects_val.parquet", None,
+                [tmp / "labels", gtdb])
+
+
+@case
+def bake_gtdb_without_fingerprint(env, tmp):
+    gtdb = _gtdb_copy(env, tmp)
+    for name in ("frames_val.parquet", "objects_val.parquet"):
+        table = read_table(gtdb / name)
+        meta = json.loads(table.schema.metadata[b"btcdet"])
+        del meta["fingerprint"]
+        write_table_atomic(with_metadata(table, meta), gtdb / name)
+    return Case(prep_cli, _bake_args(env.data, gtdb, tmp / "labels"), gtdb / "frames_val.parquet", None,
+                [tmp / "labels", gtdb])
+
+
+@case
+def bake_out_inside_scans(env, tmp):
+    data = _copy_data(env, tmp)
+    out = data / "training" / "velodyne"
+    return Case(prep_cli, _bake_args(data, env.gtdb, out), out / "labels_val.parquet", None, [data])
+
+
+@case
+def bake_classes_unknown(env, tmp):
+    return Case(prep_cli, _bake_args(env.data, env.gtdb, tmp / "labels", "--classes", "Bus"),
+                env.gtdb / "objects_val.parquet", None, [tmp / "labels"])
+
+
+# -------------------------------------------------------------------------------------- recover-shapes
+@case
+def recover_out_is_data_root(env, tmp):
+    data = _copy_data(env, tmp)
+    args = ["recover-shapes", "--data-root", str(data), "--gtdb", str(env.gtdb), "--split", "val", "--out", str(data),
+            "--mode", "eo", "--quiet"]
+    return Case(prep_cli, args, data / "ImageSets", None, [data])
+
+
+@case
+def recover_scan_changed_since_gtdb(env, tmp):
+    data = _copy_data(env, tmp)
+    scan = data / "training" / "velodyne" / "000008.bin"
+    scan.write_bytes(scan.read_bytes()[16:] + scan.read_bytes()[:16])
+    out = tmp / "recovered"
+    args = ["recover-shapes", "--data-root", str(data), "--gtdb", str(env.gtdb), "--split", "val", "--out", str(out),
+            "--mode", "eo", "--quiet"]
+    return Case(prep_cli, args, scan, None, [data, out])
+
+
+# -------------------------------------------------------------------------------------------- btc-train
+def _train_args(env: Env, config: Path, out: Path, *extra: str, data: Path | None = None) -> list[str]:
+    return ["--config", str(config), "--data-root", str(data or env.data), "--gtdb", str(env.gtdb), "--out",
+            str(out), "--max-steps", "1", *extra]
+
+
+def _config(tmp: Path, text: str) -> Path:
+    path = tmp / "bad.toml"
+    path.write_text(TINY.read_text() + text)
+    return path
+
+
+@case
+def train_negative_lr(env, tmp):
+    path = tmp / "bad.toml"
+    path.write_text(TINY.read_text().replace("[optim]\n", "[optim]\nlr = -1.0\n", 1))
+    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"])
+
+
+@case
+def train_config_key_no_code_reads(env, tmp):
+    path = _config(tmp, "\n[extra]\nmax_voxels_train = 16000\n")
+    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"])
+
+
+@case
+def train_config_not_toml(env, tmp):
+    path = _config(tmp, "\nthis is = = not toml\n")
+    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"])
+
+
+@case
+def train_resume_random_bytes(env, tmp):
+    out = tmp / "run"
+    out.mkdir()
+    (out / "latest.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    return Case(train_cli, _train_args(env, TINY, out, "--resume"), out / "latest.pt", None, [out])
+
+
+@case
+def train_resume_truncated_checkpoint(env, tmp):
+    out = tmp / "run"
+    out.mkdir()
+    (out / "latest.pt").write_bytes(env.checkpoint.read_bytes()[:5000])
+    return Case(train_cli, _train_args(env, TINY, out, "--resume"), out / "latest.pt", None, [out])
+
+
+@case
+def train_fresh_run_over_a_run(env, tmp):
+    out = tmp / "run"
+    out.mkdir()
+    shutil.copy(env.checkpoint, out / "latest.pt")
+    (out / "log.jsonl").write_text('{"step": 1}\n')
+    return Case(train_cli, _train_args(env, TINY, out), out, None, [out])
+
+
+@case
+def train_scan_changed_since_gtdb(env, tmp):
+    data = _copy_data(env, tmp)
+    scan = data / "training" / "velodyne" / "000009.bin"
+    points = np.fromfile(scan, "<f4")
+    points[-1] = 7.0
+    points.tofile(scan)
+    return Case(train_cli, _train_args(env, TINY, tmp / "run", data=data), scan, None, [tmp / "run", data])
+
+
+@case
+def train_shapes_from_other_gtdb(env, tmp):
+    args = _train_args(env, TINY, tmp / "run") + ["--shapes", str(env.shapes)]
+    args[args.index("--gtdb") + 1] = str(env.other_gtdb)
+    return Case(train_cli, args, env.shapes / "shapes_train.parquet", None, [tmp / "run"])
+
+
+@case
+def train_out_inside_data(env, tmp):
+    data = _copy_data(env, tmp)
+    out = data / "training" / "runs"
+    return Case(train_cli, _train_args(env, TINY, out, data=data), out / "latest.pt", None, [data])
+
+
+# --------------------------------------------------------------------------------------------- btc-eval
+def _eval_args(gt: Path, pred: Path, *extra: str) -> list[str]:
+    return ["--gt", str(gt), "--pred", str(pred), "--ids", str(gt.parent.parent / "ImageSets" / "val.txt"), *extra]
+
+
+def _predictions(env: Env, tmp: Path, skip: int = 0) -> Path:
+    """Ground truth copied as 16-field predictions, for the val frames except the first `skip`."""
+    pred = tmp / "pred"
+    pred.mkdir()
+    ids = (env.data / "ImageSets" / "val.txt").read_text().split()
+    for fid in ids[skip:]:
+        lines = [ln for ln in (env.data / "training" / "label_2" / f"{fid}.txt").read_text().splitlines()
+                 if ln.strip() and not ln.startswith("DontCare")]
+        (pred / f"{fid}.txt").write_text("".join(f"{ln} 0.9\n" for ln in lines))
+    return pred
+
+
+@case
+def eval_empty_pred_dir(env, tmp):
+    pred = tmp / "pred"
+    pred.mkdir()
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), pred, None, [pred])
+
+
+@case
+def eval_some_predictions_missing(env, tmp):
+    pred = _predictions(env, tmp, skip=2)
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), pred, None, [pred])
+
+
+@case
+def eval_prediction_without_score(env, tmp):
+    pred = _predictions(env, tmp)
+    path = sorted(pred.iterdir())[0]
+    lines = path.read_text().splitlines()
+    lines[0] = " ".join(lines[0].split()[:15])
+    path.write_text("\n".join(lines) + "\n")
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), path, 1, [pred])
+
+
+@case
+def eval_gt_malformed(env, tmp):
+    data = _copy_data(env, tmp)
+    gt = data / "training" / "label_2"
+    fid = (data / "ImageSets" / "val.txt").read_text().split()[0]
+    (gt / f"{fid}.txt").write_text("Car 0.00 0 1.0 1 2 3\n")
+    pred = _predictions(env, tmp)
+    return Case(eval_cli, _eval_args(gt, pred), gt / f"{fid}.txt", 1, [pred, data])
+
+
+@case
+def eval_json_under_a_file(env, tmp):
+    pred = _predictions(env, tmp)
+    blocker = tmp / "file"
+    blocker.write_text("x")
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred, "--out-json", str(blocker / "r.json")),
+                blocker / "r.json", None, [tmp])
+
+
+@case
+def eval_json_into_gt_dir(env, tmp):
+    data = _copy_data(env, tmp)
+    gt = data / "training" / "label_2"
+    pred = _predictions(env, tmp)
+    return Case(eval_cli, _eval_args(gt, pred, "--out-json", str(gt / "r.json")), gt / "r.json", None, [data, pred])
+
+
+@case
+def eval_checkpoint_not_torch(env, tmp):
+    ckpt = tmp / "model.pt"
+    ckpt.write_text("not a checkpoint\n")
+    args = ["--checkpoint", str(ckpt), "--data-root", str(env.data), "--gtdb", str(env.gtdb), "--out-dir",
+            str(tmp / "pred")]
+    return Case(eval_cli, args, ckpt, None, [tmp / "pred"])
+
+
+@case
+def eval_checkpoint_truncated(env, tmp):
+    ckpt = tmp / "model.pt"
+    ckpt.write_bytes(env.checkpoint.read_bytes()[: env.checkpoint.stat().st_size // 2])
+    args = ["--checkpoint", str(ckpt), "--data-root", str(env.data), "--gtdb", str(env.gtdb), "--out-dir",
+            str(tmp / "pred")]
+    return Case(eval_cli, args, ckpt, None, [tmp / "pred"])
+
+
+@case
+def eval_checkpoint_predictions_into_labels(env, tmp):
+    data = _copy_data(env, tmp)
+    out = data / "training" / "label_2"
+    args = ["--checkpoint", str(env.checkpoint), "--data-root", str(data), "--gtdb", str(env.gtdb), "--out-dir",
+            str(out)]
+    return Case(eval_cli, args, out, None, [data])
+
+
+# ------------------------------------------------------------------------------------------------ runner
+def _snapshot(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    if path.is_file():
+        return {".": hashlib.sha256(path.read_bytes()).hexdigest()}
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+            for p in sorted(path.rglob("*"))}
+
+
+def test_catalogue_is_large_enough():
+    assert len(CASES) >= 45
+
+
+@pytest.mark.usefixtures("torch_one_thread")
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_bad_input(name, env, tmp_path):
+    c = CASES[name](env, tmp_path)
+    before = {w: _snapshot(w) for w in c.watch}
+    holder = OutputStage(c.hold_lock) if c.hold_lock else None
+    if holder:
+        holder.__enter__()
+    try:
+        result = CliRunner().invoke(c.cli, c.args)
+    finally:
+        if holder:
+            holder.discard()
+            holder.__exit__(None, None, None)
+    assert result.exit_code == c.code, (result.output, result.exception)
+    assert isinstance(result.exception, SystemExit), result.exception
+    assert "Traceback" not in result.output + result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    where = f"{c.names}:{c.line}:" if c.line is not None else f"{c.names}"
+    assert last.startswith("error: ") and where in last, last
+    for w in c.watch:
+        assert _snapshot(w) == before[w], f"{w} changed"
+
+
+def test_debug_flag_shows_the_traceback(env, tmp_path):
+    c = CASES["label_zero_dimension"](env, tmp_path)
+    result = CliRunner().invoke(c.cli, ["--debug", *c.args])
+    assert result.exit_code == 1 and not isinstance(result.exception, SystemExit)
+    assert "non-positive dimensions" in str(result.exception)
+

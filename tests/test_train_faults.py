@@ -1,0 +1,248 @@
+"""btc-train / btc-eval --checkpoint on bad input: corrupt checkpoints, empty splits and bad output paths are
+one error line naming the file, with no traceback and nothing written; a killed run resumes to the log of an
+uninterrupted one."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import shutil
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+import btc_model.train as train_module
+from btc_model.config import load_config
+from btc_model.data.dataset import DataSources
+from btc_model.train import train
+from btc_prep.errors import InputError
+from btc_prep.gtdb import build_gtdb
+from btc_prep.parquet_io import read_table, write_table_atomic
+from btc_prep.synth import write_dataset
+from btc_prep.synth_scene import SynthConfig
+from cli.eval import main as eval_cli
+from cli.train import main as train_cli
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "configs" / "synth_tiny.toml"
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> DataSources:
+    root = tmp_path_factory.mktemp("synth")
+    config = dataclasses.replace(SynthConfig(), frames=2, seed=5, train_fraction=1.0, distance_range=(6.0, 36.0))
+    write_dataset(root, config, progress=False)
+    build_gtdb(root, "train", root / "gtdb")
+    return DataSources(root, root / "gtdb", "train")
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory) -> Path:
+    """configs/synth_tiny.toml for three epochs of one frame per step: six steps over the two scenes."""
+    text = TINY.read_text()
+    assert "epochs = 2\nbatch_size = 2\n" in text
+    path = tmp_path_factory.mktemp("config") / "tiny.toml"
+    path.write_text(text.replace("epochs = 2\nbatch_size = 2\n", "epochs = 3\nbatch_size = 1\n"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(scenes, config_file, tmp_path_factory) -> Path:
+    """Three epochs (six steps) in one go: the reference log, and its epoch-1 checkpoint to corrupt."""
+    out = tmp_path_factory.mktemp("whole")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in the tests (torch_one_thread), whose runs are compared with this one
+    try:
+        train(load_config(config_file), scenes, out, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def _records(log: Path) -> list[dict]:
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+def _snapshot(root: Path) -> dict:
+    return {p.relative_to(root): p.read_bytes() if p.is_file() else None for p in sorted(root.rglob("*"))}
+
+
+def _assert_input_error(res, path) -> str:
+    """Exit 1, no traceback, and the last stderr line names `path`; returns that line."""
+    assert res.exit_code == 1, res.output
+    assert isinstance(res.exception, SystemExit) and "Traceback" not in res.output
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {path}"), last
+    return last
+
+
+class _Killed(BaseException):
+    """Stands in for SIGKILL: nothing after it runs, not even `finally`-style cleanup in train()."""
+
+
+def test_killed_run_resumes_to_the_uninterrupted_log(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
+    real_save = train_module.save_checkpoint
+
+    def save_then_die_in_epoch_2(path, model, optimizer, scheduler, state, config):
+        if state.step > 2:  # steps 3 and 4 are logged, latest.pt still holds step 2
+            raise _Killed
+        real_save(path, model, optimizer, scheduler, state, config)
+
+    monkeypatch.setattr(train_module, "save_checkpoint", save_then_die_in_epoch_2)
+    with pytest.raises(_Killed):
+        train(load_config(config_file), scenes, tmp_path, progress=False)
+    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
+    log = tmp_path / "log.jsonl"
+    assert [r["step"] for r in _records(log)] == [1, 2, 3, 4]
+    with open(log, "a") as fh:
+        fh.write('{"epoch": 2, "step": 5, "seconds": 0.1')  # torn by the kill
+    train(load_config(config_file), scenes, tmp_path, resume=True, progress=False)
+    resumed, whole = _records(log), _records(uninterrupted / "log.jsonl")
+    assert [r["step"] for r in resumed] == [1, 2, 3, 4, 5, 6]
+    untimed = [[{k: v for k, v in r.items() if k != "seconds"} for r in rs] for rs in (resumed, whole)]
+    assert untimed[0] == untimed[1]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left behind
+
+
+def test_resume_refuses_a_log_damaged_before_its_last_line(scenes, config_file, uninterrupted, tmp_path):
+    shutil.copy(uninterrupted / "checkpoint_epoch_1.pt", tmp_path / "latest.pt")
+    lines = (uninterrupted / "log.jsonl").read_text().splitlines(keepends=True)
+    (tmp_path / "log.jsonl").write_text(lines[0] + "garbage\n" + "".join(lines[1:]))
+    before = _snapshot(tmp_path)
+    res = CliRunner().invoke(train_cli, ["--config", str(config_file), "--data-root", str(scenes.data_root), "--gtdb",
+                                         str(scenes.gtdb_dir), "--out", str(tmp_path), "--resume", "--device", "cpu"])
+    assert _assert_input_error(res, tmp_path / "log.jsonl").endswith(":2: not a training log record")
+    assert _snapshot(tmp_path) == before
+
+
+def _zip_without(data: bytes, member: str) -> bytes:
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w") as dst:
+        for name in src.namelist():
+            if not name.endswith(member):
+                dst.writestr(name, src.read(name))
+    return out.getvalue()
+
+
+def _saved(obj) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def _corrupt(kind: str, good: bytes) -> tuple[bytes, str]:
+    """A damaged checkpoint and (part of) the reason the error should give."""
+    if kind == "text":
+        return b"not a checkpoint\n", "not a readable torch checkpoint (UnpicklingError"
+    if kind == "random bytes":
+        return bytes(range(256)) * 3, "not a readable torch checkpoint"
+    if kind == "empty":
+        return b"", "empty file, not a checkpoint"
+    if kind == "truncated":
+        return good[:len(good) // 2], "not a readable torch checkpoint (RuntimeError"
+    if kind == "tail cut":
+        return good[:-30], "not a readable torch checkpoint"
+    if kind == "plain tensor":
+        return _saved(torch.zeros(3)), "not a btcdet checkpoint"
+    if kind == "zip without data.pkl":
+        return _zip_without(good, "/data.pkl"), "file data.pkl: file not found"
+    ckpt = torch.load(io.BytesIO(good), weights_only=False)
+    if kind == "no optimizer and rng":
+        del ckpt["optimizer"], ckpt["rng"]
+        return _saved(ckpt), "incomplete checkpoint: no optimizer, rng"
+    if kind == "step is a string":
+        ckpt["step"] = "2"
+        return _saved(ckpt), "corrupt checkpoint: wrong type for step"
+    if kind == "config no longer parses":
+        ckpt["config"]["model"]["rpn"]["renamed_key"] = 1
+        return _saved(ckpt), "the saved config does not parse: unknown key model.rpn.renamed_key"
+    raise AssertionError(kind)
+
+
+KINDS = ["text", "random bytes", "empty", "truncated", "tail cut", "plain tensor", "zip without data.pkl",
+         "no optimizer and rng", "step is a string", "config no longer parses"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_corrupt_checkpoint_is_one_error_line(scenes, config_file, uninterrupted, tmp_path, kind):
+    data, reason = _corrupt(kind, (uninterrupted / "checkpoint_epoch_1.pt").read_bytes())
+    run = tmp_path / "run"
+    run.mkdir()
+    ckpt = run / "latest.pt"
+    ckpt.write_bytes(data)
+    (run / "log.jsonl").write_text('{"step": 1}\n{"step": 2}\n{"step": 3}\n')
+    before = _snapshot(tmp_path)
+    data_args = ["--data-root", str(scenes.data_root), "--gtdb", str(scenes.gtdb_dir)]
+    res = CliRunner().invoke(train_cli, ["--config", str(config_file), *data_args, "--out", str(run), "--resume",
+                                         "--device", "cpu"])
+    assert reason in _assert_input_error(res, f"{ckpt}: ")
+    res = CliRunner().invoke(eval_cli, ["--checkpoint", str(ckpt), *data_args, "--split", "train"])
+    assert reason in _assert_input_error(res, f"{ckpt}: ")
+    assert res.stdout == "" and _snapshot(tmp_path) == before  # no predictions_train/, log not cut
+
+
+def test_load_checkpoint_raises_input_error_for_any_bytes(tmp_path, uninterrupted):
+    """Bytes flipped in a real checkpoint: either it still loads as a checkpoint or it is an InputError."""
+    good = (uninterrupted / "checkpoint_epoch_1.pt").read_bytes()
+    rng = torch.Generator().manual_seed(0)
+    path = tmp_path / "c.pt"
+    for _ in range(40):
+        damaged = bytearray(good)
+        for pos in torch.randint(0, len(good), (8,), generator=rng).tolist():
+            damaged[pos] ^= 0xFF
+        path.write_bytes(bytes(damaged))
+        try:
+            train_module.load_checkpoint(path)
+        except InputError as err:
+            assert err.path == str(path)
+
+
+def _empty_split(scenes: DataSources, root: Path) -> Path:
+    gtdb = root / "gtdb_empty"
+    shutil.copytree(scenes.gtdb_dir, gtdb)
+    frames = gtdb / "frames_train.parquet"
+    write_table_atomic(read_table(frames).slice(0, 0), frames)
+    return gtdb
+
+
+def test_empty_split_is_refused_before_any_output(scenes, config_file, uninterrupted, tmp_path):
+    gtdb = _empty_split(scenes, tmp_path)
+    frames = gtdb / "frames_train.parquet"
+    out = tmp_path / "run"
+    res = CliRunner().invoke(train_cli, ["--config", str(config_file), "--data-root", str(scenes.data_root), "--gtdb",
+                                         str(gtdb), "--out", str(out), "--device", "cpu"])
+    assert _assert_input_error(res, frames).endswith(": no frames in split train")
+    assert not out.exists()
+    ckpt_dir = tmp_path / "ckpt"
+    ckpt_dir.mkdir()
+    shutil.copy(uninterrupted / "latest.pt", ckpt_dir / "latest.pt")
+    before = _snapshot(tmp_path)
+    res = CliRunner().invoke(eval_cli, ["--checkpoint", str(ckpt_dir / "latest.pt"), "--data-root",
+                                        str(scenes.data_root), "--gtdb", str(gtdb), "--split", "train"])
+    assert _assert_input_error(res, frames).endswith(": no frames in split train")
+    assert res.stdout == "" and _snapshot(tmp_path) == before
+
+
+def test_output_paths_under_a_file_are_refused_before_work(scenes, config_file, uninterrupted, tmp_path):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file\n")
+    before = _snapshot(tmp_path)
+    data_args = ["--data-root", str(scenes.data_root), "--gtdb", str(scenes.gtdb_dir)]
+    res = CliRunner().invoke(train_cli, ["--config", str(config_file), *data_args, "--out", str(blocker / "run"),
+                                         "--device", "cpu"])
+    assert _assert_input_error(res, blocker / "run").endswith(f"cannot be created: {blocker} is not a directory")
+    ckpt = str(uninterrupted / "latest.pt")
+    for option in ("--out-dir", "--out-json", "--pr-png"):
+        target = blocker / "a" / "out"
+        res = CliRunner().invoke(eval_cli, ["--checkpoint", ckpt, *data_args, "--split", "train", option,
+                                            str(target)])
+        assert _assert_input_error(res, target).endswith(f"cannot be created: {blocker} is not a directory")
+        assert res.stdout == ""
+    assert _snapshot(tmp_path) == before
+    assert not (uninterrupted / "predictions_train").exists()
