@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from btc_model.data.dataset import DataSources
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -45,3 +47,35 @@ def torch_one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def synth_sources(root: Path, **synth) -> DataSources:
+    """A small ray-cast synthetic train split under `root` with its gtdb: two frames unless `synth` says
+    otherwise (SynthConfig fields)."""
+    import dataclasses
+
+    from btc_prep.gtdb import build_gtdb
+    from btc_prep.synth import write_dataset
+    from btc_prep.synth_scene import SynthConfig
+
+    settings = {"frames": 2, "seed": 5, "train_fraction": 1.0, "distance_range": (6.0, 36.0), **synth}
+    write_dataset(root, dataclasses.replace(SynthConfig(), **settings), progress=False)
+    build_gtdb(root, "train", root / "gtdb")
+    return DataSources(root, root / "gtdb", "train")
+
+
+def tiny_config_tables(base: dict | None = None, **overrides) -> dict:
+    """The raw tables of configs/synth_tiny.toml, updated from `base` (top-level tables merged) and then
+    with dotted-key overrides such as {"optim.lr": 0.1}."""
+    import tomllib
+
+    data = tomllib.loads((REPO / "configs" / "synth_tiny.toml").read_text())
+    for table, values in (base or {}).items():
+        data.setdefault(table, {}).update(values)
+    for dotted, value in overrides.items():
+        node = data
+        *path, last = dotted.split(".")
+        for key in path:
+            node = node.setdefault(key, {})
+        node[last] = value
+    return data

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import tomllib
 import typing
 from pathlib import Path
 
@@ -24,10 +23,8 @@ from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
 from btc_model.train import dataset_from_config, train
-from btc_prep.gtdb import build_gtdb
 from btc_prep.kitti import fov_mask
-from btc_prep.synth import write_dataset
-from btc_prep.synth_scene import SynthConfig
+from conftest import synth_sources, tiny_config_tables
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -75,26 +72,14 @@ def field_reads(monkeypatch):
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory) -> DataSources:
     """Two small synthetic frames: half the beams, a coarser azimuth step and a 40 m range keep them cheap."""
-    root = tmp_path_factory.mktemp("synth")
-    config = dataclasses.replace(SynthConfig(), frames=2, seed=5, train_fraction=1.0, distance_range=(6.0, 22.0),
-                                 n_beams=32, azimuth_step_deg=0.4, max_range=40.0)
-    write_dataset(root, config, progress=False)
-    build_gtdb(root, "train", root / "gtdb")
-    return DataSources(root, root / "gtdb", "train")
+    return synth_sources(tmp_path_factory.mktemp("synth"), distance_range=(6.0, 22.0), n_beams=32,
+                         azimuth_step_deg=0.4, max_range=40.0)
 
 
 def tiny(**overrides) -> dict:
     """configs/synth_tiny.toml on a 25.6 m x 25.6 m range (a 20 x 20 BEV map), with dotted-key overrides."""
-    data = tomllib.loads((REPO / "configs" / "synth_tiny.toml").read_text())
-    data["data"]["point_cloud_range"] = [0.0, -12.8, -3.0, 25.6, 12.8, 1.0]
-    data["optim"]["batch_size"] = 1
-    for dotted, value in overrides.items():
-        node = data
-        *path, last = dotted.split(".")
-        for key in path:
-            node = node.setdefault(key, {})
-        node[last] = value
-    return data
+    return tiny_config_tables({"data": {"point_cloud_range": [0.0, -12.8, -3.0, 25.6, 12.8, 1.0]},
+                               "optim": {"batch_size": 1}}, **overrides)
 
 
 # Options whose code paths read fields that the tiny config's own path does not.

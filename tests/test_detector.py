@@ -7,7 +7,6 @@ import json
 import math
 import os
 import socket
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +22,8 @@ from btc_model.evaluation import evaluate, format_table
 from btc_model.infer import ground_truth_labels, run_inference
 from btc_model.roi_head import SparseGridAggregation
 from btc_model.train import dataset_from_config, model_from_checkpoint, train
-from btc_prep.gtdb import build_gtdb
-from btc_prep.synth import write_dataset
-from btc_prep.synth_scene import SynthConfig
 from cli.eval import main as eval_cli
+from conftest import synth_sources, tiny_config_tables
 
 REPO = Path(__file__).resolve().parents[1]
 NO_AUGMENT = {"gt_sampling": False, "flip_probability": 0.0, "rotation_range": [0.0, 0.0], "scale_range": [1.0, 1.0]}
@@ -37,23 +34,12 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory) -> DataSources:
-    root = tmp_path_factory.mktemp("synth")
-    config = dataclasses.replace(SynthConfig(), frames=2, seed=5, train_fraction=1.0, distance_range=(6.0, 36.0))
-    write_dataset(root, config, progress=False)
-    build_gtdb(root, "train", root / "gtdb")
-    return DataSources(root, root / "gtdb", "train")
+    return synth_sources(tmp_path_factory.mktemp("synth"))
 
 
 def tiny(**overrides) -> dict:
     """The raw tables of configs/synth_tiny.toml with dotted-key overrides (a variant then fills the rest)."""
-    data = tomllib.loads((REPO / "configs" / "synth_tiny.toml").read_text())
-    for dotted, value in overrides.items():
-        node = data
-        *path, last = dotted.split(".")
-        for key in path:
-            node = node.setdefault(key, {})
-        node[last] = value
-    return data
+    return tiny_config_tables(**overrides)
 
 
 def _config(**overrides):

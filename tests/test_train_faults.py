@@ -4,7 +4,6 @@ uninterrupted one."""
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import shutil
@@ -20,12 +19,10 @@ from btc_model.config import load_config
 from btc_model.data.dataset import DataSources
 from btc_model.train import train
 from btc_prep.errors import InputError
-from btc_prep.gtdb import build_gtdb
 from btc_prep.parquet_io import read_table, write_table_atomic
-from btc_prep.synth import write_dataset
-from btc_prep.synth_scene import SynthConfig
 from cli.eval import main as eval_cli
 from cli.train import main as train_cli
+from conftest import synth_sources
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "synth_tiny.toml"
@@ -35,11 +32,7 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory) -> DataSources:
-    root = tmp_path_factory.mktemp("synth")
-    config = dataclasses.replace(SynthConfig(), frames=2, seed=5, train_fraction=1.0, distance_range=(6.0, 36.0))
-    write_dataset(root, config, progress=False)
-    build_gtdb(root, "train", root / "gtdb")
-    return DataSources(root, root / "gtdb", "train")
+    return synth_sources(tmp_path_factory.mktemp("synth"))
 
 
 @pytest.fixture(scope="module")
