@@ -526,8 +526,9 @@ def bake_labels(data_root: str | Path, gtdb_dir: str | Path, split: str, out_dir
     out_path = Path(out_dir) / f"labels_{split}.parquet"
     meta = {"schema": LABELS_SCHEMA, "table": "labels", "split": split, "grid": grid.to_json(),
             "config": config.to_json(), "classes": None if classes is None else list(classes),
-            "shapes": None if source.shapes_path is None else str(source.shapes_path),
-            "gtdb": str(gtdb_dir), "data_root": str(data_root), "version": __version__,
+            "version": __version__,
+            # What the labels were made from, by content: paths would make the bytes depend on where the
+            # run happened.
             "gtdb_fingerprint": source.gtdb.fingerprint, "shapes_fingerprint": source.shapes_fingerprint}
     schema = _LABELS_ARROW_SCHEMA.with_metadata({METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
     totals = dict(listed=0, positives=0, occluded=0, sm=0, objects=0, missing=0)
