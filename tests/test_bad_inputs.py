@@ -26,6 +26,7 @@ from btc_prep.gtdb import GtdbConfig, build_gtdb
 from btc_prep.parquet_io import read_table, with_metadata, write_table_atomic
 from btc_prep.runtime import OutputStage
 from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
+from cli.demo import main as demo_cli
 from cli.eval import main as eval_cli
 from cli.prep import main as prep_cli
 from cli.train import main as train_cli
@@ -666,6 +667,21 @@ def eval_checkpoint_predictions_into_labels(env, tmp):
     args = ["--checkpoint", str(env.checkpoint), "--data-root", str(data), "--gtdb", str(env.gtdb), "--out-dir",
             str(out)]
     return Case(eval_cli, args, out, None, [data])
+
+
+# ------------------------------------------------------------------------------------------------- demo
+@case
+def demo_bad_config(env, tmp):
+    path = tmp / "bad.toml"
+    path.write_text(TINY.read_text().replace("epochs = 2\n", "epochs = 0\n", 1))
+    return Case(demo_cli, ["--out", str(tmp / "demo"), "--config", str(path)], path, None, [tmp / "demo"])
+
+
+@case
+def demo_out_under_a_file(env, tmp):
+    blocker = tmp / "file"
+    blocker.write_text("x")
+    return Case(demo_cli, ["--out", str(blocker / "demo"), "--frames", "4"], blocker / "demo" / "data", None, [tmp])
 
 
 # ------------------------------------------------------------------------------------------------ runner
