@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One entry point for a fresh clone: `./run.sh demo` (end-to-end job on generated data), `./run.sh test`.
+# One entry point for a fresh clone: `./run.sh demo` (end-to-end job on generated data), `./run.sh test`,
+# `./run.sh gpu-check` (every GPU measurement in one call, on a CUDA machine).
 # Each command first creates .venv and installs the package if that has not been done yet.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -30,8 +31,12 @@ case "$cmd" in
         setup
         exec "$VENV/bin/python" -m pytest -q tests "$@"
         ;;
+    gpu-check)
+        setup
+        exec "$VENV/bin/python" benchmarks/gpu_check.py "$@"
+        ;;
     *)
-        echo "usage: ./run.sh demo [--out DIR] | ./run.sh test [pytest args]" >&2
+        echo "usage: ./run.sh demo [--out DIR] | ./run.sh test [pytest args] | ./run.sh gpu-check" >&2
         exit 2
         ;;
 esac
