@@ -353,6 +353,11 @@ def main() -> None:
         cache.mkdir()
         cli_cold = _cli_run(tmp / "gt", tmp / "pred", cache)
         cli_warm = _cli_run(tmp / "gt", tmp / "pred", cache)
+        warmed = tmp / "numba_cache_warmed"
+        warmed.mkdir()
+        subprocess.run([sys.executable, "-m", "btc_model.evaluation.warmup"], cwd=REPO, check=True,
+                       env=dict(os.environ, NUMBA_CACHE_DIR=str(warmed)))
+        cli_after_warmup = _cli_run(tmp / "gt", tmp / "pred", warmed)
 
     t0 = time.perf_counter()
     first = evaluate(gt, pred, overlap_sets=("strict", "loose"))
@@ -373,6 +378,7 @@ def main() -> None:
     rows = [
         ("btc-eval CLI, fresh process, empty JIT cache (cold)", cli_cold),
         ("btc-eval CLI, fresh process, cached JIT", cli_warm),
+        ("btc-eval CLI, first run after ./run.sh's cache warm-up", cli_after_warmup),
         ("evaluate() in-process, first call (this process)", eval_first),
         ("evaluate() in-process, warm", eval_warm),
         ("pure-numpy baseline (same semantics), in-process", numpy_s),

@@ -1,0 +1,29 @@
+"""The cache warm-up that ./run.sh runs after installing compiles every evaluator kernel a real btc-eval needs:
+afterwards, a first btc-eval on the real sample compiles (and saves) nothing of btc_model.evaluation."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_first_eval_after_warmup_compiles_no_evaluator_kernel(kitti_root, tmp_path):
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "NUMBA_DEBUG_CACHE": "1"}
+    subprocess.run([sys.executable, "-m", "btc_model.evaluation.warmup"], cwd=REPO, env=env, check=True,
+                   capture_output=True)
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    ids = (kitti_root / "ImageSets" / "val.txt").read_text().split()
+    for fid in ids:
+        lines = [ln for ln in (kitti_root / "training" / "label_2" / f"{fid}.txt").read_text().splitlines()
+                 if ln.strip() and not ln.startswith("DontCare")]
+        (pred / f"{fid}.txt").write_text("".join(f"{ln} 0.5\n" for ln in lines))
+    res = subprocess.run([sys.executable, "-m", "cli.eval", "--gt", str(kitti_root / "training" / "label_2"),
+                          "--pred", str(pred), "--ids", str(kitti_root / "ImageSets" / "val.txt"), "--loose"],
+                         cwd=REPO, env=env, capture_output=True, text=True, check=True)
+    saved = [ln for ln in (res.stdout + res.stderr).splitlines() if "data saved" in ln and "evaluation" in ln]
+    assert not saved, saved
