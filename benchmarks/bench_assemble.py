@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,9 +34,13 @@ import pyarrow.parquet as pq
 from btc_prep.geometry import mirror_canonical
 from btc_prep.gtdb import GTDB_SCHEMA, read_objects
 from btc_prep.parquet_io import list_column, with_metadata, write_table_atomic
-from btc_prep.shapes import (PaperHeuristic, ShapeConfig, SourcePool, assemble_shapes, brute_force_terms,
-                             candidates, half_chamfer, make_target, new_voxels, objects_from_table, select_sources,
-                             size_iou, ObjectSet)
+from btc_prep.heuristic import (ObjectSet, PaperHeuristic, ShapeConfig, SourcePool, candidates, half_chamfer,
+                                make_target, new_voxels, select_sources, size_iou)
+from btc_prep.shapes import assemble_shapes, objects_from_table
+
+# The dense brute force is a test reference (tests/references.py), not part of the package.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from references import brute_force_terms  # noqa: E402
 
 KITTI_COUNTS = {"Car": 14400, "Pedestrian": 2200, "Cyclist": 700}
 # (mean, std) of l, w, h per class, roughly KITTI's train statistics.

@@ -18,6 +18,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -26,8 +27,12 @@ import numpy as np  # noqa: E402
 
 from btc_prep.gtdb import frame_objects  # noqa: E402
 from btc_prep.kitti import KittiLayout  # noqa: E402
-from btc_prep.labels import compute_labels, compute_labels_numpy  # noqa: E402
+from btc_prep.labels import compute_labels  # noqa: E402
 from btc_prep.spherical import SphericalGrid, compute_regions, voxelize  # noqa: E402
+
+# The dense numpy formulation is a test reference (tests/references.py), not part of the package.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from references import compute_labels_numpy  # noqa: E402
 
 
 def load(root: Path, fid: str, rng: np.random.Generator):

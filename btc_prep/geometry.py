@@ -122,8 +122,9 @@ def from_canonical(points: np.ndarray, box: np.ndarray) -> np.ndarray:
     return out
 
 
-# Serial on purpose: numba's OpenMP threads spin badly when the cores are shared (measured 76 ms vs 1.6 ms
-# serial for 60k points x 10 boxes at load 9); callers parallelise over frames with processes instead.
+# Serial on purpose: numba's threads spin when the cores are shared with other work, which makes a threaded call
+# many times slower than a serial one there; callers parallelise over frames with processes instead
+# (docs/architecture.md).
 @numba.njit(cache=True)
 def _points_in_boxes(points: np.ndarray, boxes: np.ndarray, out: np.ndarray) -> None:
     n_boxes = boxes.shape[0]

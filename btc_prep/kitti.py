@@ -182,11 +182,11 @@ class Labels:
         return len(self.names)
 
     @classmethod
-    def empty(cls, with_score: bool = False) -> "Labels":
+    def empty(cls, with_score: bool = False) -> Labels:
         return cls([], np.zeros(0), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4)), np.zeros((0, 3)),
                    np.zeros((0, 3)), np.zeros(0), np.zeros(0) if with_score else None)
 
-    def select(self, index: np.ndarray) -> "Labels":
+    def select(self, index: np.ndarray) -> Labels:
         index = np.asarray(index)
         if index.dtype == bool:
             index = np.flatnonzero(index)
@@ -207,7 +207,7 @@ def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "label file not found")
-    rows: list[list[str]] = []
+    rows: list[tuple[int, list[str]]] = []
     for lineno, line in enumerate(read_text_lines(path), start=1):
         fields = line.split()
         if not fields:
@@ -231,7 +231,7 @@ def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
         if fields[0] != "DontCare" and min(nums[7:10]) <= 0:
             h, w, l = nums[7:10]
             raise InputError(path, f"{fields[0]} with non-positive dimensions h {h:g}, w {w:g}, l {l:g}", lineno)
-        rows.append([lineno, fields])
+        rows.append((lineno, fields))
     if not rows:
         return Labels.empty(with_score=bool(with_score))
     names = [r[1][0] for r in rows]

@@ -9,10 +9,9 @@ definitions (which voxels are listed, positive, delta-weighted) are in docs/occu
 from __future__ import annotations
 
 import json
-import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numba
 import numpy as np
@@ -27,11 +26,8 @@ from .kitti import read_velodyne, require_object_classes
 from .parquet_io import METADATA_KEY, flat_list_column, list_column, read_table, table_metadata, table_writer
 from .provenance import ScanRecord, check_scan_sizes, read_shapes, table_fingerprint, verify_scan
 from .runtime import OutputStage, map_frames
-
-from .spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, Regions, SphericalGrid,
-                        _NO_OUT, _NO_VALUES, _box_voxel_op, _height_filter, _surface_band, _voxel_of, centre_tables,
-                        regions_from_indices,
-                        voxel_indices)
+from .spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, Regions, SphericalGrid, mark_box_voxels,
+                        regions_from_indices, voxel_indices, voxel_of)
 
 # Flag bits of a labelled voxel, on top of the region bits OCCLUDED (1), SIGNAL_MISS (2), OCCUPIED (4).
 IN_BOX = np.uint8(8)      # voxel centre inside a GT box (faces inclusive)
@@ -39,7 +35,6 @@ OWN = np.uint8(16)        # holds a point of an object's own (+ mirrored) part o
 BORROWED = np.uint8(32)   # holds a borrowed point of S-bar (index >= num_own)
 OBSERVED = np.uint8(64)   # holds a scan point that lies inside a GT box: the object's observed surface
 REGION = OCCLUDED | SIGNAL_MISS
-_LISTED = IN_BOX | OWN | BORROWED | OBSERVED
 
 DELTA_MODES = ("shape_miss", "borrowed", "code")
 
@@ -74,7 +69,7 @@ class LabelConfig:
         return {"delta": self.delta, "delta_mode": self.delta_mode, "region": self.region.to_json()}
 
     @staticmethod
-    def from_json(d: dict) -> "LabelConfig":
+    def from_json(d: dict) -> LabelConfig:
         return LabelConfig(delta=float(d["delta"]), delta_mode=d["delta_mode"],
                            region=RegionConfig.from_json(d["region"]))
 
@@ -164,14 +159,14 @@ def _mark_objects(points: np.ndarray, idx: np.ndarray, boxes: np.ndarray, shape_
             x = lx * c - ly * s + boxes[j, 0]
             y = lx * s + ly * c + boxes[j, 1]
             z = lz + boxes[j, 2]
-            ir, ip, it = _voxel_of(x, y, z, params)
+            ir, ip, it = voxel_of(x, y, z, params)
             if ir < 0:
                 continue
             flags[ir, ip, it] |= 16 if k - offsets[j] < num_own[j] else 32
 @numba.njit(cache=True)
 def _collect(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Listed voxels in linear-key order: occupied, or in the region with any of IN_BOX..OBSERVED."""
-    n_r, n_phi, n_theta = flags.shape
+    _, n_phi, n_theta = flags.shape
     flat = flags.reshape(-1)
     found = np.empty(flat.size, dtype=np.int32)  # uninitialised scratch; only the first k entries are used
     k = 0
@@ -237,85 +232,11 @@ def compute_labels(points: np.ndarray, boxes: np.ndarray, shapes: Sequence[np.nd
     flags = regions.flags.copy()
     if len(boxes):
         _mark_objects(points, idx, boxes, shape_pts, offsets, own, grid.params, flags)
-        _box_voxel_op(boxes, grid.params, centre_tables(grid), flags, IN_BOX, _NO_VALUES, _NO_OUT)
+        mark_box_voxels(boxes, grid, flags, IN_BOX)
     coords, vflags = _collect(flags)
     label, weight = label_and_weight(vflags, config)
     return OccupancyLabels(grid=grid, config=config, coords=coords, flags=vflags, label=label, weight=weight,
                            regions=regions)
-
-
-# ----------------------------------------------------------------------------------------------
-# dense numpy formulation: the independent check in tests and the baseline of benchmarks/bench_labels.py
-def compute_labels_numpy(points: np.ndarray, boxes: np.ndarray, shapes: Sequence[np.ndarray],
-                         num_own: Sequence[int] | np.ndarray, grid: SphericalGrid = SphericalGrid(),
-                         config: LabelConfig = LabelConfig()) -> OccupancyLabels:
-    """The same labels as compute_labels by whole-grid array operations (slow; no numba)."""
-    points, boxes = _check_inputs(points, boxes)
-    shape_pts, offsets, own = pack_shapes(shapes, num_own)
-    r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, wraps = grid.params
-
-    def to_index(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-        rho2 = x * x + y * y
-        ir = np.floor((np.sqrt(rho2 + z * z) - r0) / dr).astype(np.int64)
-        it = np.floor((np.arctan2(z, np.sqrt(rho2)) - t0) / dt).astype(np.int64)
-        ip = np.floor((np.arctan2(y, x) - p0) / dp).astype(np.int64)
-        if wraps:
-            ip %= n_phi
-        ok = (ir >= 0) & (ir < n_r) & (it >= 0) & (it < n_theta) & (ip >= 0) & (ip < n_phi)
-        return np.stack([ir, ip, it], axis=1), ok
-
-    xyz = np.asarray(points[:, :3], dtype=np.float64)
-    idx, ok = to_index(xyz)
-    occupied = np.zeros(grid.shape, dtype=bool)
-    occupied[idx[ok, 0], idx[ok, 1], idx[ok, 2]] = True
-    has_hit = occupied.any(axis=0)
-    occluded = np.cumsum(occupied, axis=0) > 0
-    k = config.region.sm_neighbourhood
-    padded = np.pad(has_hit.astype(np.int32), ((k, k), (0, 0)), mode="wrap" if wraps else "constant")
-    padded = np.pad(padded, ((0, 0), (k, k)), mode="constant")
-    count = sum(padded[k + a:k + a + n_phi, k + b:k + b + n_theta] for a in range(-k, k + 1) for b in range(-k, k + 1))
-    sm_rays = ~has_hit & (count >= config.region.sm_min_neighbours)
-    flags = (occluded * OCCLUDED | (~occluded & sm_rays[None]) * SIGNAL_MISS | occupied * OCCUPIED).astype(np.uint8)
-    if config.region.ground_cut or config.region.surface_band:
-        keep = np.ones(grid.shape, dtype=bool)
-        if config.region.ground_cut:
-            keep &= _height_filter(occupied, grid, config.region)
-        if config.region.surface_band:
-            keep &= _surface_band(occupied, grid, config.region.band)
-        flags[~keep] &= ~REGION
-
-    # observed object surfaces
-    for j, box in enumerate(boxes):
-        local = xyz - box[:3]
-        c, s = math.cos(box[6]), math.sin(box[6])
-        inside = ok & (np.abs(local[:, 0] * c + local[:, 1] * s) <= box[3] / 2) \
-            & (np.abs(-local[:, 0] * s + local[:, 1] * c) <= box[4] / 2) & (np.abs(local[:, 2]) <= box[5] / 2)
-        flags[idx[inside, 0], idx[inside, 1], idx[inside, 2]] |= OBSERVED
-        pts = shape_pts[offsets[j]:offsets[j + 1]]
-        world = np.stack([pts[:, 0] * c - pts[:, 1] * s + box[0], pts[:, 0] * s + pts[:, 1] * c + box[1],
-                          pts[:, 2] + box[2]], axis=1)
-        sidx, sok = to_index(world)
-        is_own = np.arange(len(pts)) < own[j]
-        for sel, bit in ((sok & is_own, OWN), (sok & ~is_own, BORROWED)):
-            flags[sidx[sel, 0], sidx[sel, 1], sidx[sel, 2]] |= bit
-    # voxel centres in boxes, over the whole grid
-    r, cos_p, sin_p, cos_t, sin_t = centre_tables(grid)
-    rc = r[:, None, None] * cos_t[None, None, :]
-    cx = rc * cos_p[None, :, None]
-    cy = rc * sin_p[None, :, None]
-    cz = np.broadcast_to(r[:, None, None] * sin_t[None, None, :], grid.shape)
-    for box in boxes:
-        x, y, z = cx - box[0], cy - box[1], cz - box[2]
-        c, s = math.cos(box[6]), math.sin(box[6])
-        inside = (np.abs(z) <= box[5] / 2) & (np.abs(x * c + y * s) <= box[3] / 2) \
-            & (np.abs(-x * s + y * c) <= box[4] / 2)
-        flags[inside] |= IN_BOX
-    listed = ((flags & OCCUPIED) != 0) | (((flags & REGION) != 0) & ((flags & _LISTED) != 0))
-    coords = np.argwhere(listed).astype(np.int16)
-    vflags = flags[listed]
-    label, weight = label_and_weight(vflags, config)
-    return OccupancyLabels(grid=grid, config=config, coords=coords, flags=vflags, label=label, weight=weight)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -372,9 +293,9 @@ class SceneSource:
         keep = np.array([classes is None or n in classes for n in names], dtype=bool)
         self.classes = classes
         obj_frames = np.array(objects.column("frame_id").to_pylist(), dtype=object)
-        self._rows: dict[str, np.ndarray] = {}
+        self._rows: dict[str, list[int]] = {}
         for i in np.flatnonzero(keep):
-            self._rows.setdefault(obj_frames[i], []).append(i)  # type: ignore[arg-type]
+            self._rows.setdefault(obj_frames[i], []).append(int(i))
         self._names = names
         self._index = objects.column("object_index").to_numpy().astype(np.int32)
         self._boxes = np.stack([objects.column(c).to_numpy() for c in

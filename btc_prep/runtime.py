@@ -15,7 +15,7 @@ import re
 import shutil
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import TypeVar
+from typing import Self, TypeVar
 
 from tqdm import tqdm
 
@@ -138,7 +138,7 @@ def _pid_alive(pid: int) -> bool:
 
 def remove_stale_temps(directory: Path) -> list[Path]:
     """Remove temp files and directories in `directory` whose writing process is dead (a kill leaves them)."""
-    removed = []
+    removed: list[Path] = []
     if not directory.is_dir():
         return removed
     for entry in directory.iterdir():
@@ -208,7 +208,7 @@ class OutputStage:
         self._discard = False
         self.stale_removed: list[Path] = []
 
-    def __enter__(self) -> OutputStage:
+    def __enter__(self) -> Self:
         check_apart(self.outputs, self.inputs)
         self._makedirs(self.out_dir)
         try:
@@ -274,8 +274,11 @@ class OutputStage:
 
 
 # ------------------------------------------------------------------------------------------------ pool
-def _init_worker() -> None:
-    # One process per core already; numba's own threads inside each worker would oversubscribe.
+def set_numba_one_thread() -> None:
+    """Pool initializer of every worker process (spawned or forked): numba at one thread.
+
+    The pool already runs one process per core; numba's own threads inside each worker would oversubscribe.
+    """
     import numba
 
     numba.set_num_threads(1)
@@ -294,7 +297,7 @@ def map_frames(fn: Callable[[T], R], tasks: Sequence[T] | Iterable[T], workers: 
         if workers > 1 and (total is None or total > 1):
             ctx = multiprocessing.get_context("spawn")
             size = max(1, min(16, (total or 64) // (4 * workers))) if chunksize is None else chunksize
-            with ctx.Pool(workers if total is None else min(workers, total), initializer=_init_worker) as pool:
+            with ctx.Pool(workers if total is None else min(workers, total), initializer=set_numba_one_thread) as pool:
                 for result in pool.imap(fn, tasks, chunksize=size):
                     bar.update()
                     yield result

@@ -1,13 +1,14 @@
 """The released code's source selection (`--heuristic released`), for comparison with the paper's H.
 
-What the authors' script does (reference notes §1.2 step 6), per target A, on ground-free mirrored clouds:
-2-D BEV cells of 0.16 m; Vox(B|A) = cells of B's points clipped to A's box; D(A, B) = max over A's points of
-the nearest-neighbour distance to B (one-sided Hausdorff, not a sum); and greedy rounds, each taking
-argmin H = D + beta / extra + 2.0 [IoU < 0.9] + 1.0 [extra < 30], where extra counts Vox(B|A) cells not yet in
-the union map (which starts as Vox(A)). A round stops the search when the best B has IoU < 0.9 (and A has
-points) or adds no cell; otherwise B's whole cloud minus points within `nearest_dist` of the assembly so far is
-added if more than 4 points remain, and the union is OR-ed with Vox(B|A). At most `max_sources` rounds, and
-none once the union has `max_union_cells` cells. Readings where the notes leave room are in docs/shapes.md.
+What the authors' script does (../shared/reference/original_implementation_notes.md §1.2 step 6), per target
+A, on ground-free mirrored clouds: 2-D BEV cells of 0.16 m; Vox(B|A) = cells of B's points clipped to A's box;
+D(A, B) = max over A's points of the nearest-neighbour distance to B (one-sided Hausdorff, not a sum); and
+greedy rounds, each taking argmin H = D + beta / extra + 2.0 [IoU < 0.9] + 1.0 [extra < 30], where extra counts
+Vox(B|A) cells not yet in the union map (which starts as Vox(A)). A round stops the search when the best B has
+IoU < 0.9 (and A has points) or adds no cell; otherwise B's whole cloud minus points within `nearest_dist` of the
+assembly so far is added if more than 4 points remain, and the union is OR-ed with Vox(B|A). At most
+`max_sources` rounds, and none once the union has `max_union_cells` cells. Readings where the notes leave room
+are in docs/shapes.md.
 """
 
 from __future__ import annotations
@@ -17,13 +18,13 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .shapes import (Assembly, ObjectSet, Selection, SourcePool, Target, _TIE_SLACK, in_box, make_target,
-                     new_voxels_clipped_points, size_iou, top_k_desc, voxel_keys)
+from .heuristic import (TIE_SLACK, Assembly, ObjectSet, Selection, SourcePool, Target, in_box, make_target,
+                        new_voxels_clipped_points, size_iou, top_k_desc, voxel_keys)
 
 
 @dataclass(frozen=True)
 class ReleasedConfig:
-    """One class's constants of the released script (notes §1.2 table)."""
+    """One class's constants of the released script (original_implementation_notes.md §1.2, the table)."""
 
     min_cells: int                     # PNT_THRESH: a source needs more BEV cells than this
     beta: float                        # ex_coords_ratio
@@ -87,7 +88,7 @@ def select_released(target: Target, pool: SourcePool, config: ReleasedConfig, ex
         best_h, best_pos = np.inf, -1
         for pos in np.lexsort((cand, cheap + dist_lb)):
             bound = cheap[pos] + dist_lb[pos]
-            slack = _TIE_SLACK * (abs(best_h) + 1.0) if np.isfinite(best_h) else 0.0
+            slack = TIE_SLACK * (abs(best_h) + 1.0) if np.isfinite(best_h) else 0.0
             if not np.isfinite(bound) or bound > best_h + slack:
                 break                            # sorted by lower bound: nobody later can win
             if np.isnan(dist[pos]):

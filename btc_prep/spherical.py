@@ -38,22 +38,23 @@ class SphericalGrid:
     name: str = "kitti"
 
     @staticmethod
-    def kitti() -> "SphericalGrid":
+    def kitti() -> SphericalGrid:
         return SphericalGrid()
 
     @staticmethod
-    def waymo() -> "SphericalGrid":
+    def waymo() -> SphericalGrid:
         return SphericalGrid(voxel_size=(0.32, 0.81, 0.31), r_range=(2.94, 74.00), phi_range=(-180.0, 180.0),
                              theta_range=(-33.80, 6.00), name="waymo")
 
     @staticmethod
-    def kitti_coarse() -> "SphericalGrid":
+    def kitti_coarse() -> SphericalGrid:
         """The KITTI extent at twice the bin size on every axis (1/8 of the voxels): for CPU smoke runs."""
         return SphericalGrid(voxel_size=(0.64, 1.04, 0.84), name="kitti_coarse")
 
     @staticmethod
-    def named(name: str) -> "SphericalGrid":
-        presets = {"kitti": SphericalGrid.kitti, "waymo": SphericalGrid.waymo, "kitti_coarse": SphericalGrid.kitti_coarse}
+    def named(name: str) -> SphericalGrid:
+        presets = {"kitti": SphericalGrid.kitti, "waymo": SphericalGrid.waymo,
+                   "kitti_coarse": SphericalGrid.kitti_coarse}
         if name not in presets:
             raise ValueError(f"unknown grid {name!r}; expected one of {sorted(presets)}")
         return presets[name]()
@@ -63,7 +64,8 @@ class SphericalGrid:
         extents = (self.r_range[1] - self.r_range[0], self.phi_range[1] - self.phi_range[0],
                    self.theta_range[1] - self.theta_range[0])
         # round half up: the paper's 81.38 deg / 0.52 deg = 156.5 -> 157 bins, as in the released code
-        return tuple(max(1, int(math.floor(e / s + 0.5))) for e, s in zip(extents, self.voxel_size))  # type: ignore
+        n_r, n_phi, n_theta = (max(1, math.floor(e / s + 0.5)) for e, s in zip(extents, self.voxel_size))
+        return n_r, n_phi, n_theta
 
     @property
     def num_voxels(self) -> int:
@@ -88,14 +90,14 @@ class SphericalGrid:
     @property
     def bin_size(self) -> tuple[float, float, float]:
         """Effective (metres, degrees, degrees) bin size."""
-        r0, dr, _, dp, _, dt, *_ = self.params
+        _, dr, _, dp, _, dt, *_ = self.params
         return dr, math.degrees(dp), math.degrees(dt)
 
     def to_json(self) -> dict:
         return asdict(self)
 
     @staticmethod
-    def from_json(d: dict) -> "SphericalGrid":
+    def from_json(d: dict) -> SphericalGrid:
         return SphericalGrid(voxel_size=tuple(d["voxel_size"]), r_range=tuple(d["r_range"]),
                              phi_range=tuple(d["phi_range"]), theta_range=tuple(d["theta_range"]),
                              name=d.get("name", "custom"))
@@ -112,25 +114,26 @@ def cartesian_to_spherical(xyz: np.ndarray) -> np.ndarray:
 
 
 def spherical_to_cartesian(rpt: np.ndarray) -> np.ndarray:
-    """(N, 3) r, phi, theta (radians) -> (N, 3) x = r cos(theta) cos(phi), y = r cos(theta) sin(phi), z = r sin(theta)."""
+    """(N, 3) r, phi, theta (radians) -> (N, 3) x = r cos(theta) cos(phi), y = r cos(theta) sin(phi),
+    z = r sin(theta)."""
     rpt = np.asarray(rpt, dtype=np.float64)
     r, phi, theta = rpt[:, 0], rpt[:, 1], rpt[:, 2]
     return np.stack([r * np.cos(theta) * np.cos(phi), r * np.cos(theta) * np.sin(phi), r * np.sin(theta)], axis=1)
 
 
 @numba.njit(cache=True, inline="always")
-def _voxel_of(x: float, y: float, z: float, params) -> tuple[int, int, int]:
+def voxel_of(x: float, y: float, z: float, params) -> tuple[int, int, int]:
     """Voxel index of one Cartesian point, or (-1, -1, -1) when it is outside the grid."""
     r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, wraps = params
     rho2 = x * x + y * y
     r = math.sqrt(rho2 + z * z)
-    ir = int(math.floor((r - r0) / dr))
+    ir = math.floor((r - r0) / dr)
     if ir < 0 or ir >= n_r:
         return -1, -1, -1
-    it = int(math.floor((math.atan2(z, math.sqrt(rho2)) - t0) / dt))
+    it = math.floor((math.atan2(z, math.sqrt(rho2)) - t0) / dt)
     if it < 0 or it >= n_theta:
         return -1, -1, -1
-    ip = int(math.floor((math.atan2(y, x) - p0) / dp))
+    ip = math.floor((math.atan2(y, x) - p0) / dp)
     if wraps:
         ip %= n_phi
     elif ip < 0 or ip >= n_phi:
@@ -153,7 +156,7 @@ def _voxel_indices(xyz: np.ndarray, params, out: np.ndarray) -> None:
             out[i, 1] = -1
             out[i, 2] = -1
             continue
-        ir, ip, it = _voxel_of(x, y, z, params)
+        ir, ip, it = voxel_of(x, y, z, params)
         out[i, 0] = ir
         out[i, 1] = ip
         out[i, 2] = it
@@ -232,11 +235,12 @@ class RegionConfig:
     sm_neighbourhood: half-width k of the (2k+1) x (2k+1) range-view window around an empty ray.
     sm_min_neighbours: an empty ray is signal miss when at least this many rays of its window have a return
         (the released code: window 3 x 3, per-ray hit counts summed, sum > 1).
-    ground_cut / ground_floor / ceiling: the released code's height filter (notes 2.2 step 5), off by default:
+    ground_cut / ground_floor / ceiling: the released code's height filter
+        (../shared/reference/original_implementation_notes.md §2.2 step 5), off by default:
         keep region voxels whose centre z is >= the lowest occupied voxel centre z of the same horizontal ring
         (rings of width dr in sqrt(x^2 + y^2); at least ground_floor; ground_floor for rings with no return)
         and < ceiling.
-    surface_band / band: the released code's band behind observed surfaces (step 6), off by default: keep region
+    surface_band / band: the released code's band behind observed surfaces (§2.2 step 6), off by default: keep region
         voxels that have an occupied voxel at 0..band[0] bins in front of them along r, within +-band[1] phi
         bins and +-band[2] theta bins.
     """
@@ -253,7 +257,7 @@ class RegionConfig:
         return asdict(self)
 
     @staticmethod
-    def from_json(d: dict) -> "RegionConfig":
+    def from_json(d: dict) -> RegionConfig:
         d = dict(d)
         d["band"] = tuple(d["band"])
         return RegionConfig(**d)
@@ -295,8 +299,7 @@ def _fill_regions(idx: np.ndarray, n_r: int, n_phi: int, n_theta: int, wraps: bo
         if ir < 0:
             continue
         flags[ir, ip, it] |= 4
-        if ir < first_hit[ip, it]:
-            first_hit[ip, it] = ir
+        first_hit[ip, it] = min(first_hit[ip, it], ir)
     for p in range(n_phi):
         for t in range(n_theta):
             sm[p, t] = False
@@ -328,7 +331,7 @@ def _fill_regions(idx: np.ndarray, n_r: int, n_phi: int, n_theta: int, wraps: bo
 
 def regions_from_indices(idx: np.ndarray, grid: SphericalGrid, config: RegionConfig = RegionConfig()) -> Regions:
     """Regions from (N, 3) voxel indices of the returns (rows of -1 = outside the grid are skipped)."""
-    r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, wraps = grid.params
+    *_, n_r, n_phi, n_theta, wraps = grid.params
     flags = np.zeros((n_r, n_phi, n_theta), dtype=np.uint8)
     first_hit = np.empty((n_phi, n_theta), dtype=np.int16)
     sm = np.empty((n_phi, n_theta), dtype=np.bool_)
@@ -338,9 +341,9 @@ def regions_from_indices(idx: np.ndarray, grid: SphericalGrid, config: RegionCon
         keep = np.ones(flags.shape, dtype=bool)
         occupied = (flags & OCCUPIED) != 0
         if config.ground_cut:
-            keep &= _height_filter(occupied, grid, config)
+            keep &= height_filter(occupied, grid, config)
         if config.surface_band:
-            keep &= _surface_band(occupied, grid, config.band)
+            keep &= surface_band(occupied, grid, config.band)
         flags[~keep] &= ~(OCCLUDED | SIGNAL_MISS)
     return Regions(grid=grid, flags=flags, first_hit=first_hit, signal_miss=sm, config=config)
 
@@ -352,7 +355,7 @@ def compute_regions(points: np.ndarray, grid: SphericalGrid, config: RegionConfi
 
 def _centre_fields(grid: SphericalGrid) -> tuple[np.ndarray, np.ndarray]:
     """Dense (n_r, 1, n_theta) voxel-centre height z and horizontal distance rho (independent of phi)."""
-    r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, _ = grid.params
+    r0, dr, _, _, t0, dt, n_r, _, n_theta, _ = grid.params
     r = r0 + (np.arange(n_r) + 0.5) * dr
     theta = t0 + (np.arange(n_theta) + 0.5) * dt
     z = r[:, None, None] * np.sin(theta)[None, None, :]
@@ -360,7 +363,8 @@ def _centre_fields(grid: SphericalGrid) -> tuple[np.ndarray, np.ndarray]:
     return z, rho
 
 
-def _height_filter(occupied: np.ndarray, grid: SphericalGrid, config: RegionConfig) -> np.ndarray:
+def height_filter(occupied: np.ndarray, grid: SphericalGrid, config: RegionConfig) -> np.ndarray:
+    """Dense bool keep-mask of RegionConfig.ground_cut, from the dense occupied voxels."""
     r0, dr, *_ = grid.params
     n_r = grid.shape[0]
     z, rho = _centre_fields(grid)
@@ -391,7 +395,8 @@ def _shift(a: np.ndarray, axis: int, offset: int, wrap: bool) -> np.ndarray:
     return out
 
 
-def _surface_band(occupied: np.ndarray, grid: SphericalGrid, band: tuple[int, int, int]) -> np.ndarray:
+def surface_band(occupied: np.ndarray, grid: SphericalGrid, band: tuple[int, int, int]) -> np.ndarray:
+    """Dense bool keep-mask of RegionConfig.surface_band (band: r, phi, theta bins), from the occupied voxels."""
     near = occupied.copy()
     for k in range(1, band[0] + 1):
         near |= _shift(occupied, 0, k, False)  # voxel k bins behind an occupied one
@@ -433,23 +438,23 @@ def _box_index_bounds(box: np.ndarray, params) -> tuple[int, int, int, int, int,
             d_hi = max(d_hi, d)
     zb, zt = cz - h / 2, cz + h / 2
     dz = 0.0 if zb <= 0.0 <= zt else min(abs(zb), abs(zt))
-    r_lo = int(math.floor((math.sqrt(rho_min * rho_min + dz * dz) - r0) / dr))
-    r_hi = int(math.floor((math.sqrt(rho_max * rho_max + max(zb * zb, zt * zt)) - r0) / dr))
+    r_lo = math.floor((math.sqrt(rho_min * rho_min + dz * dz) - r0) / dr)
+    r_hi = math.floor((math.sqrt(rho_max * rho_max + max(zb * zb, zt * zt)) - r0) / dr)
     th_lo, th_hi = math.inf, -math.inf
     for z in (zb, zt):
         for rho in (rho_min, rho_max):
             a = math.atan2(z, rho)
             th_lo = min(th_lo, a)
             th_hi = max(th_hi, a)
-    t_lo = max(int(math.floor((th_lo - t0) / dt)), 0)
-    t_hi = min(int(math.floor((th_hi - t0) / dt)), n_theta - 1)
+    t_lo = max(math.floor((th_lo - t0) / dt), 0)
+    t_hi = min(math.floor((th_hi - t0) / dt), n_theta - 1)
     r_lo = max(r_lo, 0)
     r_hi = min(r_hi, n_r - 1)
     if rho_min <= 0.0:
         p_lo, p_hi = 0, n_phi - 1
     else:
-        p_lo = int(math.floor((centre_phi + d_lo - p0) / dp))
-        p_hi = int(math.floor((centre_phi + d_hi - p0) / dp))
+        p_lo = math.floor((centre_phi + d_lo - p0) / dp)
+        p_hi = math.floor((centre_phi + d_hi - p0) / dp)
         if wraps:
             if p_hi - p_lo >= n_phi:
                 p_lo, p_hi = 0, n_phi - 1
@@ -458,7 +463,7 @@ def _box_index_bounds(box: np.ndarray, params) -> tuple[int, int, int, int, int,
             lo, hi = p_lo, p_hi
             p_lo, p_hi = max(lo, 0), min(hi, n_phi - 1)
             if p_lo > p_hi:
-                shift = int(round(2 * math.pi / dp))
+                shift = round(2 * math.pi / dp)
                 p_lo, p_hi = max(lo - shift, 0), min(hi - shift, n_phi - 1)
                 if p_lo > p_hi:
                     p_lo, p_hi = max(lo + shift, 0), min(hi + shift, n_phi - 1)
@@ -520,12 +525,18 @@ _NO_VALUES = np.zeros((0, 0, 0), dtype=np.float64)
 _NO_OUT = np.zeros(0, dtype=np.float64)
 
 
+def mark_box_voxels(boxes: np.ndarray, grid: SphericalGrid, flags: np.ndarray, bit: np.uint8) -> None:
+    """flags |= bit, in place, in every voxel whose centre lies in one of the (M, 7) boxes (faces inclusive);
+    flags: dense (n_r, n_phi, n_theta) uint8."""
+    boxes = np.ascontiguousarray(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
+    if len(boxes):
+        _box_voxel_op(boxes, grid.params, centre_tables(grid), flags, bit, _NO_VALUES, _NO_OUT)
+
+
 def box_voxel_mask(boxes: np.ndarray, grid: SphericalGrid) -> np.ndarray:
     """Dense (n_r, n_phi, n_theta) bool: the voxel centre lies in at least one (M, 7) box (faces inclusive)."""
     flags = np.zeros(grid.shape, dtype=np.uint8)
-    boxes = np.ascontiguousarray(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
-    if len(boxes):
-        _box_voxel_op(boxes, grid.params, centre_tables(grid), flags, np.uint8(1), _NO_VALUES, _NO_OUT)
+    mark_box_voxels(boxes, grid, flags, np.uint8(1))
     return flags != 0
 
 

@@ -63,7 +63,7 @@ def beam_elevations(config: SynthConfig) -> np.ndarray:
 def azimuth_grid(config: SynthConfig) -> tuple[float, float, np.ndarray]:
     """(first column edge, column width, column-centre azimuths), radians; azimuth 0 is +x, +y is left."""
     fov = math.radians(config.fov_deg)
-    n = max(1, int(round(config.fov_deg / config.azimuth_step_deg)))
+    n = max(1, round(config.fov_deg / config.azimuth_step_deg))
     step = fov / n
     start = -fov / 2
     return start, step, start + (np.arange(n) + 0.5) * step
@@ -126,8 +126,7 @@ def _slab(o, d, half, k, tmin, tmax, axis):
     if t1 > tmin:
         tmin = t1
         axis = k
-    if t2 < tmax:
-        tmax = t2
+    tmax = min(tmax, t2)
     return tmin, tmax, axis
 
 
@@ -463,8 +462,9 @@ def frame_from_scene(objects: list[SceneObject], occluders: list[SceneObject], c
     point_object = np.full(len(cast.owner), -1, dtype=np.int32)
     entity = cast.owner >= 0
     point_object[entity] = row_of[cast.owner[entity]]
+    width, height = config.image_size
     return SynthFrame(f"{frame_index:06d}", cast.points, point_object, labels, boxes, visible, unoccluded, calib,
-                      tuple(config.image_size))
+                      (width, height))
 
 
 def scene_rng(config: SynthConfig, frame_index: int) -> np.random.Generator:

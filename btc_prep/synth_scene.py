@@ -310,8 +310,11 @@ class _Placer:
         return float(self.rng.uniform(-math.pi, math.pi))
 
 
-def _truncated_normal(rng: np.random.Generator, mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
-    return np.asarray(mean) + np.asarray(std) * np.clip(rng.standard_normal(len(mean)), -2.5, 2.5)
+def _truncated_normal(rng: np.random.Generator, mean: tuple[float, float, float], std: tuple[float, float, float]
+                      ) -> tuple[float, float, float]:
+    """A size (l, w, h) around mean, at most 2.5 std away on each axis."""
+    l, w, h = np.asarray(mean) + np.asarray(std) * np.clip(rng.standard_normal(len(mean)), -2.5, 2.5)
+    return l, w, h
 
 
 # KITTI-like size statistics (l, w, h): mean and spread.

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from btc_prep.shapes import CLASS_WEIGHTS, DEFAULT_CLASSES, PaperHeuristic, ShapeConfig, assemble_shapes
+from btc_prep.heuristic import CLASS_WEIGHTS, PaperHeuristic, ShapeConfig
+from btc_prep.shapes import DEFAULT_CLASSES, assemble_shapes
 from btc_prep.shapes_released import ReleasedHeuristic
 from cli.errors import Command
 from cli.options import csv_list

@@ -13,12 +13,13 @@ from btc_prep.geometry import from_canonical, points_in_boxes, to_canonical
 from btc_prep.gtdb import frame_objects, objects_fingerprint
 from btc_prep.kitti import KittiLayout, read_velodyne
 from btc_prep.labels import (BORROWED, IN_BOX, OBSERVED, OWN, LabelConfig, SceneSource, bake_labels, compute_labels,
-                             compute_labels_numpy, label_and_weight, read_labels, table_labels)
+                             label_and_weight, read_labels, table_labels)
 from btc_prep.parquet_io import list_column, with_metadata, write_table_atomic
 from btc_prep.recover import parse_mode, recover_scene, shape_miss_kinds
 from btc_prep.spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, SphericalGrid, compute_regions,
                                 voxel_centres_cartesian, voxel_indices)
 from cli.prep import main
+from references import compute_labels_numpy
 
 KITTI = SphericalGrid.kitti()
 

@@ -4,11 +4,13 @@ S-bar contents, the train-only source pool, the real sample, and resume-after-ki
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numba
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -16,11 +18,14 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
+from btc_prep import heuristic as H
 from btc_prep import shapes as S
 from btc_prep.gtdb import GTDB_SCHEMA, read_objects
 from btc_prep.parquet_io import list_column, with_metadata, write_table_atomic
 from btc_prep.shapes_released import ReleasedConfig, select_released
 from cli.prep import main as prep_cli
+
+import references as R
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,7 +46,7 @@ def surface_object(rng: np.random.Generator, dims: np.ndarray, n: int) -> np.nda
 
 
 def random_objects(seed: int, n: int, cls: str = "Car", mirror: bool = True, frame_base: int = 0,
-                   max_points: int = 300) -> S.ObjectSet:
+                   max_points: int = 300) -> H.ObjectSet:
     rng = np.random.default_rng(seed)
     dims = rng.uniform([3.4, 1.5, 1.4], [4.6, 1.9, 1.8], size=(n, 3))
     own, mir = [], []
@@ -51,34 +56,34 @@ def random_objects(seed: int, n: int, cls: str = "Car", mirror: bool = True, fra
         m = p.copy()
         m[:, 1] *= -1
         mir.append(m if mirror else np.zeros((0, 3), np.float32))
-    return S.ObjectSet.from_lists([f"{frame_base + i:06d}" for i in range(n)], [i % 3 for i in range(n)],
+    return H.ObjectSet.from_lists([f"{frame_base + i:06d}" for i in range(n)], [i % 3 for i in range(n)],
                                   [cls] * n, dims, own, mir)
 
 
-def target_of(objs: S.ObjectSet, i: int, cfg: S.ShapeConfig) -> S.Target:
-    return S.make_target(objs.own(i), objs.mirrored(i), objs.dims[i], cfg.voxel_size, cfg.ground_clearance)
+def target_of(objs: H.ObjectSet, i: int, cfg: H.ShapeConfig) -> H.Target:
+    return H.make_target(objs.own(i), objs.mirrored(i), objs.dims[i], cfg.voxel_size, cfg.ground_clearance)
 
 
-def pool_of(objs: S.ObjectSet, cfg: S.ShapeConfig) -> S.SourcePool:
-    return S.SourcePool(objs, cfg.voxel_size, cfg.min_points, cfg.ground_clearance)
+def pool_of(objs: H.ObjectSet, cfg: H.ShapeConfig) -> H.SourcePool:
+    return H.SourcePool(objs, cfg.voxel_size, cfg.min_points, cfg.ground_clearance)
 
 
 # ---------------------------------------------------------------------------------------------- the terms
 def test_size_iou_closed_form_and_against_sampling():
-    assert S.size_iou([4, 2, 1.5], [[2, 1, 1.5]])[0] == pytest.approx(0.25)          # B inside A: 3 / 12
-    assert S.size_iou([4, 2, 1], [[2, 4, 1]])[0] == pytest.approx(4 / 12)           # 2*2*1 / (8 + 8 - 4)
-    assert S.size_iou([1, 1, 1], [[1, 1, 1]])[0] == pytest.approx(1.0)
+    assert H.size_iou([4, 2, 1.5], [[2, 1, 1.5]])[0] == pytest.approx(0.25)          # B inside A: 3 / 12
+    assert H.size_iou([4, 2, 1], [[2, 4, 1]])[0] == pytest.approx(4 / 12)           # 2*2*1 / (8 + 8 - 4)
+    assert H.size_iou([1, 1, 1], [[1, 1, 1]])[0] == pytest.approx(1.0)
     rng = np.random.default_rng(3)
     grid = (np.stack(np.meshgrid(*[np.arange(-2.5, 2.5, 0.04) + 0.02] * 3, indexing="ij"), -1)).reshape(-1, 3)
     for _ in range(3):
         a, b = rng.uniform(0.5, 4.5, 3), rng.uniform(0.5, 4.5, 3)
-        in_a, in_b = S.in_box(grid, a), S.in_box(grid, b)
+        in_a, in_b = H.in_box(grid, a), H.in_box(grid, b)
         sampled = (in_a & in_b).sum() / (in_a | in_b).sum()
-        assert S.size_iou(a, b[None])[0] == pytest.approx(sampled, abs=0.01)
+        assert H.size_iou(a, b[None])[0] == pytest.approx(sampled, abs=0.01)
 
 
 def test_heuristic_terms_on_hand_made_sets():
-    cfg = S.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="none", topk=None, min_points=0)
+    cfg = H.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="none", topk=None, min_points=0)
     a = np.array([[0.2, 0.2, 0.2], [1.2, 0.2, 0.2]]).astype(np.float32)  # voxels (0,0,0), (1,0,0)
     b = np.array([[0.2, 0.2, 0.7], [2.5, 0.5, 0.5], [2.7, 0.5, 0.5], [0.2, 0.2, -0.9]]).astype(np.float32)
     # nearest B point: 0.5 for the first A point, |(1.2,.2,.2)-(.2,.2,.7)| = sqrt(1.25) for the second
@@ -86,71 +91,71 @@ def test_heuristic_terms_on_hand_made_sets():
     # B voxels (0,0,0), (2,0,0), (2,0,0), (0,0,-1): new ones are (2,0,0) and (0,0,-1)
     dims_a, dims_b = np.array([4.0, 2.0, 2.0]), np.array([4.0, 2.0, 1.0])
     iou = 0.5
-    terms = S.brute_force_terms(a, dims_a, b, dims_b, cfg)
+    terms = R.brute_force_terms(a, dims_a, b, dims_b, cfg)
     assert (terms.chamfer, terms.iou, terms.extra) == (pytest.approx(chamfer), pytest.approx(iou), 2)
     assert terms.total == pytest.approx(chamfer - 2.0 * iou + 6.0 / 2)
-    assert S.half_chamfer(a, b) == pytest.approx(chamfer)
+    assert H.half_chamfer(a, b) == pytest.approx(chamfer)
 
     # the fast path on a one-source pool gives the same numbers
-    objs = S.ObjectSet.from_lists(["b"], [0], ["Car"], dims_b[None], [b])
+    objs = H.ObjectSet.from_lists(["b"], [0], ["Car"], dims_b[None], [b])
     pool = pool_of(objs, cfg)
-    target = S.make_target(a, np.zeros((0, 3)), dims_a, cfg.voxel_size)
-    sel = S.select_sources(target, pool, cfg)
+    target = H.make_target(a, np.zeros((0, 3)), dims_a, cfg.voxel_size)
+    sel = H.select_sources(target, pool, cfg)
     assert sel.sources.tolist() == [0]
     np.testing.assert_allclose([sel.chamfer[0], sel.iou[0], sel.extra[0], sel.total[0]],
                                [chamfer, iou, 2, terms.total])
 
     # clip: A's box is x in [-2, 2]; voxel (2,0,0) has its centre at x = 2.5, outside; only (0,0,-1) counts
-    clip = S.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="clip", topk=None, min_points=0)
-    assert S.brute_force_terms(a, dims_a, b, dims_b, clip).extra == 1
-    assert S.select_sources(target, pool_of(objs, clip), clip).extra.tolist() == [1]
-    np.testing.assert_array_equal(S.borrowed_points(target, pool_of(objs, clip), 0, clip), b[[3]])
-    np.testing.assert_array_equal(np.sort(S.borrowed_points(target, pool, 0, cfg), axis=0), np.sort(b[[1, 2, 3]], axis=0))
+    clip = H.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="clip", topk=None, min_points=0)
+    assert R.brute_force_terms(a, dims_a, b, dims_b, clip).extra == 1
+    assert H.select_sources(target, pool_of(objs, clip), clip).extra.tolist() == [1]
+    np.testing.assert_array_equal(H.borrowed_points(target, pool_of(objs, clip), 0, clip), b[[3]])
+    np.testing.assert_array_equal(np.sort(H.borrowed_points(target, pool, 0, cfg), axis=0), np.sort(b[[1, 2, 3]], axis=0))
 
     # mean reduction divides the chamfer term by |P_A|
-    mean = S.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="none", topk=None, min_points=0,
+    mean = H.ShapeConfig(alpha=2.0, beta=6.0, voxel_size=1.0, fit="none", topk=None, min_points=0,
                          chamfer_reduce="mean")
-    assert S.select_sources(target, pool_of(objs, mean), mean).chamfer[0] == pytest.approx(chamfer / 2)
+    assert H.select_sources(target, pool_of(objs, mean), mean).chamfer[0] == pytest.approx(chamfer / 2)
 
 
 def test_edge_cases_no_new_voxel_empty_target_few_sources():
-    cfg = S.ShapeConfig(alpha=1.0, beta=4.0, voxel_size=0.5, topk=None, min_points=3, fit="none")
+    cfg = H.ShapeConfig(alpha=1.0, beta=4.0, voxel_size=0.5, topk=None, min_points=3, fit="none")
     a = np.array([[0.1, 0.1, 0.1], [0.6, 0.1, 0.1], [0.1, 0.6, 0.1]])
     dims = np.array([2.0, 2.0, 2.0])
     same_voxels = a + 0.05                                               # inside A's voxels: adds nothing
     one_new = np.concatenate([a, [[-0.4, -0.4, -0.4]]])
     too_sparse = np.array([[-0.6, -0.6, -0.6], [0.9, 0.9, 0.9]])         # 2 points < min_points
-    objs = S.ObjectSet.from_lists(["f"] * 3, [0, 1, 2], ["Car"] * 3, np.tile(dims, (3, 1)),
+    objs = H.ObjectSet.from_lists(["f"] * 3, [0, 1, 2], ["Car"] * 3, np.tile(dims, (3, 1)),
                                   [same_voxels, one_new, too_sparse])
     pool = pool_of(objs, cfg)
-    target = S.make_target(a, np.zeros((0, 3)), dims, cfg.voxel_size)
-    sel = S.select_sources(target, pool, cfg)
+    target = H.make_target(a, np.zeros((0, 3)), dims, cfg.voxel_size)
+    sel = H.select_sources(target, pool, cfg)
     assert sel.sources.tolist() == [1]                                   # fewer than 3 valid sources: 1
     assert sel.extra.tolist() == [1.0] and sel.total[0] == pytest.approx(0.0 - 1.0 + 4.0)
     # A without points: chamfer term 0, every voxel of B is new
-    empty = S.make_target(np.zeros((0, 3)), np.zeros((0, 3)), dims, cfg.voxel_size)
-    sel = S.select_sources(empty, pool, cfg)
+    empty = H.make_target(np.zeros((0, 3)), np.zeros((0, 3)), dims, cfg.voxel_size)
+    sel = H.select_sources(empty, pool, cfg)
     assert sel.sources.tolist() == [1, 0]
     np.testing.assert_allclose(sel.chamfer, 0.0)
     np.testing.assert_allclose(sel.extra, [4, 3])
     np.testing.assert_allclose(sel.total, [-1 + 4 / 4, -1 + 4 / 3])
     # no valid source at all
-    none = S.ShapeConfig(min_points=100).for_class("Car")
-    assert S.select_sources(target, pool_of(objs, none), none).sources.tolist() == []
+    none = H.ShapeConfig(min_points=100).for_class("Car")
+    assert H.select_sources(target, pool_of(objs, none), none).sources.tolist() == []
 
 
 @pytest.mark.parametrize("cfg", [
-    S.ShapeConfig(topk=None, min_points=0).for_class("Car"),
-    S.ShapeConfig(topk=None, min_points=30, fit="none", chamfer_reduce="mean", alpha=1.0, beta=3.0),
-    S.ShapeConfig(topk=12, voxel_size=0.2, ground_clearance=0.1, num_sources=4).for_class("Pedestrian"),
+    H.ShapeConfig(topk=None, min_points=0).for_class("Car"),
+    H.ShapeConfig(topk=None, min_points=30, fit="none", chamfer_reduce="mean", alpha=1.0, beta=3.0),
+    H.ShapeConfig(topk=12, voxel_size=0.2, ground_clearance=0.1, num_sources=4).for_class("Pedestrian"),
 ])
 def test_top_k_equals_dense_brute_force(cfg):
     objs = random_objects(seed=7, n=32)
     pool = pool_of(objs, cfg)
     for i in range(0, len(objs), 2):
         target = target_of(objs, i, cfg)
-        fast = S.select_sources(target, pool, cfg, exclude=i)
-        brute = S.brute_force_select(target, pool, cfg, exclude=i)
+        fast = H.select_sources(target, pool, cfg, exclude=i)
+        brute = R.brute_force_select(target, pool, cfg, exclude=i)
         assert fast.sources.tolist() == [c for c, _ in brute]
         assert i not in fast.sources
         np.testing.assert_allclose(fast.total, [t.total for _, t in brute], rtol=1e-9)
@@ -160,23 +165,23 @@ def test_top_k_equals_dense_brute_force(cfg):
 
 
 def test_prefilter_keeps_the_largest_size_iou_and_breaks_ties_by_index():
-    assert S.top_k_desc(np.array([0.5, 0.9, 0.5, 0.7, 0.5]), 3).tolist() == [0, 1, 3]
-    assert S.top_k_desc(np.array([0.5, 0.9, 0.5, 0.7, 0.5]), 4).tolist() == [0, 1, 2, 3]
+    assert H.top_k_desc(np.array([0.5, 0.9, 0.5, 0.7, 0.5]), 3).tolist() == [0, 1, 3]
+    assert H.top_k_desc(np.array([0.5, 0.9, 0.5, 0.7, 0.5]), 4).tolist() == [0, 1, 2, 3]
     # identical sources tie on H: the lower pool index wins, in both fast and brute force
     objs = random_objects(seed=2, n=6)
     dup = objs.take(np.array([0, 1, 1, 2, 3, 4, 5, 1]))
-    cfg = S.ShapeConfig(topk=None, min_points=0).for_class("Car")
+    cfg = H.ShapeConfig(topk=None, min_points=0).for_class("Car")
     pool = pool_of(dup, cfg)
     target = target_of(dup, 1, cfg)
-    fast = S.select_sources(target, pool, cfg, exclude=1)
-    assert fast.sources.tolist() == [c for c, _ in S.brute_force_select(target, pool, cfg, exclude=1)]
+    fast = H.select_sources(target, pool, cfg, exclude=1)
+    assert fast.sources.tolist() == [c for c, _ in R.brute_force_select(target, pool, cfg, exclude=1)]
 
 
 def test_assembly_keeps_all_own_points_and_borrows_only_new_voxels():
-    cfg = S.ShapeConfig(topk=None, min_points=0)
+    cfg = H.ShapeConfig(topk=None, min_points=0)
     objs = random_objects(seed=11, n=20)
     pool = pool_of(objs, cfg)
-    heur = S.PaperHeuristic(cfg)
+    heur = H.PaperHeuristic(cfg)
     for i in range(0, 20, 3):
         sel, shape = heur.process("Car", objs.own(i), objs.mirrored(i), objs.dims[i], pool, i)
         own = np.concatenate([objs.own(i), objs.mirrored(i)])
@@ -185,25 +190,25 @@ def test_assembly_keeps_all_own_points_and_borrows_only_new_voxels():
         assert shape.points.dtype == np.float32
         borrowed = shape.points[shape.num_own:]
         assert len(borrowed) == shape.borrowed_counts.sum() and len(sel.sources) == len(shape.borrowed_counts)
-        vox_a = set(S.voxel_keys(own, cfg.voxel_size).tolist())
-        assert not vox_a & set(S.voxel_keys(borrowed, cfg.voxel_size).tolist())
-        assert S.in_box(borrowed, objs.dims[i] + cfg.voxel_size).all()
+        vox_a = set(H.voxel_keys(own, cfg.voxel_size).tolist())
+        assert not vox_a & set(H.voxel_keys(borrowed, cfg.voxel_size).tolist())
+        assert H.in_box(borrowed, objs.dims[i] + cfg.voxel_size).all()
         # every borrowed point is a point of the chosen sources
         srcs = np.concatenate([pool.source_cloud(int(s)) for s in sel.sources]) if len(sel.sources) else own
         assert cKDTree(srcs).query(borrowed)[0].max(initial=0) < 1e-6
         # the extra term counts exactly the voxels that were borrowed from each source
         start = shape.num_own
         for s, n, extra in zip(sel.sources, shape.borrowed_counts, sel.extra):
-            assert len(np.unique(S.voxel_keys(shape.points[start:start + n], cfg.voxel_size))) == extra
+            assert len(np.unique(H.voxel_keys(shape.points[start:start + n], cfg.voxel_size))) == extra
             start += n
 
 
 # ---------------------------------------------------------------------------------------------- released
-def released_direct(target: S.Target, pool: S.SourcePool, cfg: ReleasedConfig, exclude: int):
+def released_direct(target: H.Target, pool: H.SourcePool, cfg: ReleasedConfig, exclude: int):
     """The released rules with every D computed exactly and Python sets for cells."""
     half = target.dims / 2
     cand = [c for c in range(len(pool)) if c != exclude and pool.valid[c] and pool.num_voxels[c] > cfg.min_cells]
-    iou = {c: S.size_iou(target.dims, pool.dims[c][None])[0] for c in cand}
+    iou = {c: H.size_iou(target.dims, pool.dims[c][None])[0] for c in cand}
     if cfg.topk is not None:
         cand = sorted(sorted(cand, key=lambda c: (-iou[c], c))[:cfg.topk])
 
@@ -251,9 +256,9 @@ def released_direct(target: S.Target, pool: S.SourcePool, cfg: ReleasedConfig, e
 ])
 def test_released_variant_equals_direct_greedy(cfg):
     objs = random_objects(seed=5, n=30, max_points=150)
-    pool = S.SourcePool(objs, cfg.cell_size, 0, cfg.ground_clearance, bev=True)
+    pool = H.SourcePool(objs, cfg.cell_size, 0, cfg.ground_clearance, bev=True)
     for i in range(len(objs)):
-        target = S.make_target(objs.own(i), objs.mirrored(i), objs.dims[i], cfg.cell_size, cfg.ground_clearance,
+        target = H.make_target(objs.own(i), objs.mirrored(i), objs.dims[i], cfg.cell_size, cfg.ground_clearance,
                                bev=True)
         sel, added = select_released(target, pool, cfg, exclude=i)
         direct = released_direct(target, pool, cfg, i)
@@ -264,7 +269,7 @@ def test_released_variant_equals_direct_greedy(cfg):
 
 
 # ---------------------------------------------------------------------------------------------- Parquet runs
-def write_objects(path: Path, objs: S.ObjectSet, split: str) -> None:
+def write_objects(path: Path, objs: H.ObjectSet, split: str) -> None:
     """A gtdb objects table with the columns assemble-shapes reads (x, y, z + intensity 0)."""
     def pts4(values, offsets):
         return [np.column_stack([values[a:b], np.zeros(b - a, np.float32)]) for a, b in zip(offsets, offsets[1:])]
@@ -288,7 +293,7 @@ def small_gtdb(tmp_path) -> Path:
     gtdb = tmp_path / "gtdb"
     train = random_objects(seed=1, n=30)
     peds = random_objects(seed=2, n=8, cls="Pedestrian", mirror=False, frame_base=500)
-    both = S.ObjectSet.from_lists(
+    both = H.ObjectSet.from_lists(
         [*train.frame_id, *peds.frame_id], [*train.object_index, *peds.object_index], [*train.cls, *peds.cls],
         np.concatenate([train.dims, peds.dims]), [train.own(i) for i in range(30)] + [peds.own(i) for i in range(8)],
         [train.mirrored(i) for i in range(30)] + [peds.mirrored(i) for i in range(8)])
@@ -301,7 +306,7 @@ def small_gtdb(tmp_path) -> Path:
         own.append(partial if i % 2 == 0 else np.concatenate([own[-1], surface_object(rng, d, 400),
                                                               surface_object(rng, d, 400)]))
     mirrored = [np.column_stack([p[:, 0], -p[:, 1], p[:, 2]]) for p in own]
-    val = S.ObjectSet.from_lists([f"{900 + i // 2:06d}" for i in range(12)], [i % 2 for i in range(12)],
+    val = H.ObjectSet.from_lists([f"{900 + i // 2:06d}" for i in range(12)], [i % 2 for i in range(12)],
                                  ["Car"] * 12, dims, own, mirrored)
     write_objects(gtdb / "objects_train.parquet", both, "train")
     write_objects(gtdb / "objects_val.parquet", val, "val")
@@ -309,9 +314,9 @@ def small_gtdb(tmp_path) -> Path:
 
 
 def test_sources_come_from_train_only_and_never_the_target(small_gtdb, tmp_path):
-    cfg = S.ShapeConfig(topk=None, min_points=0)
+    cfg = H.ShapeConfig(topk=None, min_points=0)
     out = tmp_path / "out"
-    summaries = S.assemble_shapes(small_gtdb, out, S.PaperHeuristic(cfg), classes=("Car", "Pedestrian"),
+    summaries = S.assemble_shapes(small_gtdb, out, H.PaperHeuristic(cfg), classes=("Car", "Pedestrian"),
                                   chunk_size=7)
     assert [s.split for s in summaries] == ["train", "val"]
     train_ids = set(zip(read_objects(small_gtdb / "objects_train.parquet").column("frame_id").to_pylist(),
@@ -333,18 +338,28 @@ def test_sources_come_from_train_only_and_never_the_target(small_gtdb, tmp_path)
 
 
 def test_runner_rows_equal_direct_calls(small_gtdb, tmp_path):
-    cfg = S.ShapeConfig(topk=10, min_points=5)
-    S.assemble_shapes(small_gtdb, tmp_path / "o", S.PaperHeuristic(cfg), targets=("val",), classes=("Car",),
+    cfg = H.ShapeConfig(topk=10, min_points=5)
+    S.assemble_shapes(small_gtdb, tmp_path / "o", H.PaperHeuristic(cfg), targets=("val",), classes=("Car",),
                       chunk_size=5, workers=2)
     table = pq.read_table(tmp_path / "o" / "shapes_val.parquet")
     train = S.objects_from_table(read_objects(small_gtdb / "objects_train.parquet"), ("Car",))
     val = S.objects_from_table(read_objects(small_gtdb / "objects_val.parquet"), ("Car",))
     pool = pool_of(train, cfg)
     for i, row in enumerate(table.to_pylist()):
-        sel, shape = S.PaperHeuristic(cfg).process("Car", val.own(i), val.mirrored(i), val.dims[i], pool, -1)
+        sel, shape = H.PaperHeuristic(cfg).process("Car", val.own(i), val.mirrored(i), val.dims[i], pool, -1)
         assert row["source_frame_ids"] == list(train.frame_id[sel.sources])
         assert row["h_total"] == sel.total.tolist() and row["num_own"] == shape.num_own
         np.testing.assert_array_equal(np.asarray(row["points"], np.float32).reshape(-1, 3), shape.points)
+
+
+def _numba_threads(_index: int) -> int:
+    return numba.get_num_threads()
+
+
+@pytest.mark.skipif("fork" not in multiprocessing.get_all_start_methods(), reason="the chunk pool forks")
+def test_chunk_workers_run_numba_at_one_thread(monkeypatch):
+    monkeypatch.setattr(S, "_run_chunk", _numba_threads)
+    assert set(S._map_chunks(list(range(4)), workers=2)) == {1}
 
 
 def test_bad_inputs_name_the_file(small_gtdb, tmp_path):
@@ -387,10 +402,10 @@ def test_killed_run_resumes_to_identical_bytes(small_gtdb, tmp_path):
 
 def test_changed_parameters_do_not_reuse_chunks(small_gtdb, tmp_path):
     out = tmp_path / "o"
-    S.assemble_shapes(small_gtdb, out, S.PaperHeuristic(S.ShapeConfig()), targets=("val",), chunk_size=4,
+    S.assemble_shapes(small_gtdb, out, H.PaperHeuristic(H.ShapeConfig()), targets=("val",), chunk_size=4,
                       stop_after_chunks=2)
     assert len(list((out / ".shapes_work" / "val").glob("chunk_*"))) == 2
-    other = S.PaperHeuristic(S.ShapeConfig(alpha=1.0))
+    other = H.PaperHeuristic(H.ShapeConfig(alpha=1.0))
     [summary] = S.assemble_shapes(small_gtdb, out, other, targets=("val",), chunk_size=4)
     assert summary.chunks_reused == 0
     S.assemble_shapes(small_gtdb, tmp_path / "fresh", other, targets=("val",), chunk_size=4)
