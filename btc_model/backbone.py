@@ -8,17 +8,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .fusion import gather_at, max_pool_occupancy, merge_into_input
 from .data.voxelize import VoxelGrid
-from .sparse import SparseConv3d, SparseSequential, SparseTensor, SubMConv3d
-
-# Padding of each stage's strided conv (z, y, x); stage 1 has none. Stage 4 keeps z unpadded as SECOND does,
-# which takes KITTI's 41 height cells to 5 and, after the output conv, to 2.
-STAGE_PADDING = {2: (1, 1, 1), 3: (1, 1, 1), 4: (0, 1, 1)}
-
-
-def _bn_relu(channels: int) -> list[nn.Module]:
-    return [nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01), nn.ReLU()]
+from .fusion import gather_at, max_pool_occupancy, merge_into_input
+from .grid import OUT_LAYER, STAGE_LAYERS, STAGE_PADDING
+from .sparse import SparseConv3d, SparseSequential, SparseTensor, SubMConv3d, bn_relu
 
 
 @dataclass
@@ -46,20 +39,19 @@ class SparseBackbone(nn.Module):
         occ = {i: occupancy_channels if i in self.fuse_layers else 0 for i in (1, 2, 3, 4)}
         c1, c2, c3, c4 = channels
         self.layer1 = SparseSequential(
-            SubMConv3d(in_channels + occ[1], c1, 3, bias=False, indice_key="subm1"), *_bn_relu(c1),
-            SubMConv3d(c1, c1, 3, bias=False, indice_key="subm1"), *_bn_relu(c1))
+            SubMConv3d(in_channels + occ[1], c1, 3, bias=False, indice_key="subm1"), *bn_relu(c1),
+            SubMConv3d(c1, c1, 3, bias=False, indice_key="subm1"), *bn_relu(c1))
         self.down = nn.ModuleDict()
         self.blocks = nn.ModuleDict()
         for i, (cin, cout) in zip((2, 3, 4), ((c1, c2), (c2, c3), (c3, c4))):
             self.down[str(i)] = SparseSequential(
-                SparseConv3d(cin, cout, 3, stride=2, padding=STAGE_PADDING[i], bias=False, indice_key=f"spconv{i}"),
-                *_bn_relu(cout))
+                SparseConv3d(cin, cout, *STAGE_LAYERS[i], bias=False, indice_key=f"spconv{i}"),
+                *bn_relu(cout))
             self.blocks[str(i)] = SparseSequential(
-                SubMConv3d(cout + occ[i], cout, 3, bias=False, indice_key=f"subm{i}"), *_bn_relu(cout),
-                SubMConv3d(cout, cout, 3, bias=False, indice_key=f"subm{i}"), *_bn_relu(cout))
+                SubMConv3d(cout + occ[i], cout, 3, bias=False, indice_key=f"subm{i}"), *bn_relu(cout),
+                SubMConv3d(cout, cout, 3, bias=False, indice_key=f"subm{i}"), *bn_relu(cout))
         self.conv_out = SparseSequential(
-            SparseConv3d(c4, out_channels, (3, 1, 1), stride=(2, 1, 1), padding=0, bias=False,
-                         indice_key="spconv_down2"), *_bn_relu(out_channels))
+            SparseConv3d(c4, out_channels, *OUT_LAYER, bias=False, indice_key="spconv_down2"), *bn_relu(out_channels))
         self.out_channels = out_channels
 
     def forward(self, voxels: SparseTensor, occupancy: SparseTensor | None = None) -> BackboneOutput:

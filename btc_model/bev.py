@@ -75,8 +75,7 @@ class BEVBackbone(nn.Module):
             c_in = num_filters[i]
         self.total_stride = down
         self.out_channels = int(sum(num_upsample_filters))
-        # Channels-last weights and activations: oneDNN then convolves without re-laying out every map
-        # (the BEV network on a KITTI map, 2 CPU threads: 438-465 -> 371-388 ms).
+        # Channels-last weights and activations: oneDNN then convolves without re-laying out every map.
         self.to(memory_format=torch.channels_last)
 
     @classmethod

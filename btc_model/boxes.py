@@ -41,6 +41,21 @@ class Boxes:
         return Boxes(self.boxes.to(device), self.scores.to(device), self.labels.to(device))
 
 
+def rotate_xy(x: Tensor, y: Tensor, angle: Tensor) -> tuple[Tensor, Tensor]:
+    """(x, y) turned counter-clockwise about the origin by `angle` (radians, broadcast against x and y): a box's
+    local offsets into the sensor frame, or a scan turned by its augmentation angle. Torch twin of
+    btc_prep.geometry's numpy rotation."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return c * x - s * y, s * x + c * y
+
+
+def unrotate_xy(x: Tensor, y: Tensor, angle: Tensor) -> tuple[Tensor, Tensor]:
+    """The inverse of rotate_xy, (x, y) turned by -angle: sensor-frame offsets into a box's frame. Uses
+    sin(angle) itself rather than sin(-angle), so it is exactly the transposed rotation."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return c * x + s * y, -s * x + c * y
+
+
 def bev_corners(boxes: Tensor) -> Tensor:
     """(N, 7) -> (N, 4, 2) BEV corners, counter-clockwise from front-left (+l/2, +w/2)."""
     x, y, l, w, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6]
@@ -158,9 +173,7 @@ def _paired_intersection_chunk(a: Tensor, b: Tensor) -> Tensor:
     clipping), and its term is (t1 - t0) * cross(p, r). Everything is summed in A's frame.
     """
     eps = torch.finfo(a.dtype).eps * 64
-    ca, sa = torch.cos(a[:, 6]), torch.sin(a[:, 6])
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    bx, by = ca * dx + sa * dy, -sa * dx + ca * dy  # b's centre in a's frame
+    bx, by = unrotate_xy(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1], a[:, 6])  # b's centre in a's frame
     dyaw = b[:, 6] - a[:, 6]
     zero = torch.zeros_like(bx)
     frame_a = torch.stack([zero, zero, zero, a[:, 3], a[:, 4], zero, zero], dim=1)
@@ -169,10 +182,8 @@ def _paired_intersection_chunk(a: Tensor, b: Tensor) -> Tensor:
     ra = pa.roll(-1, dims=1) - pa
     rb = pb.roll(-1, dims=1) - pb
     # A's edges in B's frame.
-    cr, sr = torch.cos(dyaw)[:, None], torch.sin(dyaw)[:, None]
-    qx, qy = pa[..., 0] - bx[:, None], pa[..., 1] - by[:, None]
-    pa_b = torch.stack([cr * qx + sr * qy, -sr * qx + cr * qy], dim=-1)
-    ra_b = torch.stack([cr * ra[..., 0] + sr * ra[..., 1], -sr * ra[..., 0] + cr * ra[..., 1]], dim=-1)
+    pa_b = torch.stack(unrotate_xy(pa[..., 0] - bx[:, None], pa[..., 1] - by[:, None], dyaw[:, None]), dim=-1)
+    ra_b = torch.stack(unrotate_xy(ra[..., 0], ra[..., 1], dyaw[:, None]), dim=-1)
     scale = torch.maximum(torch.maximum(a[:, 3], a[:, 4]),
                           torch.maximum(torch.maximum(b[:, 3], b[:, 4]), bx.abs() + by.abs()))
     tol = (eps * scale)[:, None]

@@ -22,8 +22,8 @@ from typing import Any
 
 from btc_prep.errors import InputError
 
-# Psi down-samples x and y by 8 (three stride-2 sparse convs, App. D); the RPN runs at that resolution.
-BACKBONE_STRIDE = 8
+from .data.voxelize import VoxelGrid
+from .grid import BACKBONE_STRIDE, PsiShapes
 
 
 class ConfigError(ValueError):
@@ -119,11 +119,18 @@ class DataConfig:
     fov_only: bool = True  # released: only points that project into the camera image
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
+    def voxel_grid(self) -> VoxelGrid:
+        """The detection voxels: Psi's input grid."""
+        return VoxelGrid(tuple(self.point_cloud_range), tuple(self.voxel_size))
+
+    def stage_shapes(self) -> PsiShapes:
+        """Spatial shapes of Psi's stages on the detection voxels."""
+        return PsiShapes.of(self.voxel_grid().spatial_shape)
+
     @property
     def grid_size(self) -> tuple[int, int, int]:
         """Detection voxels along (x, y, z)."""
-        r, v = self.point_cloud_range, self.voxel_size
-        return tuple(int(round((r[i + 3] - r[i]) / v[i])) for i in range(3))  # type: ignore[return-value]
+        return self.voxel_grid().shape_xyz
 
     @property
     def bev_feature_shape(self) -> tuple[int, int]:
@@ -218,7 +225,7 @@ class NmsConfig:
 
 @dataclass(frozen=True)
 class RpnConfig:
-    """Anchor head, target assignment and losses (paper App. C, Eq. 11-13)."""
+    """Anchor head, target assignment, box encoding and losses (paper App. C, Eq. 13)."""
 
     # Sizes and bottoms: OpenPCDet's KITTI averages (released config for Car); thresholds: paper App. C.
     anchors: tuple[AnchorClassConfig, ...] = (
@@ -573,7 +580,7 @@ def validate(config: BtcDetConfig) -> None:
     _check(roi.bg_low_threshold <= min(roi.reg_fg_threshold, roi.cls_fg_threshold), "model.roi.bg_low_threshold",
            "must not exceed reg_fg_threshold or cls_fg_threshold")
     if roi.fgeo_layout == "paper":  # its z-only window (kernel 3, no padding) needs 3 z cells at stage 3
-        z_stage3 = ((data.grid_size[2] - 1) // 2 + 1 - 1) // 2 + 1
+        z_stage3 = data.stage_shapes().stages[2][0]
         _check(z_stage3 >= 3, "model.roi.fgeo_layout",
                f"'paper' needs at least 3 z cells at Psi's stage 3, the grid's {data.grid_size[2]} z voxels give "
                f"{z_stage3}; use 'released' or more z voxels")

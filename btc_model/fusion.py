@@ -8,6 +8,7 @@ import torch
 
 from btc_prep.spherical import SphericalGrid
 
+from .boxes import rotate_xy
 from .data.voxelize import VoxelGrid
 from .sparse import SparseMaxPool3d, SparseTensor, flat_keys
 
@@ -40,10 +41,7 @@ def spherical_to_cartesian_max(prob: torch.Tensor, indices: torch.Tensor, grid: 
     """
     device = prob.device
     centres = spherical_centres(indices, grid)
-    angle = rotation.to(torch.float64)[indices[:, 0].long()]
-    c, s = torch.cos(angle), torch.sin(angle)
-    x = c * centres[:, 0] - s * centres[:, 1]
-    y = s * centres[:, 0] + c * centres[:, 1]
+    x, y = rotate_xy(centres[:, 0], centres[:, 1], rotation.to(torch.float64)[indices[:, 0].long()])
     xyz = torch.stack([x, y, centres[:, 2]], dim=1)
     lo = torch.tensor(voxel_grid.point_range[:3], dtype=torch.float64, device=device)
     vs = torch.tensor(voxel_grid.voxel_size, dtype=torch.float64, device=device)
@@ -113,10 +111,7 @@ def spherical_index_of_sites(indices: torch.Tensor, voxel_grid: VoxelGrid, grid:
     r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, _ = grid.params
     idx = indices.long()
     centre = voxel_centres(idx, voxel_grid, torch.float64)
-    angle = -rotation.to(torch.float64)[idx[:, 0]]
-    c, s = torch.cos(angle), torch.sin(angle)
-    x = c * centre[:, 0] - s * centre[:, 1]
-    y = s * centre[:, 0] + c * centre[:, 1]
+    x, y = rotate_xy(centre[:, 0], centre[:, 1], -rotation.to(torch.float64)[idx[:, 0]])
     rho = torch.hypot(x, y)
     ir = torch.floor((torch.hypot(rho, centre[:, 2]) - r0) / dr).long()
     ip = torch.floor((torch.atan2(y, x) - p0) / dp).long()

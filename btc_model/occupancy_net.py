@@ -15,13 +15,9 @@ from torch import nn
 from btc_prep.spherical import SphericalGrid
 
 from .sparse import (SparseConv3d, SparseConvTranspose3d, SparseInverseConv3d, SparseSequential, SparseTensor,
-                     SubMConv3d, conv_output_shape)
+                     SubMConv3d, bn_relu, conv_output_shape)
 
 UP_MODES = ("transpose", "inverse")
-
-
-def _bn_relu(channels: int) -> list[nn.Module]:
-    return [nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01), nn.ReLU()]
 
 
 def spherical_sparse_shape(grid: SphericalGrid) -> tuple[int, int, int]:
@@ -67,18 +63,18 @@ class OccupancyNet(nn.Module):
             out_pad = tuple(f - (2 * c - 1) for c, f in zip(coarse, fine))
             return SparseConvTranspose3d(cin, cout, 3, stride=2, padding=1, output_padding=out_pad, bias=False)
 
-        self.conv0 = SparseSequential(SparseConv3d(in_channels, c0, 3, padding=1, bias=False), *_bn_relu(c0))
+        self.conv0 = SparseSequential(SparseConv3d(in_channels, c0, 3, padding=1, bias=False), *bn_relu(c0))
         self.down1 = SparseSequential(SparseConv3d(c0, c1, 3, stride=2, padding=1, bias=False, indice_key="occ_down1"),
-                                      *_bn_relu(c1), SubMConv3d(c1, c1, 3, bias=False, indice_key="occ_subm1"),
-                                      *_bn_relu(c1))
+                                      *bn_relu(c1), SubMConv3d(c1, c1, 3, bias=False, indice_key="occ_subm1"),
+                                      *bn_relu(c1))
         self.down2 = SparseSequential(SparseConv3d(c1, c2, 3, stride=2, padding=1, bias=False, indice_key="occ_down2"),
-                                      *_bn_relu(c2), SubMConv3d(c2, c2, 3, bias=False, indice_key="occ_subm2"),
-                                      *_bn_relu(c2))
-        self.up1 = SparseSequential(up(c2, c3, s2, s1, "occ_down2"), *_bn_relu(c3))
-        self.refine1 = SparseSequential(SubMConv3d(c3, c3, 3, bias=False), *_bn_relu(c3))
-        self.up2 = SparseSequential(up(c3, c4, s1, s0, "occ_down1"), *_bn_relu(c4))
+                                      *bn_relu(c2), SubMConv3d(c2, c2, 3, bias=False, indice_key="occ_subm2"),
+                                      *bn_relu(c2))
+        self.up1 = SparseSequential(up(c2, c3, s2, s1, "occ_down2"), *bn_relu(c3))
+        self.refine1 = SparseSequential(SubMConv3d(c3, c3, 3, bias=False), *bn_relu(c3))
+        self.up2 = SparseSequential(up(c3, c4, s1, s0, "occ_down1"), *bn_relu(c4))
         # refine2 and the head run on the same sites: one rulebook (189k sites on a KITTI frame).
-        self.refine2 = SparseSequential(SubMConv3d(c4, c4, 3, bias=False, indice_key="occ_fine"), *_bn_relu(c4))
+        self.refine2 = SparseSequential(SubMConv3d(c4, c4, 3, bias=False, indice_key="occ_fine"), *bn_relu(c4))
         self.head = SubMConv3d(c4, 1, 3, bias=True, indice_key="occ_fine")
         nn.init.constant_(self.head.bias, -2.0)  # start near P = 0.12: most region voxels are empty
 

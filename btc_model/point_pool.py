@@ -1,4 +1,5 @@
-"""The released ROI head's point branches (notes §4.3), an option of the refinement: at the centre of each of a
+"""The released ROI head's point branches (reference notes sec. 4.3,
+../shared/reference/original_implementation_notes.md), an option of the refinement: at the centre of each of a
 proposal's 27 shifted local grids, ball-query the nearby points, express them in the proposal's frame, run a
 shared MLP and max-pool.
 
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from .boxes import rotate_xy, unrotate_xy
 from .roi_pool import GRID_SHIFTS
 
 # Candidate (proposal, point) distances computed at once: bounds the (R, 27, M) temporaries.
@@ -50,9 +52,7 @@ def grid_centres(rois: Tensor, shift_lambda: float) -> Tensor:
     """Centres of the 27 shifted local grids of each RoI (N, 7) -> (N, 27, 3), in GRID_SHIFTS order."""
     shifts = torch.tensor(GRID_SHIFTS, dtype=rois.dtype, device=rois.device) * shift_lambda
     local = shifts[None] * rois[:, None, 3:6]
-    c, s = torch.cos(rois[:, 6:7]), torch.sin(rois[:, 6:7])
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
+    x, y = rotate_xy(local[..., 0], local[..., 1], rois[:, 6:7])
     return torch.stack([x, y, local[..., 2]], dim=-1) + rois[:, None, :3]
 
 
@@ -138,7 +138,7 @@ class PointBranch(nn.Module):
         spread = (centres - rois[:, None, :3]).norm(dim=-1).amax(dim=1) if n else rois.new_zeros(0)
         groups = ball_query(points.xyz, points.batch, centres, roi_batch, rois[:, :3], spread + max(self.radii),
                             self.radii, self.nsamples)
-        c, s = torch.cos(rois[:, 6]), torch.sin(rois[:, 6])
+        yaw = rois[:, 6, None, None]
         outs = []
         for (idx, found), mlp in zip(groups, self.mlps):
             if points.xyz.shape[0] == 0:
@@ -146,8 +146,7 @@ class PointBranch(nn.Module):
             else:
                 rel = points.xyz[idx] - centres[:, :, None, :]  # (R, 27, K, 3)
                 # Into the RoI's frame (released POINT_ROT): rotate by -yaw.
-                x = c[:, None, None] * rel[..., 0] + s[:, None, None] * rel[..., 1]
-                y = -s[:, None, None] * rel[..., 0] + c[:, None, None] * rel[..., 1]
+                x, y = unrotate_xy(rel[..., 0], rel[..., 1], yaw)
                 grouped = torch.stack([x, y, rel[..., 2], points.feature[idx]], dim=-1)
                 grouped = grouped * (found > 0)[..., None, None].to(grouped.dtype)
             k = grouped.shape[2]

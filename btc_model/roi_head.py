@@ -22,25 +22,24 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .backbone import STAGE_PADDING, BackboneOutput
-from .boxes import Boxes, classwise_nms, iou3d
+from .backbone import BackboneOutput
+from .boxes import Boxes, classwise_nms, iou3d, unrotate_xy
 from .config import BtcDetConfig, RoiConfig
 from .data.voxelize import VoxelGrid
 from .fusion import gather_at, max_pool_occupancy, voxel_centres
+from .grid import STAGE_LAYERS, STAGE_PADDING, conv_output_size
 from .point_pool import PointBranch, PointSet, grid_centres
 from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
 from .rpn import smooth_l1, wrap_angle
-from .sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d
+from .sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d, bn_relu
 
 # Paddings of the three stride-2 windows between Psi's input grid and its stage-4 (released f_geo) grid.
 FGEO_PADDINGS = [STAGE_PADDING[i] for i in (2, 3, 4)]
 FGEO_LAYOUTS = ("paper", "released")
+# Psi's stages whose strided windows lie between its input grid and f_geo's base stage (3 or 4).
+_FGEO_DOWN_STAGES = {"paper": (2, 3), "released": (2, 3, 4)}
 # Paper layout: stage 3's x / y cells (two stride-2 windows), z reduced to stage 4's count by one z-only window.
 _PAPER_Z_DOWN = ((3, 1, 1), (2, 1, 1), (0, 0, 0))  # kernel, stride, padding (z, y, x)
-
-
-def _bn_relu(channels: int) -> list[nn.Module]:
-    return [nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01), nn.ReLU()]
 
 
 # ------------------------------------------------------------------------------------------------ f_geo
@@ -73,40 +72,36 @@ class LocalGeometry(nn.Module):
         occ = occupancy_channels if fuse_occupancy else 0
         if layout == "paper":
             self.from_stage2 = SparseSequential(
-                SparseConv3d(c2, c3, 3, stride=2, padding=STAGE_PADDING[3], bias=False, indice_key="spconv3"),
-                *_bn_relu(c3))
+                SparseConv3d(c2, c3, *STAGE_LAYERS[3], bias=False, indice_key="spconv3"), *bn_relu(c3))
             self.from_stage4 = SparseSequential(
-                SparseInverseConv3d(c4, c4, 3, indice_key="spconv4", bias=False), *_bn_relu(c4))
+                SparseInverseConv3d(c4, c4, 3, indice_key="spconv4", bias=False), *bn_relu(c4))
             cin = c3 + c3 + c4 + occ
             kernel, stride, padding = _PAPER_Z_DOWN
             self.fuse = SparseSequential(
                 SparseConv3d(cin, out_channels, kernel, stride=stride, padding=padding, bias=False),
-                *_bn_relu(out_channels),
-                SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels))
+                *bn_relu(out_channels),
+                SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *bn_relu(out_channels))
         else:
             # Released x_combine: down2 32 -> 32 -> 64, down3 64 -> 64 (here c2 -> c2 -> c3 and c3 -> c3).
             self.from_stage2 = SparseSequential(
-                SparseConv3d(c2, c2, 3, stride=2, padding=STAGE_PADDING[3], bias=False, indice_key="spconv3"),
-                *_bn_relu(c2),
-                SparseConv3d(c2, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
-                *_bn_relu(c3))
+                SparseConv3d(c2, c2, *STAGE_LAYERS[3], bias=False, indice_key="spconv3"), *bn_relu(c2),
+                SparseConv3d(c2, c3, *STAGE_LAYERS[4], bias=False, indice_key="spconv4"), *bn_relu(c3))
             self.from_stage3 = SparseSequential(
-                SparseConv3d(c3, c3, 3, stride=2, padding=STAGE_PADDING[4], bias=False, indice_key="spconv4"),
-                *_bn_relu(c3))
+                SparseConv3d(c3, c3, *STAGE_LAYERS[4], bias=False, indice_key="spconv4"), *bn_relu(c3))
             cin = 2 * c3 + c4 + occ
             self.fuse = SparseSequential(
-                SubMConv3d(cin, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels),
-                SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *_bn_relu(out_channels))
+                SubMConv3d(cin, out_channels, 3, bias=False, indice_key="fgeo"), *bn_relu(out_channels),
+                SubMConv3d(out_channels, out_channels, 3, bias=False, indice_key="fgeo"), *bn_relu(out_channels))
         self.in_channels = cin
         self.out_channels = out_channels
 
     def occupancy_windows(self) -> list[tuple[int, int, int]]:
         """Paddings of the stride-2 max-pool windows that take P(O_S)_perp onto the combined grid."""
-        return FGEO_PADDINGS[:2] if self.layout == "paper" else FGEO_PADDINGS
+        return [STAGE_PADDING[i] for i in _FGEO_DOWN_STAGES[self.layout]]
 
     def map_frame(self, voxel_grid: VoxelGrid) -> MapFrame:
         """Where f_geo's cells lie, for Psi's input grid `voxel_grid`."""
-        layers = [((3, 3, 3), (2, 2, 2), p) for p in self.occupancy_windows()]
+        layers = [STAGE_LAYERS[i] for i in _FGEO_DOWN_STAGES[self.layout]]
         if self.layout == "paper":
             layers.append(_PAPER_Z_DOWN)
         return MapFrame.after_layers(voxel_grid, layers)
@@ -152,9 +147,9 @@ def encode_residuals(gt: Tensor, rois: Tensor) -> Tensor:
     """Eq. 15-16 in the RoI's frame: ((dx, dy) rotated by -yaw_p) / d_p, dz / h_p, log size ratios and the
     folded heading residual. (K, 7), (K, 7) -> (K, 7)."""
     dx, dy, dz = (gt[:, :3] - rois[:, :3]).unbind(-1)
-    c, s = torch.cos(rois[:, 6]), torch.sin(rois[:, 6])
+    lx, ly = unrotate_xy(dx, dy, rois[:, 6])
     diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
-    return torch.stack([(c * dx + s * dy) / diag, (-s * dx + c * dy) / diag, dz / rois[:, 5],
+    return torch.stack([lx / diag, ly / diag, dz / rois[:, 5],
                         torch.log(gt[:, 3] / rois[:, 3]), torch.log(gt[:, 4] / rois[:, 4]),
                         torch.log(gt[:, 5] / rois[:, 5]), fold_heading(gt[:, 6] - rois[:, 6])], dim=-1)
 
@@ -253,10 +248,6 @@ class RoiTargets:
     reg_mask: Tensor  # (R,) bool: IoU >= reg_fg_threshold
 
 
-def _conv_out(n: int, kernel: int, stride: int, padding: int) -> int:
-    return (n + 2 * padding - kernel) // stride + 1
-
-
 # ------------------------------------------------------------------------------------------ aggregation
 
 
@@ -270,9 +261,9 @@ class SparseGridAggregation(nn.Module):
         super().__init__()
         self.grid_zyx = tuple(grid_zyx)
         self.layers = SparseSequential(
-            SparseConv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False), *_bn_relu(channels),
-            SparseConv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False), *_bn_relu(channels),
-            SparseConv3d(channels, channels, rest, stride=rest, padding=0, bias=False), *_bn_relu(channels))
+            SparseConv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False), *bn_relu(channels),
+            SparseConv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False), *bn_relu(channels),
+            SparseConv3d(channels, channels, rest, stride=rest, padding=0, bias=False), *bn_relu(channels))
 
     def forward(self, cells: Tensor) -> Tensor:
         """(G, C, gz, gy, gx) cell features -> (G, C)."""
@@ -297,31 +288,21 @@ class RoiHead(nn.Module):
 
     voxel_grid: Psi's input grid (f_geo's cell positions follow from it, STAGE_PADDING and fgeo_layout).
     stage_channels: channels of Psi's stages 1-4. fuse_occupancy: P(O_S)_perp enters f_geo (fuse_fgeo).
-    settings: grid, sampling, target and post-processing values (RoiConfig). channels: f_geo and
-    aggregation width (released 128). shared_fc / branch_fc / dropout: the FC layers (released 256, 128 /
-    64 / 0.3). add_gt_boxes: the frame's GT boxes join the proposals before sampling (training).
-    point_branches: the released raw / occupancy point branches (point_pool.py) join each grid's features.
-    aggregation: "dense" convs over all cells of the local grids, or "sparse" convs over the non-empty cells
-    only (SparseGridAggregation).
-    smooth_l1_beta: of the residual loss (OpenPCDet's 1/9). fgeo_layout: "paper" (400 x 352 x 5 on KITTI) or
-    "released" (x_combine, 200 x 176 x 5); see LocalGeometry.
+    settings: everything else (RoiConfig): the network (channels, point_branches, aggregation, fgeo_layout, the
+    FC layers), proposal sampling and targets, the loss and the post-processing.
     """
 
     def __init__(self, voxel_grid: VoxelGrid, stage_channels: tuple[int, int, int, int], fuse_occupancy: bool = True,
-                 settings: RoiConfig = RoiConfig(), channels: int = 128, shared_fc: tuple[int, ...] = (256, 128),
-                 branch_fc: tuple[int, ...] = (64,), dropout: float = 0.3, add_gt_boxes: bool = True,
-                 smooth_l1_beta: float = 1.0 / 9.0, fgeo_layout: str = "paper", point_branches: bool = True,
-                 aggregation: str = "sparse"):
+                 settings: RoiConfig = RoiConfig()):
         super().__init__()
         self.settings = settings
-        self.add_gt_boxes = add_gt_boxes
-        self.smooth_l1_beta = smooth_l1_beta
-        self.geometry = LocalGeometry(tuple(stage_channels), channels, fuse_occupancy, layout=fgeo_layout)
+        channels = settings.channels
+        self.geometry = LocalGeometry(tuple(stage_channels), channels, fuse_occupancy, layout=settings.fgeo_layout)
         self.frame = self.geometry.map_frame(voxel_grid)
         self.voxel_grid = voxel_grid
         self.raw_points = self.occupancy_points = None
         per_grid = channels
-        if point_branches:
+        if settings.point_branches:
             self.raw_points = PointBranch(settings.raw_point_radii, settings.raw_point_samples, settings.point_mlp)
             per_grid += self.raw_points.out_channels
             if fuse_occupancy:
@@ -330,12 +311,12 @@ class RoiHead(nn.Module):
                 per_grid += self.occupancy_points.out_channels
         gx, gy, gz = settings.grid_size
         # App. D: strides (1,1,2), (1,2,2) with zero padding, then a window covering what is left, unpadded.
-        y2 = _conv_out(_conv_out(gy, 3, 1, 1), 3, 2, 1)
-        x2 = _conv_out(_conv_out(gx, 3, 2, 1), 3, 2, 1)
+        y2 = conv_output_size(conv_output_size(gy, 3, 1, 1), 3, 2, 1)
+        x2 = conv_output_size(conv_output_size(gx, 3, 2, 1), 3, 2, 1)
         rest = (gz, y2, x2)
-        if aggregation == "sparse":
+        if settings.aggregation == "sparse":
             self.aggregate = SparseGridAggregation(channels, (gz, gy, gx), rest)
-        elif aggregation == "dense":
+        elif settings.aggregation == "dense":
             self.aggregate = nn.Sequential(
                 nn.Conv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False),
                 nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
@@ -344,11 +325,12 @@ class RoiHead(nn.Module):
                 nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
                 nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
                 nn.Flatten())
-            # The pooled cells arrive channels-last (a view of (points, C)); weights to match spare oneDNN
-            # a re-layout per call (412-431 -> 390-394 ms for 100 RoIs on 2 CPU threads).
+            # The pooled cells arrive channels-last (a view of (points, C)); channels-last weights let oneDNN
+            # take them as they are instead of re-laying them out on every call.
             self.aggregate.to(memory_format=torch.channels_last_3d)
         else:
-            raise ValueError(f"aggregation must be 'dense' or 'sparse', got {aggregation!r}")
+            raise ValueError(f"aggregation must be 'dense' or 'sparse', got {settings.aggregation!r}")
+        shared_fc, branch_fc, dropout = settings.shared_fc, settings.branch_fc, settings.dropout
         self.shared = self._fc(len(GRID_SHIFTS) * per_grid, shared_fc, dropout)
         width = shared_fc[-1] if shared_fc else len(GRID_SHIFTS) * per_grid
         self.cls_branch = nn.Sequential(self._fc(width, branch_fc, dropout),
@@ -375,11 +357,7 @@ class RoiHead(nn.Module):
 
     @classmethod
     def from_config(cls, config: BtcDetConfig, stage_channels: tuple[int, int, int, int]) -> "RoiHead":
-        grid = VoxelGrid(tuple(config.data.point_cloud_range), tuple(config.data.voxel_size))
-        roi = config.model.roi
-        return cls(grid, stage_channels, config.model.occupancy.fuse_fgeo, roi, roi.channels, tuple(roi.shared_fc),
-                   tuple(roi.branch_fc), roi.dropout, roi.add_gt_boxes, roi.smooth_l1_beta, roi.fgeo_layout,
-                   roi.point_branches, roi.aggregation)
+        return cls(config.data.voxel_grid(), stage_channels, config.model.occupancy.fuse_fgeo, config.model.roi)
 
     # ------------------------------------------------------------------------------------- forward
     def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
@@ -446,7 +424,7 @@ class RoiHead(nn.Module):
             lab = lab.to(rois.device).long()
             if gt.dim() != 2 or gt.shape[1] != 7 or lab.shape != gt.shape[:1]:
                 raise ValueError(f"GT boxes must be (G, 7) with labels (G,), got {tuple(gt.shape)}, {tuple(lab.shape)}")
-            if self.add_gt_boxes:
+            if s.add_gt_boxes:
                 rois, labels = torch.cat([rois, gt]), torch.cat([labels, lab])
                 scores = torch.cat([scores, scores.new_ones(gt.shape[0])])
             max_iou, assigned = match_rois(rois, labels, gt, lab)
@@ -471,7 +449,7 @@ class RoiHead(nn.Module):
         conf = targets.confidence.to(output.confidence)
         cls = F.binary_cross_entropy_with_logits(output.confidence, conf, reduction="sum") / norm
         diff = output.residuals - targets.residuals.to(output.residuals)
-        reg = (smooth_l1(diff, self.smooth_l1_beta).sum(dim=1) * targets.reg_mask.to(diff.dtype)).sum() / norm
+        reg = (smooth_l1(diff, self.settings.smooth_l1_beta).sum(dim=1) * targets.reg_mask.to(diff.dtype)).sum() / norm
         return {"roi_cls": cls, "roi_reg": reg, "roi": cls + reg}
 
     # ------------------------------------------------------------------------------------ inference

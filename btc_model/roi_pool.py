@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .boxes import rotate_xy
 from .data.voxelize import VoxelGrid
 from .sparse import SparseTensor, flat_keys
 
@@ -76,10 +77,7 @@ def local_grid_points(rois: Tensor, grid_size: tuple[int, int, int], shift_lambd
     cz, cy, cx = torch.meshgrid(centres(gz), centres(gy), centres(gx), indexing="ij")
     cells = torch.stack([cx, cy, cz], dim=-1) * size_factor  # (gz, gy, gx, 3), in units of the RoI size
     local = (shifts[:, None, None, None, :] + cells[None])[None] * size[:, None, None, None, None, :]
-    c = torch.cos(rois[:, 6])[:, None, None, None, None]
-    s = torch.sin(rois[:, 6])[:, None, None, None, None]
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
+    x, y = rotate_xy(local[..., 0], local[..., 1], rois[:, 6, None, None, None, None])
     world = torch.stack([x, y, local[..., 2]], dim=-1)
     return world + rois[:, None, None, None, None, :3]
 

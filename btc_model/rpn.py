@@ -1,4 +1,4 @@
-"""Region proposal network on the BEV map: anchors, target assignment, box coder (Eq. 11-12), losses (Eq. 13).
+"""Region proposal network on the BEV map: anchors, target assignment, box coder (App. C's box encoding), losses (Eq. 13).
 
 Layout. The BEV map is (B, C, H, W) with H along y and W along x. Every cell holds `per_location` anchors:
 for each class of config.data.classes (in order) one anchor per rotation. Flat anchor index
@@ -85,7 +85,7 @@ def generate_anchors(feature_shape: tuple[int, int], point_cloud_range: Sequence
 
 
 def encode_boxes(boxes: Tensor, anchors: Tensor) -> Tensor:
-    """Paper Eq. 11-12: (dx, dy) / d_a, dz / h_a, log size ratios, theta_g - theta_a. (..., 7) -> (..., 7)."""
+    """Paper App. C box encoding: (dx, dy) / d_a, dz / h_a, log size ratios, theta_g - theta_a. (..., 7) -> (..., 7)."""
     xa, ya, za, la, wa, ha, ra = anchors.unbind(-1)
     xg, yg, zg, lg, wg, hg, rg = boxes.unbind(-1)
     diag = torch.sqrt(la ** 2 + wa ** 2)
@@ -124,7 +124,7 @@ class AnchorTargets:
     """Per-anchor training targets of a batch; A = number of anchors."""
 
     labels: Tensor  # (B, A) int64: -1 ignored, 0 background, c + 1 class c
-    box_codes: Tensor  # (B, A, 7) Eq. 11-12 codes of the matched GT (0 where labels <= 0)
+    box_codes: Tensor  # (B, A, 7) box codes of the matched GT (0 where labels <= 0)
     dir_bins: Tensor  # (B, A) int64 direction bin of the matched GT (0 where labels <= 0)
     matched_gt: Tensor  # (B, A) int64 index into the sample's GT list, -1 where labels <= 0
 

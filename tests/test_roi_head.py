@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -254,8 +255,9 @@ def test_targets_on_hand_made_boxes():
     assert torch.all(other_class == 0)
     # 3 fg, 5 hard bg, 4 easy bg proposals, plus the GT added as a proposal (fg, IoU 1).
     props = _shifted([0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.15, 0.05, 0.0, 0.0, 0.0])
-    settings = RoiConfig(rois_per_image=10, fg_ratio=0.5, hard_bg_ratio=0.8)
-    head = RoiHead(GRID, STAGES, False, settings, channels=4, shared_fc=(8,), branch_fc=(8,))
+    settings = RoiConfig(rois_per_image=10, fg_ratio=0.5, hard_bg_ratio=0.8, channels=4, shared_fc=(8,),
+                         branch_fc=(8,))
+    head = RoiHead(GRID, STAGES, False, settings)
     sampled, targets = head.sample([props], [gt], [torch.tensor([1])], torch.Generator().manual_seed(0))
     ious = targets.ious
     assert len(sampled[0]) == 10 and ious.shape == (10,)
@@ -267,7 +269,7 @@ def test_targets_on_hand_made_boxes():
     torch.testing.assert_close(targets.ious, paired_iou3d(sampled[0].boxes, targets.gt_boxes))
     torch.testing.assert_close(decode_residuals(targets.residuals, sampled[0].boxes), targets.gt_boxes)
     # Without the GT added: 3 fg, then 7 bg = all 5 hard (fewer than int(7 * 0.8)) + 2 easy.
-    head.add_gt_boxes = False
+    head.settings = dataclasses.replace(head.settings, add_gt_boxes=False)
     _, targets = head.sample([props], [gt], [torch.tensor([1])], torch.Generator().manual_seed(0))
     assert [int((targets.ious >= 0.55).sum()), int(((targets.ious >= 0.1) & (targets.ious < 0.55)).sum()),
             int((targets.ious < 0.1).sum())] == [3, 5, 2]
@@ -298,7 +300,7 @@ def test_residual_round_trip_and_hand_value():
 
 
 def test_loss_against_hand_computation():
-    head = RoiHead(GRID, STAGES, False, RoiConfig(), channels=4, shared_fc=(8,), branch_fc=(8,))
+    head = RoiHead(GRID, STAGES, False, RoiConfig(channels=4, shared_fc=(8,), branch_fc=(8,)))
     rois = torch.tensor([[0.0, 0, 0, 4, 2, 1.5, 0]] * 3)
     output = RoiOutput(rois, torch.ones(3, dtype=torch.long), torch.ones(3), torch.zeros(3, dtype=torch.long),
                        torch.tensor([0.5, -1.0, 2.0]), torch.tensor([[0.05, 0, 0, 0, 0, 0, 0.5]] * 3), 1)
@@ -316,8 +318,8 @@ def test_loss_against_hand_computation():
 
 
 def test_post_processing_keeps_best_per_class():
-    head = RoiHead(GRID, STAGES, False, RoiConfig(score_threshold=0.1, nms_iou_threshold=0.1),
-                   channels=4, shared_fc=(8,), branch_fc=(8,))
+    head = RoiHead(GRID, STAGES, False, RoiConfig(score_threshold=0.1, nms_iou_threshold=0.1, channels=4,
+                                                  shared_fc=(8,), branch_fc=(8,)))
     rois = torch.tensor([[0.0, 0, 0, 4, 2, 1.5, 0], [0.3, 0.1, 0, 4, 2, 1.5, 0.05], [0.1, 0, 0, 4, 2, 1.5, 0],
                          [6.0, 0, 0, 4, 2, 1.5, 0], [0.0, 0, 0, 4, 2, 1.5, 0]])
     labels = torch.tensor([1, 1, 2, 1, 1])
@@ -345,7 +347,7 @@ def test_gradients_reach_backbone_stages():
     occupancy = occupancy_map(points[::3], g)
     backbone = SparseBackbone(GRID, 4, STAGES, 16, (1,))
     features = backbone(scene_voxels(points), occupancy)
-    head = RoiHead(GRID, STAGES, True, RoiConfig(rois_per_image=16), channels=8, shared_fc=(16,), branch_fc=(8,))
+    head = RoiHead(GRID, STAGES, True, RoiConfig(rois_per_image=16, channels=8, shared_fc=(16,), branch_fc=(8,)))
     props = [Boxes(GT + torch.randn(2, 7, generator=g) * 0.2, torch.ones(2), torch.ones(2, dtype=torch.long))]
     sampled, targets = head.sample(props, [GT], [torch.ones(2, dtype=torch.long)], g)
     assert isinstance(head.aggregate, SparseGridAggregation) and head.occupancy_points is not None
@@ -373,9 +375,9 @@ def test_overfit_refines_jittered_proposals(layout, point_branches, aggregation)
     points = box_points(GT, 1500, g)
     with torch.no_grad():
         stages = SparseBackbone(GRID, 4, STAGES, 16, ())(scene_voxels(points))
-    head = RoiHead(GRID, STAGES, False, RoiConfig(rois_per_image=16, score_threshold=0.0), channels=16,
-                   shared_fc=(128,), branch_fc=(32,), dropout=0.0, fgeo_layout=layout, point_branches=point_branches,
-                   aggregation=aggregation)
+    head = RoiHead(GRID, STAGES, False, RoiConfig(rois_per_image=16, score_threshold=0.0, channels=16,
+                                                  shared_fc=(128,), branch_fc=(32,), dropout=0.0, fgeo_layout=layout,
+                                                  point_branches=point_branches, aggregation=aggregation))
     assert (head.raw_points is not None) == point_branches and head.occupancy_points is None
     for m in head.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):

@@ -23,7 +23,8 @@ class Batch:
     gt_labels: list[torch.Tensor]  # per sample (M_i,) int64, 1-based class index
     rotation: torch.Tensor  # (B,) float32 radians
     regions: torch.Tensor  # (B, n_r, n_phi, n_theta) bool R_OC u R_SM
-    occupancy_targets: OccupancyTargets | None  # dense labels and weights; None without labels
+    occupancy_label: torch.Tensor | None  # (B, n_r, n_phi, n_theta) float 0/1 O_S-bar; None without labels
+    occupancy_weight: torch.Tensor | None  # (B, n_r, n_phi, n_theta) float w_v, 0 outside the region
     calibs: list[Calib]
     points: list[torch.Tensor]  # per sample (N_i, 4) raw points, detection frame
 
@@ -31,15 +32,22 @@ class Batch:
     def batch_size(self) -> int:
         return len(self.frame_ids)
 
+    @property
+    def occupancy_targets(self) -> OccupancyTargets | None:
+        """L_shape's dense targets; None without labels. The labels' region is the frame's R_OC u R_SM
+        (`regions`)."""
+        if self.occupancy_label is None or self.occupancy_weight is None:
+            return None
+        return OccupancyTargets(self.regions, self.occupancy_label, self.occupancy_weight)
+
     def to(self, device: torch.device | str) -> "Batch":
         move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
-        targets = None if self.occupancy_targets is None else OccupancyTargets(
-            move(self.occupancy_targets.region), move(self.occupancy_targets.label),
-            move(self.occupancy_targets.weight))
+        maybe = lambda t: None if t is None else move(t)  # noqa: E731
         return Batch(self.frame_ids, move(self.voxel_coords), move(self.voxel_features),
                      move(self.spherical_coords), move(self.spherical_features),
                      [move(b) for b in self.gt_boxes], [move(l) for l in self.gt_labels], move(self.rotation),
-                     move(self.regions), targets, self.calibs, [move(p) for p in self.points])
+                     move(self.regions), maybe(self.occupancy_label), maybe(self.occupancy_weight), self.calibs,
+                     [move(p) for p in self.points])
 
 
 def _with_batch_index(arrays: list[np.ndarray]) -> torch.Tensor:
@@ -47,16 +55,17 @@ def _with_batch_index(arrays: list[np.ndarray]) -> torch.Tensor:
     return torch.from_numpy(np.concatenate(parts) if parts else np.zeros((0, 4), np.int64))
 
 
-def _targets(samples: list[FrameSample]) -> OccupancyTargets | None:
+def _label_and_weight(samples: list[FrameSample]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Dense O_S-bar and w_v; their region mask is each sample's `regions` (dataset.py), batched once."""
     if any(s.occupancy is None for s in samples):
-        return None
+        return None, None
     dense = [s.occupancy.dense() for s in samples]
-    return OccupancyTargets(region=torch.from_numpy(np.stack([d[0] for d in dense])),
-                            label=torch.from_numpy(np.stack([d[1] for d in dense]).astype(np.float32)),
-                            weight=torch.from_numpy(np.stack([d[2] for d in dense])))
+    return (torch.from_numpy(np.stack([d[1] for d in dense]).astype(np.float32)),
+            torch.from_numpy(np.stack([d[2] for d in dense])))
 
 
 def collate(samples: list[FrameSample]) -> Batch:
+    label, weight = _label_and_weight(samples)
     return Batch(
         frame_ids=[s.frame_id for s in samples],
         voxel_coords=_with_batch_index([s.voxels.coords for s in samples]),
@@ -67,7 +76,8 @@ def collate(samples: list[FrameSample]) -> Batch:
         gt_labels=[torch.from_numpy(s.labels) for s in samples],
         rotation=torch.tensor([s.rotation for s in samples], dtype=torch.float32),
         regions=torch.from_numpy(np.stack([s.regions.mask for s in samples])),
-        occupancy_targets=_targets(samples),
+        occupancy_label=label,
+        occupancy_weight=weight,
         calibs=[s.calib for s in samples],
         points=[torch.from_numpy(s.points) for s in samples],
     )

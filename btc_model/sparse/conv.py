@@ -48,30 +48,27 @@ def _segments(counts: tuple[int, ...]) -> list[tuple[int, int, int]]:
 
 # CPU parallelism: a layer's work is cut in two parts, one run by the calling thread and one by a helper
 # thread, each with a single intra-op thread. Per-op OpenMP parallelism (torch's default) pays a barrier per op,
-# ~80 small ops per layer; on a machine whose other core is busy each barrier can wait a scheduler time-slice,
-# which measured 5-10x slower than one thread. Two ways to cut:
+# and a layer runs dozens of small ops; when the other core is busy each barrier can wait a scheduler
+# time-slice, which makes one thread faster than many. Two ways to cut:
 # - by result rows, for big layers: each thread scatters into its own disjoint half of the output (half the
 #   cache footprint, no second full-size buffer). It needs every offset's pairs in increasing row order, which
 #   all rulebooks built here from key-sorted sites have. It doubles the number of ops and halves their size,
-#   which pays only when each op is big: with ~2k pairs per offset (stages 1 and 4 of a KITTI backbone) two
-#   threads measured 0.45-0.95x of one, with >= 6.7k pairs per offset (stages 2 and 3) 1.4-1.5x.
+#   so it pays only when each offset has many pairs.
 # - by kernel offsets, for the smaller layers: each thread runs whole offsets, as many ops as one thread would
 #   run for them, the helper into a result buffer of its own that is added at the end (cheap when the layer is
-#   small). Row order does not matter. It pays from about 2M numbers moved (pairs x the channels each pair
-#   reads and writes, counted once per gradient in the backward) with the GIL-free loop of cpu_pairs.py (the
-#   batch-1 backbone 3-9 % faster than with 8M). Driven from Python the loop needed 8M: stage 1's 16-channel
-#   layers (1-6M) then measured up to 2x slower on two threads than on one, the backward passes of stages 3
-#   and 4 (9-15M) 1.2-1.5x faster.
+#   small). Row order does not matter. It pays once the layer moves enough numbers (pairs x the channels each
+#   pair reads and writes, counted once per gradient in the backward) to outweigh starting the helper; the
+#   GIL-free loop of cpu_pairs.py keeps that start cheap, so the threshold is low.
 # Either way the cut is where both parts get the same work (pairs, plus the centre offset's rows): halving the
-# rows instead left 58 % of a stage-2 layer's pairs on one side.
+# rows instead leaves the parts unequal, since pairs are not spread evenly over the rows.
+# The thresholds below and their measurements: docs/sparse.md.
 _MIN_PAIRS_PER_OFFSET_TO_SPLIT_ROWS = 4000
 _MIN_NUMBERS_TO_SPLIT_OFFSETS = 2_000_000
 
 Segments = list[tuple[int, int, int]]
-# Bytes of gathered rows (and of products) per gather -> matmul -> scatter step on CPU: at ~256 KB both stay in
-# a core's L2 (2 MB here) next to the rows being scattered into; a whole offset of a big layer (70k pairs of 32
-# channels, 9 MB, in Omega's last stage) does not. With the GIL-free loop (cpu_pairs.py) 256 KB measured 4-9 %
-# faster on the KITTI backbone than 1 MB, at one and at two threads.
+# Bytes of gathered rows (and of products) per gather -> matmul -> scatter step on CPU: small enough that both
+# stay in a core's L2 cache next to the rows being scattered into, which a whole offset of a big layer (tens of
+# thousands of pairs) does not.
 _STEP_BYTES = 1 << 18
 _MIN_STEP_PAIRS = 1024  # below this the per-op overhead outweighs the cache gain
 
@@ -102,10 +99,10 @@ class _Part:
 
 # The row cut makes blocks of rows with these shares of the work. The two threads start at either end and take
 # the next block inward when done, so when the helper starts late (the other core busy, or an OpenMP worker of
-# an earlier torch op still spinning there: up to 3 ms measured) the calling thread goes on with its blocks.
-# Every block runs the same ops whichever thread takes it, so the result does not depend on the timing. More,
-# smaller blocks would also even out threads of unequal speed, but four (shares 7, 3, 3, 7) measured 3-5 %
-# slower than two on the batch-1 KITTI backbone: each offset's ops get smaller.
+# an earlier torch op still spinning there) the calling thread goes on with its blocks. Every block runs the
+# same ops whichever thread takes it, so the result does not depend on the timing. More, smaller blocks would
+# also even out threads of unequal speed, but they make each offset's ops smaller, which costs more than it
+# evens out (docs/sparse.md).
 _ROW_BLOCK_SHARES = (1, 1)
 
 
@@ -134,7 +131,7 @@ def _plan_parts(rows: torch.Tensor, segs: Segments, num_rows: int, identity: boo
         return whole
     # Cut the offsets where the two parts' work meets. Besides its pairs the shared part runs the centre offset
     # (about a pair's work per row), and the private part zeroes its buffer, which the caller adds afterwards
-    # (measured as about a pair per row as well: without it the helper ran 1.4x as long as the caller).
+    # (also about a pair per row; leaving it out would give the helper the larger part).
     shared_extra = num_rows if identity else 0
     private_extra = num_rows
     cut = 1
@@ -191,8 +188,8 @@ def _run_parts(work: Callable[[_Part], object], parts: list[_Part]) -> list[obje
 class _PairConv(torch.autograd.Function):
     """out[o] = bias + sum over pairs (i, o, k) of x[i] @ W[k]; the backward runs the same pairs transposed.
 
-    One offset at a time, in cache-sized steps: the gathered rows and products stay in cache, which measured
-    about 2.7x faster than gathering all pairs into one buffer first (memory bandwidth is the limit).
+    One offset at a time, in cache-sized steps: the gathered rows and products stay in cache instead of making
+    a round trip through memory, whose bandwidth is the limit (docs/sparse.md).
     `identity` (SubM only, where input row = output row) is the centre offset, applied as one dense product.
     """
 
@@ -353,7 +350,7 @@ _USE_DIRECT_KERNELS = True  # tests switch it off to compare the two loops
 def _multiply_first(weight: torch.Tensor) -> bool:
     """Whether to multiply every input row by all offsets' weights in one GEMM, then gather-add the product
     rows per pair: for narrow outputs (Omega's 1-channel head) that moves K * Cout numbers per input row
-    instead of Cin per pair (the head on 189k KITTI sites: 153 ms the usual way)."""
+    instead of Cin per pair."""
     num_k, cin, cout = weight.shape
     return cout * num_k <= 2 * cin
 
@@ -575,7 +572,8 @@ class SparseSequential(nn.Sequential):
     """Runs SparseModules on the tensor and any other module (BatchNorm1d, ReLU, ...) on its features.
 
     On CPU the feature modules run on one intra-op thread: an (N, C) BatchNorm or ReLU is a few hundred
-    microseconds of work, and its per-op thread barrier measured up to 60 ms each when the other core was busy.
+    microseconds of work, and a per-op thread barrier can wait a whole scheduler time-slice when the other core
+    is busy.
     A BatchNorm1d directly followed by a ReLU runs as one fused op (norm.py), with the same results.
     """
 

@@ -21,6 +21,12 @@ from .threads import run_two, single_intra_op_thread
 _DTYPES = (torch.float32, torch.float64)
 
 
+def bn_relu(channels: int) -> list[nn.Module]:
+    """The BatchNorm1d + ReLU after a sparse conv (OpenPCDet's eps and momentum; BtcDet sets its momentum from
+    the config), as the pair SparseSequential fuses."""
+    return [nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01), nn.ReLU()]
+
+
 def fusable(norm: nn.Module, activation: nn.Module) -> bool:
     """Whether SparseSequential may run `norm` then `activation` as one fused op."""
     return type(norm) is nn.BatchNorm1d and type(activation) is nn.ReLU

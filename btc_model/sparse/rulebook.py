@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..grid import layer_output_shape
 from . import rulebook_cpu
 from .tensor import Shape3, flat_keys
 from .threads import single_intra_op_thread
@@ -53,7 +54,7 @@ def same_indices(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 def conv_output_shape(in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3) -> Shape3:
-    out = tuple((i + 2 * p - k) // s + 1 for i, k, s, p in zip(in_shape, kernel_size, stride, padding))
+    out = layer_output_shape(in_shape, (kernel_size, stride, padding))
     if min(out) < 1:
         raise ValueError(f"kernel {kernel_size}, stride {stride}, padding {padding} leave no output for grid {in_shape}")
     return out

@@ -7,7 +7,7 @@ from typing import Any
 
 import torch
 
-Shape3 = tuple[int, int, int]
+from ..grid import Shape3
 
 
 @dataclass(eq=False)
