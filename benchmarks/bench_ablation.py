@@ -2,7 +2,7 @@
 trained with the same seed and budget and evaluated on held-out frames; plus the full model's inference time
 on a real KITTI frame.
 
-    python benchmarks/bench_ablation.py [--frames 160] [--epochs 8] [--config configs/synth_tiny.toml]
+    python benchmarks/bench_ablation.py [--frames 160] [--epochs 8] [--config synth_tiny]
 
 Both variants use the same config apart from the variant's occupancy fields. The split is made heavier in
 occlusion than the default synthetic scenes (more parked cars, walls, bushes). Paper Table 4: BtcDet
@@ -73,13 +73,13 @@ def inference_seconds(config_path: Path, kitti: Path, frame: str, seed: int, rep
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default=str(REPO / "configs" / "synth_tiny.toml"))
+    parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "synth_tiny.toml"))
     parser.add_argument("--frames", type=int, default=160, help="half train, half held-out")
     parser.add_argument("--epochs", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
-    parser.add_argument("--kitti-config", default=str(REPO / "configs" / "kitti_car.toml"))
+    parser.add_argument("--kitti-config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
     parser.add_argument("--frame", default="000008")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -1,7 +1,7 @@
 """Seconds per stage of one training iteration and one inference of a config (default: the paper's KITTI Car
 config) on a full-size real KITTI frame and on a synthetic one.
 
-    python benchmarks/bench_train.py [--config configs/kitti_car.toml] [--threads 2] [--repeats 3]
+    python benchmarks/bench_train.py [--config kitti_car] [--threads 2] [--repeats 3]
 
 Stages: data (load, GT sampling, augmentation, labels, voxels, collate), omega, fusion, psi, bev, rpn,
 proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, refinement), loss, backward
@@ -68,7 +68,7 @@ def best(fn, repeats: int) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default=str(REPO / "configs" / "kitti_car.toml"))
+    parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
     parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
     parser.add_argument("--frame", default="000008", help="real frame (from the sample's train or val split)")
     parser.add_argument("--threads", type=int, default=2)

@@ -1,5 +1,5 @@
 """Every GPU question in one call (`./run.sh gpu-check`): CUDA tests, the sparse engine against spconv's CUDA
-build, a training step and an inference pass of configs/kitti_car.toml in fp32 and under autocast with peak
+build, a training step and an inference pass of btc_model/configs/kitti_car.toml in fp32 and under autocast with peak
 memory, and a short learning check on synthetic frames. Prints one table; meant to finish in under 8 minutes.
 
     python benchmarks/gpu_check.py [--budget 480] [--device cuda]
@@ -129,7 +129,7 @@ def detector_steps(table: Table, device: str, repeats: int, tmp: Path) -> None:
     if not (kitti / "ImageSets" / "train.txt").is_file():
         table.add("kitti_car steps", "skipped", f"no KITTI sample at {kitti}")
         return
-    config = load_config(REPO / "configs" / "kitti_car.toml")
+    config = load_config(REPO / "btc_model" / "configs" / "kitti_car.toml")
     build_gtdb(kitti, "train", tmp / "gtdb")
     sources = DataSources(kitti, tmp / "gtdb", "train")
     train_batch = collate([dataset_from_config(config, sources, training=True)[0]]).to(device)
@@ -168,7 +168,7 @@ def detector_steps(table: Table, device: str, repeats: int, tmp: Path) -> None:
 
 
 def learning_check(table: Table, device: str, frames: int, epochs: int, tmp: Path) -> None:
-    """configs/synth_tiny.toml trained on synthetic frames and evaluated on the same frames: it must learn."""
+    """btc_model/configs/synth_tiny.toml trained on synthetic frames and evaluated on the same frames: it must learn."""
     from btc_model.config import load_config
     from btc_model.data.dataset import DataSources
     from btc_model.infer import evaluate_model
@@ -177,7 +177,7 @@ def learning_check(table: Table, device: str, frames: int, epochs: int, tmp: Pat
     from btc_prep.synth import write_dataset
     from btc_prep.synth_scene import SynthConfig
 
-    config = load_config(REPO / "configs" / "synth_tiny.toml")
+    config = load_config(REPO / "btc_model" / "configs" / "synth_tiny.toml")
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=epochs))
     synth = dataclasses.replace(SynthConfig(), frames=frames, train_fraction=1.0,
                                 distance_range=(5.0, 0.95 * config.data.point_cloud_range[3]))

@@ -498,9 +498,30 @@ def config_from_dict(data: dict[str, Any]) -> BtcDetConfig:
     return config
 
 
-def load_config(path: str | Path) -> BtcDetConfig:
-    """Read a TOML config; every problem raises InputError naming the file (and the dotted key)."""
-    path = Path(path)
+PACKAGED_CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def packaged_configs() -> list[str]:
+    """Names of the configs shipped with the package (btc_model/configs/NAME.toml)."""
+    return sorted(p.stem for p in PACKAGED_CONFIGS.glob("*.toml"))
+
+
+def config_path(name_or_path: str | Path) -> Path:
+    """A config file: an existing path as given, else a packaged config by name (`kitti_car`), so commands
+    work the same from a source tree and from a plain `pip install`."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    packaged = PACKAGED_CONFIGS / f"{path.stem}.toml"
+    if path.parent == Path(".") and packaged.is_file():
+        return packaged
+    raise InputError(path, f"no such config file, nor a packaged config of that name ({', '.join(packaged_configs())})")
+
+
+def load_config(name_or_path: str | Path) -> BtcDetConfig:
+    """Read a TOML config, by path or by packaged name; every problem raises InputError naming the file (and
+    the dotted key)."""
+    path = config_path(name_or_path)
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)

@@ -14,7 +14,8 @@ from cli.errors import Command
 
 
 @click.command(cls=Command)
-@click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="TOML config file.")
+@click.option("--config", "config_path", required=True, type=click.Path(path_type=Path),
+              help="TOML config file, or the name of a packaged one: kitti_car, kitti_3class, synth_tiny.")
 @click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--gtdb", "gtdb_dir", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="Directory with frames_/objects_<split>.parquet from btc-prep build-gtdb.")

@@ -65,11 +65,11 @@ def synth_sources(root: Path, **synth) -> DataSources:
 
 
 def tiny_config_tables(base: dict | None = None, **overrides) -> dict:
-    """The raw tables of configs/synth_tiny.toml, updated from `base` (top-level tables merged) and then
+    """The raw tables of btc_model/configs/synth_tiny.toml, updated from `base` (top-level tables merged) and then
     with dotted-key overrides such as {"optim.lr": 0.1}."""
     import tomllib
 
-    data = tomllib.loads((REPO / "configs" / "synth_tiny.toml").read_text())
+    data = tomllib.loads((REPO / "btc_model" / "configs" / "synth_tiny.toml").read_text())
     for table, values in (base or {}).items():
         data.setdefault(table, {}).update(values)
     for dotted, value in overrides.items():

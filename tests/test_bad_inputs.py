@@ -32,7 +32,7 @@ from cli.prep import main as prep_cli
 from cli.train import main as train_cli
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = REPO / "configs" / "synth_tiny.toml"
+TINY = REPO / "btc_model" / "configs" / "synth_tiny.toml"
 
 
 @dataclass

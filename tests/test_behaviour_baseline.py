@@ -49,7 +49,7 @@ def prep_hashes(kitti_root: Path, work: Path) -> dict[str, str]:
 
 
 def train_losses(work: Path) -> list[dict[str, float]]:
-    """TRAIN_STEPS steps of configs/synth_tiny.toml (batch 1) on two synthetic frames, at one thread."""
+    """TRAIN_STEPS steps of btc_model/configs/synth_tiny.toml (batch 1) on two synthetic frames, at one thread."""
     from btc_model.config import config_from_dict
     from btc_model.train import train
     from conftest import synth_sources, tiny_config_tables

@@ -13,7 +13,7 @@ from btc_model.config import (VARIANTS, BtcDetConfig, ConfigError, anchor_classe
 from btc_prep.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = sorted((REPO / "configs").glob("*.toml"))
+SHIPPED = sorted((REPO / "btc_model" / "configs").glob("*.toml"))
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -65,10 +65,10 @@ def test_shipped_configs_load():
         nx, ny, _ = c.data.grid_size
         assert nx % 8 == 0 and ny % 8 == 0
         assert config_from_dict(config_to_dict(c)) == c
-    assert load_config(REPO / "configs" / "kitti_car.toml").model == BtcDetConfig().model
-    three = load_config(REPO / "configs" / "kitti_3class.toml")
+    assert load_config(REPO / "btc_model" / "configs" / "kitti_car.toml").model == BtcDetConfig().model
+    three = load_config(REPO / "btc_model" / "configs" / "kitti_3class.toml")
     assert [a.name for a in anchor_classes(three)] == ["Car", "Pedestrian", "Cyclist"]
-    tiny = load_config(REPO / "configs" / "synth_tiny.toml")
+    tiny = load_config(REPO / "btc_model" / "configs" / "synth_tiny.toml")
     assert tiny.data.grid_size == (256, 400, 40) and tiny.data.bev_feature_shape == (50, 32)
     assert tiny.optim.epochs <= 2
     # A partial [model.rpn.nms_train] table keeps the other fields' defaults.
@@ -208,8 +208,11 @@ def test_range_boundaries_are_accepted():
 
 
 def test_missing_file_is_an_input_error(tmp_path):
-    with pytest.raises(InputError, match="cannot read config"):
+    with pytest.raises(InputError, match="nope.toml: no such config file"):
         load_config(tmp_path / "nope.toml")
+    (tmp_path / "dir.toml").mkdir()
+    with pytest.raises(InputError, match="no such config file"):
+        load_config(tmp_path / "dir.toml")
 
 
 def test_dict_round_trip_is_exact():
@@ -263,3 +266,18 @@ def test_variant_conflicts_are_rejected(tmp_path):
     # Without a variant the occupancy fields are free, but 'none' cannot fuse anything.
     with pytest.raises(InputError, match=r"'none' fuses nothing"):
         load_config(write(tmp_path, '[model.occupancy]\nsource = "none"\n'))
+
+
+def test_configs_load_by_name_or_path(tmp_path):
+    from btc_model.config import PACKAGED_CONFIGS, packaged_configs
+
+    assert packaged_configs() == ["kitti_3class", "kitti_car", "synth_tiny"]
+    by_name = load_config("kitti_car")
+    assert by_name == load_config("kitti_car.toml") == load_config(PACKAGED_CONFIGS / "kitti_car.toml")
+    mine = tmp_path / "kitti_car.toml"  # a file of that name in the working directory wins over the packaged one
+    mine.write_text("seed = 7\n")
+    assert load_config(mine).seed == 7
+    with pytest.raises(InputError, match=r"kitti_cars: no such config file, nor a packaged config of that name "
+                                         r"\(kitti_3class, kitti_car, synth_tiny\)"):
+        load_config("kitti_cars")
+

@@ -77,7 +77,7 @@ def scenes(tmp_path_factory) -> DataSources:
 
 
 def tiny(**overrides) -> dict:
-    """configs/synth_tiny.toml on a 25.6 m x 25.6 m range (a 20 x 20 BEV map), with dotted-key overrides."""
+    """btc_model/configs/synth_tiny.toml on a 25.6 m x 25.6 m range (a 20 x 20 BEV map), with dotted-key overrides."""
     return tiny_config_tables({"data": {"point_cloud_range": [0.0, -12.8, -3.0, 25.6, 12.8, 1.0]},
                                "optim": {"batch_size": 1}}, **overrides)
 

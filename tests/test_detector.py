@@ -38,7 +38,7 @@ def scenes(tmp_path_factory) -> DataSources:
 
 
 def tiny(**overrides) -> dict:
-    """The raw tables of configs/synth_tiny.toml with dotted-key overrides (a variant then fills the rest)."""
+    """The raw tables of btc_model/configs/synth_tiny.toml with dotted-key overrides (a variant then fills the rest)."""
     return tiny_config_tables(**overrides)
 
 

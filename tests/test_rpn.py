@@ -221,7 +221,7 @@ def test_rpn_loss_hand_computation():
 
 
 def _tiny_config() -> BtcDetConfig:
-    return load_config(REPO / "configs" / "synth_tiny.toml")
+    return load_config(REPO / "btc_model" / "configs" / "synth_tiny.toml")
 
 
 def test_head_init_shapes_and_gradients():

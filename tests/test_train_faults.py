@@ -25,7 +25,7 @@ from cli.train import main as train_cli
 from conftest import synth_sources
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = REPO / "configs" / "synth_tiny.toml"
+TINY = REPO / "btc_model" / "configs" / "synth_tiny.toml"
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -37,7 +37,7 @@ def scenes(tmp_path_factory) -> DataSources:
 
 @pytest.fixture(scope="module")
 def config_file(tmp_path_factory) -> Path:
-    """configs/synth_tiny.toml for three epochs of one frame per step: six steps over the two scenes."""
+    """btc_model/configs/synth_tiny.toml for three epochs of one frame per step: six steps over the two scenes."""
     text = TINY.read_text()
     assert "epochs = 2\nbatch_size = 2\n" in text
     path = tmp_path_factory.mktemp("config") / "tiny.toml"

@@ -1,0 +1,56 @@
+"""A plain (not editable) `pip install` works away from the source tree: configs load by name from the
+installed package, the console scripts run, and the demo runs end to end (at a tiny size)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory) -> tuple[Path, dict]:
+    """The package built from a copy of the tree and installed into its own folder (dependencies: this venv's)."""
+    root = tmp_path_factory.mktemp("install")
+    src = root / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__",
+                                                             "demo_out", "tests", "benchmarks"))
+    target = root / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
+                    str(target), str(src)], check=True, capture_output=True)
+    shutil.rmtree(src)  # nothing may still point into a source tree
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    return target, env
+
+
+def _run(cmd: list[str], env: dict, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def test_imports_come_from_the_install(installed, tmp_path):
+    target, env = installed
+    res = _run([sys.executable, "-c", "import btc_model, btc_prep, cli; print(btc_model.__file__)"], env, tmp_path)
+    assert res.returncode == 0 and res.stdout.startswith(str(target)), res.stdout + res.stderr
+    res = _run([sys.executable, "-c", "from btc_model.config import load_config, packaged_configs; "
+                "print(packaged_configs()); load_config('kitti_car'); load_config('synth_tiny.toml')"], env, tmp_path)
+    assert res.returncode == 0 and "kitti_car" in res.stdout, res.stderr
+
+
+def test_demo_and_train_by_config_name(installed, tmp_path):
+    target, env = installed
+    env = {**env, "PATH": f"{target / 'bin'}{os.pathsep}{env['PATH']}"}
+    demo = _run([sys.executable, "-m", "cli.demo", "--out", str(tmp_path / "demo"), "--frames", "4", "--epochs", "1"],
+                env, tmp_path)
+    assert demo.returncode == 0, demo.stderr[-2000:]
+    assert "Car AP" in demo.stdout
+    data = tmp_path / "demo" / "data"
+    train = _run(["btc-train", "--config", "kitti_car", "--data-root", str(data), "--gtdb", str(tmp_path / "demo" / "gtdb"),
+                  "--out", str(tmp_path / "car"), "--max-steps", "1", "--threads", "2"], env, tmp_path)
+    assert train.returncode == 0, train.stderr[-2000:]
+    assert (tmp_path / "car" / "latest.pt").is_file()
