@@ -1,5 +1,5 @@
 """The end-to-end job on generated data: synth -> build-gtdb -> assemble-shapes -> bake-labels -> train ->
-evaluate. `./run.sh demo` runs it; every stage is the same library call the CLI commands make."""
+evaluate -> figures. `./run.sh demo` runs it; every stage is the same library call the CLI commands make."""
 
 from __future__ import annotations
 
@@ -17,15 +17,18 @@ from btc_prep.synth_scene import SynthConfig
 
 from .config import BtcDetConfig, load_config
 from .data.dataset import DataSources
+from .detect import kitti_frames, visualize_frames
 from .evaluation import EvalResult, format_table
+from .evaluation.pr_plot import curves_from_result
 from .infer import evaluate_model
 from .train import dataset_from_config, train
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synth_tiny.toml"
+DEFAULT_CONFIG = "synth_tiny"  # packaged: btc_model/configs/synth_tiny.toml
 # 64 train frames x 8 epochs = 256 steps: about 5.5 minutes of training on 2 cores, enough for the tiny
 # model to score visibly (3D AP ~5, 2D box AP ~35 at IoU 0.7 on the val half); 2 epochs scored ~0.
 DEMO_FRAMES = 128
 DEMO_EPOCHS = 8
+DEMO_FIGURES = 3  # val frames drawn by btc-viz at the end
 
 
 @dataclass
@@ -33,10 +36,12 @@ class DemoResult:
     out_dir: Path
     result: EvalResult
     seconds: dict[str, float]
+    figures: list[Path]
 
     def format(self) -> str:
         stages = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
-        return f"{format_table(self.result)}\nstage times: {stages}\noutputs under {self.out_dir}\n"
+        return (f"{format_table(self.result)}\nstage times: {stages}\noutputs under {self.out_dir}\n"
+                f"{len(self.figures)} figures (btc-viz) under {self.out_dir / 'figures'}\n")
 
 
 def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epochs: int | None = DEMO_EPOCHS,
@@ -77,4 +82,7 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
     val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
     result, _ = stage("evaluate", lambda: evaluate_model(run.model.eval(), val, out_dir=out_dir / "predictions_val",
                                                          progress=progress))
-    return DemoResult(out_dir, result, seconds)
+    figures = stage("figures", lambda: visualize_frames(
+        run.model.eval(), kitti_frames(data, "val", "training")[:DEMO_FIGURES], out_dir / "figures",
+        curves_from_result(result), progress=progress))
+    return DemoResult(out_dir, result, seconds, figures)

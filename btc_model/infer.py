@@ -27,8 +27,10 @@ RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
 
 def detections_to_labels(detections: Boxes, classes: tuple[str, ...], calib: Calib,
                          image_size: tuple[int, int]) -> Labels:
-    """KITTI prediction lines: camera box from the LiDAR box, alpha from the box's viewing angle, and a 2D box
-    from projecting the 3D corners into the image (clipped). Truncation and occlusion are unknown (-1)."""
+    """KITTI prediction lines (btc-eval's files and btc-detect's submissions): camera box from the LiDAR box,
+    alpha from the box's viewing angle, and a 2D box from projecting the 3D corners into the image (clipped).
+    Truncation and occlusion are written as 0, what the benchmark's submission format asks for; the devkit
+    reads and discards both for detections."""
     boxes = detections.boxes.detach().cpu().double().numpy()
     n = len(boxes)
     if n == 0:
@@ -36,7 +38,7 @@ def detections_to_labels(detections: Boxes, classes: tuple[str, ...], calib: Cal
     location, dims, rotation_y = lidar_to_camera_boxes(boxes, calib)
     return Labels(
         names=[classes[int(c) - 1] for c in detections.labels.cpu()],
-        truncated=np.full(n, -1.0), occluded=np.full(n, -1, np.int64), alpha=alpha_from_box(boxes, calib),
+        truncated=np.zeros(n), occluded=np.zeros(n, np.int64), alpha=alpha_from_box(boxes, calib),
         bbox=project_boxes_to_image(boxes, calib, image_size), dimensions=dims, location=location,
         rotation_y=rotation_y, score=detections.scores.detach().cpu().double().numpy())
 

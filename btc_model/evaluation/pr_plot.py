@@ -1,66 +1,109 @@
-"""Precision-recall curves of an EvalResult as one PNG: a row per class, a column per kind (bbox, bev, 3d, aos).
+"""Precision-recall curves as one PNG: a row per class, a column per kind (bbox, bev, 3d, aos), from an
+EvalResult or from the JSON btc-eval --out-json wrote.
 
 Like the devkit's plots, sample i of the 41-point curve is drawn at recall i / 40 (the filtered precision,
-or orientation similarity for aos); easy green, moderate blue, hard red. First overlap set only.
+or orientation similarity for aos); easy green, moderate blue, hard red, AP_R40 in the legend. One overlap
+set per figure. Drawn with matplotlib through btc_model/viz.py (the `viz` extra).
 """
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from btc_prep.png import GLYPH_HEIGHT, draw_line, draw_polyline, draw_text, fill_rect, new_image, write_png
+from btc_prep.errors import InputError
 
-from .kitti import KINDS, N_SAMPLE_PTS, EvalResult
+from ..viz import pyplot, save_png
+from .kitti import DIFFICULTIES, KINDS, N_SAMPLE_PTS, EvalResult
 
-DIFFICULTY_COLORS = ((0, 150, 0), (0, 70, 220), (210, 0, 0))
-_PANEL_W, _PANEL_H = 220, 170
-_MARGIN_L, _MARGIN_T, _MARGIN_B, _GAP = 34, 22, 22, 16
-_GREY, _LIGHT, _BLACK = (110, 110, 110), (225, 225, 225), (0, 0, 0)
+DIFFICULTY_COLORS = ("#009600", "#0046dc", "#d20000")
 
 
-def render_pr_curves(result: EvalResult, overlap_set: int = 0) -> np.ndarray:
-    """The figure as a uint8 (H, W, 3) image."""
-    n_rows, n_cols = len(result.classes), len(KINDS)
-    cell_w = _MARGIN_L + _PANEL_W + _GAP
-    cell_h = _MARGIN_T + _PANEL_H + _MARGIN_B
-    legend_h = 20
-    image = new_image(legend_h + n_rows * cell_h, n_cols * cell_w + _GAP)
-    x = _GAP
-    for name, color in zip(("easy", "moderate", "hard"), DIFFICULTY_COLORS):
-        fill_rect(image, x, 6, x + 14, 8 + GLYPH_HEIGHT - 4, color)
-        draw_text(image, x + 18, 5, name, _BLACK)
-        x += 18 + 6 * len(name) + 20
-    overlaps = result.min_overlaps[overlap_set]
-    samples = np.arange(N_SAMPLE_PTS) / (N_SAMPLE_PTS - 1)
-    for ci, cls in enumerate(result.classes):
+@dataclass
+class PrCurves:
+    """What the figure shows, whichever source it came from."""
+
+    classes: tuple[str, ...]
+    overlap_set: str
+    min_overlaps: np.ndarray  # (n_classes, 3) bbox, bev, 3d
+    precision: np.ndarray  # (n_classes, 4 kinds, 3 difficulties, 41), NaN where undefined
+    ap_r40: np.ndarray  # (n_classes, 4, 3), percent
+    evaluated: np.ndarray  # (n_classes, 4) bool
+
+
+def curves_from_result(result: EvalResult, overlap_set: int = 0) -> PrCurves:
+    return PrCurves(tuple(result.classes), result.overlap_sets[overlap_set],
+                    result.min_overlaps[overlap_set].T.copy(), result.precision[:, overlap_set],
+                    result.ap_r40[:, overlap_set], result.evaluated.copy())
+
+
+def curves_from_json(path: str | Path, overlap_set: str = "strict") -> PrCurves:
+    """The curves of a btc-eval --out-json file; InputError naming it when it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "evaluation JSON not found")
+    try:
+        doc = json.loads(path.read_text())
+        classes = tuple(doc["classes"])
+        n = len(classes)
+        min_overlaps, precision = np.zeros((n, 3)), np.full((n, 4, 3, N_SAMPLE_PTS), np.nan)
+        ap, evaluated = np.full((n, 4, 3), np.nan), np.zeros((n, 4), bool)
+        for ci, cls in enumerate(classes):
+            sets = doc["classes"][cls]["overlap_sets"]
+            if overlap_set not in sets:
+                raise InputError(path, f"has no overlap set {overlap_set!r} (it has {', '.join(sets)})")
+            entry = sets[overlap_set]
+            min_overlaps[ci] = [entry["min_overlap"][k] for k in ("bbox", "bev", "3d")]
+            for ki, kind in enumerate(KINDS):
+                per_diff = entry["results"][kind]
+                if per_diff is None:
+                    continue
+                evaluated[ci, ki] = True
+                for di, diff in enumerate(DIFFICULTIES):
+                    precision[ci, ki, di] = [np.nan if v is None else v for v in per_diff[diff]["precision"]]
+                    ap[ci, ki, di] = np.nan if per_diff[diff]["ap_r40"] is None else per_diff[diff]["ap_r40"]
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        raise InputError(path, f"not an evaluation JSON written by btc-eval --out-json ({err!r})") from None
+    return PrCurves(classes, overlap_set, min_overlaps, precision, ap, evaluated)
+
+
+def pr_figure(curves: PrCurves, path: str | Path = "pr.png"):
+    """The figure (matplotlib Figure, axes array [class, kind]); `path` only names it in errors."""
+    plt = pyplot(path)
+    n_rows = len(curves.classes)
+    fig, axes = plt.subplots(n_rows, len(KINDS), figsize=(3.2 * len(KINDS), 3.0 * n_rows + 0.4), dpi=100,
+                             squeeze=False, layout="constrained")
+    recall = np.arange(N_SAMPLE_PTS) / (N_SAMPLE_PTS - 1)
+    for ci, cls in enumerate(curves.classes):
         for ki, kind in enumerate(KINDS):
-            left = ki * cell_w + _MARGIN_L
-            top = legend_h + ci * cell_h + _MARGIN_T
-            bottom, right = top + _PANEL_H, left + _PANEL_W
-            overlap = overlaps[min(ki, 2), ci]
-            draw_text(image, left, top - 12, f"{cls} {kind} @{overlap:.2f}", _BLACK)
-            for tick in range(11):
-                gx = left + tick * _PANEL_W / 10
-                gy = bottom - tick * _PANEL_H / 10
-                draw_line(image, gx, top, gx, bottom, _LIGHT)
-                draw_line(image, left, gy, right, gy, _LIGHT)
-            for a, b, c, d in ((left, top, right, top), (left, bottom, right, bottom),
-                               (left, top, left, bottom), (right, top, right, bottom)):
-                draw_line(image, a, b, c, d, _GREY)
-            draw_text(image, left - 8, bottom + 4, "0", _GREY)
-            draw_text(image, right - 4, bottom + 4, "1", _GREY)
-            draw_text(image, left - 10, top - 3, "1", _GREY)
-            draw_text(image, left + _PANEL_W // 2 - 18, bottom + 6, "recall", _GREY)
-            if not result.evaluated[ci, ki]:
-                draw_text(image, left + 50, top + _PANEL_H // 2 - 3, "not evaluated", _GREY)
+            ax = axes[ci, ki]
+            ax.set_title(f"{cls} {kind} @ IoU {curves.min_overlaps[ci, min(ki, 2)]:.2f}", fontsize=10)
+            ax.set_xlim(0, 1)
+            ax.set_ylim(0, 1.02)
+            ax.set_xticks(np.linspace(0, 1, 6))
+            ax.set_yticks(np.linspace(0, 1, 6))
+            ax.grid(True, color="#dddddd", lw=0.5)
+            ax.set_xlabel("recall")
+            ax.set_ylabel("orientation similarity" if kind == "aos" else "precision")
+            if not curves.evaluated[ci, ki]:
+                ax.text(0.5, 0.5, "not evaluated", ha="center", va="center", color="#707070")
                 continue
-            for di, color in enumerate(DIFFICULTY_COLORS):
-                curve = np.nan_to_num(result.precision[ci, overlap_set, ki, di], nan=0.0)
-                draw_polyline(image, left + samples * _PANEL_W, bottom - curve * _PANEL_H, color, thickness=2)
-    return image
+            for di, (diff, color) in enumerate(zip(DIFFICULTIES, DIFFICULTY_COLORS)):
+                ap = curves.ap_r40[ci, ki, di]
+                ax.plot(recall, np.nan_to_num(curves.precision[ci, ki, di], nan=0.0), color=color, lw=2,
+                        label=f"{diff} (AP_R40 {'n/a' if np.isnan(ap) else f'{ap:.1f}'})")
+            ax.legend(loc="lower left", fontsize=7, framealpha=0.9)
+    fig.suptitle(f"precision-recall, overlap set '{curves.overlap_set}'")
+    return fig, axes
+
+
+def write_curves_png(path: str | Path, curves: PrCurves) -> None:
+    fig, _ = pr_figure(curves, path)
+    save_png(fig, path)
 
 
 def write_pr_png(path: str | Path, result: EvalResult, overlap_set: int = 0) -> None:
-    write_png(path, render_pr_curves(result, overlap_set))
+    write_curves_png(path, curves_from_result(result, overlap_set))

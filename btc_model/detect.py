@@ -1,0 +1,280 @@
+"""Detection with a trained model on scans without labels or a GT database: btc-detect's KITTI result files
+and Parquet table, and btc-viz's per-frame figures.
+
+Frames come from a KITTI layout (ROOT/ImageSets/SPLIT.txt, ROOT/testing/...) or from a folder of .bin scans
+sharing one calib. Every input file is checked (calib parsed, scan present) before the model runs; a scan
+that turns out unreadable while detecting stops the run before anything is committed to the output.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+from tqdm import tqdm
+
+from btc_prep.errors import InputError
+from btc_prep.geometry import camera_to_lidar_boxes
+from btc_prep.kitti import (DEFAULT_IMAGE_SIZE, OBJECT_CLASSES, Calib, KittiLayout, Labels, fov_mask, png_size,
+                            read_calib, read_image_set, read_label, read_velodyne, write_label)
+from btc_prep.labels import LabelConfig
+from btc_prep.parquet_io import with_metadata, write_table
+from btc_prep.runtime import OutputStage, atomic_path, check_output_files
+from btc_prep.spherical import SphericalGrid
+
+from .config import BtcDetConfig
+from .data.collate import collate
+from .data.dataset import BtcDataset
+from .data.scene import Scene
+from .data.voxelize import VoxelGrid
+from .detector import BtcDet
+from .evaluation.pr_plot import PrCurves, write_curves_png
+from .infer import detections_to_labels
+from .train import model_from_checkpoint
+from .viz import bev_figure, camera_figure, read_image, save_png
+
+DETECTIONS_SCHEMA = "btcdet.detections/1"
+
+
+@dataclass(frozen=True)
+class ScanFrame:
+    """One scan to detect on, with the files around it."""
+
+    frame_id: str
+    scan: Path
+    calib_path: Path
+    calib: Calib
+    image_size: tuple[int, int]  # (width, height) of image_2, or DEFAULT_IMAGE_SIZE without an image
+    image: Path | None = None  # image_2 file, when present
+    label: Path | None = None  # label_2 file, when present (btc-viz draws the ground truth)
+
+
+def kitti_frames(root: str | Path, split: str, subset: str = "testing") -> list[ScanFrame]:
+    """The frames ROOT/ImageSets/SPLIT.txt lists, from ROOT/SUBSET/{velodyne,calib,image_2[,label_2]}."""
+    layout = KittiLayout(Path(root), subset)
+    image_set = layout.image_set(split)
+    ids = read_image_set(image_set)
+    if not ids:
+        raise InputError(image_set, "lists no frames")
+    frames = []
+    for fid in ids:
+        scan = layout.velodyne(fid)
+        if not scan.is_file():
+            raise InputError(scan, f"velodyne file not found (listed in {image_set})")
+        image, label = layout.image(fid), layout.label(fid)
+        has_image = image.is_file()
+        frames.append(ScanFrame(fid, scan, layout.calib(fid), read_calib(layout.calib(fid)),
+                                png_size(image) if has_image else DEFAULT_IMAGE_SIZE, image if has_image else None,
+                                label if label.is_file() else None))
+    return frames
+
+
+def scan_folder_frames(scans_dir: str | Path, calib_path: str | Path) -> list[ScanFrame]:
+    """Every DIR/*.bin (frame id = file name without .bin), all with the one calib; no image, no labels."""
+    scans_dir, calib_path = Path(scans_dir), Path(calib_path)
+    if not scans_dir.is_dir():
+        raise InputError(scans_dir, "scan folder not found")
+    files = sorted(scans_dir.glob("*.bin"))
+    if not files:
+        raise InputError(scans_dir, "holds no .bin scans")
+    calib = read_calib(calib_path)
+    return [ScanFrame(f.stem, f, calib_path, calib, DEFAULT_IMAGE_SIZE) for f in files]
+
+
+def frame_inputs(frames: Sequence[ScanFrame]) -> list[Path]:
+    """The folders and files the frames are read from (outputs must stay apart from them)."""
+    paths = {p.parent for f in frames for p in (f.scan, f.calib_path, f.image, f.label) if p is not None}
+    return sorted(paths)
+
+
+class ScanDataset(BtcDataset):
+    """BtcDataset's test-time sample (FOV crop when data.fov_only, spherical voxels, R_OC / R_SM from the
+    points, Cartesian voxels) for scans that have no GT database entry: only where a frame's points and calib
+    come from is overridden, so the preprocessing is the very code btc-eval --checkpoint runs."""
+
+    # BtcDataset.__init__ is not called: it opens a GT database, which unlabelled scans do not have.
+    def __init__(self, frames: Sequence[ScanFrame], config: BtcDetConfig):
+        data, occ = config.data, config.model.occupancy
+        self.scans = list(frames)
+        self.frames = [{"frame_id": f.frame_id, "image_width": f.image_size[0], "image_height": f.image_size[1]}
+                       for f in self.scans]
+        self.classes = tuple(data.classes)
+        self.grid = VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size))
+        self.spherical_grid = SphericalGrid.named(occ.grid)
+        self.label_config = LabelConfig(delta=occ.delta)
+        self.training = False
+        self.sampler = self.global_aug = self.bank = None
+        self.with_labels = False
+        self.seed = config.seed
+        self.fov_only = data.fov_only
+        self.epoch = 0
+
+    def calib(self, index: int) -> Calib:
+        return self.scans[index].calib
+
+    def scene(self, index: int) -> Scene:
+        f = self.scans[index]
+        points = read_velodyne(f.scan)
+        if self.fov_only:
+            points = points[fov_mask(points, f.calib, f.image_size)]
+        return Scene(f.frame_id, points, np.zeros((0, 7)), [])
+
+
+@dataclass
+class OccupancyBev:
+    """The fused P(O_S) seen from above: per (y, x) cell of the detection grid the largest probability of its
+    column, NaN where Omega fused no site."""
+
+    probability: np.ndarray  # (Y, X) float32
+    extent: tuple[float, float, float, float]  # x_min, x_max, y_min, y_max in metres (LiDAR frame)
+
+
+@dataclass
+class FrameDetections:
+    frame: ScanFrame
+    points: np.ndarray  # (N, 4) the points the model saw (after the FOV crop)
+    boxes: np.ndarray  # (M, 7) LiDAR boxes
+    names: list[str]
+    scores: np.ndarray  # (M,)
+    labels: Labels  # the KITTI result lines
+    occupancy: OccupancyBev | None  # None for models without an occupancy source
+
+    def ground_truth(self) -> np.ndarray | None:
+        """LiDAR boxes of the frame's label_2 objects (DontCare left out), None without a label file."""
+        if self.frame.label is None:
+            return None
+        gt = read_label(self.frame.label, with_score=False)
+        gt = gt.select(np.array([n in OBJECT_CLASSES for n in gt.names], bool))
+        return camera_to_lidar_boxes(gt.location, gt.dimensions, gt.rotation_y, self.frame.calib)
+
+
+def _occupancy_bev(cartesian, b: int, point_range: Sequence[float]) -> OccupancyBev:
+    _, n_y, n_x = cartesian.spatial_shape
+    mine = cartesian.indices[:, 0] == b
+    prob = cartesian.features[mine, 0].detach().float().cpu().numpy()
+    idx = cartesian.indices[mine].long().cpu().numpy()
+    flat = np.full(n_y * n_x, -1.0, np.float32)
+    np.maximum.at(flat, idx[:, 2] * n_x + idx[:, 3], prob)
+    bev = flat.reshape(n_y, n_x)
+    bev[bev < 0] = np.nan
+    return OccupancyBev(bev, (point_range[0], point_range[3], point_range[1], point_range[4]))
+
+
+@torch.no_grad()
+def detect_frames(model: BtcDet, frames: Sequence[ScanFrame], device: str = "cpu", batch_size: int = 1,
+                  progress: bool = False) -> Iterator[FrameDetections]:
+    """Detections per frame, in order, batched like run_inference."""
+    model.eval()
+    config = model.config
+    classes = tuple(config.data.classes)
+    dataset = ScanDataset(frames, config)
+    for start in tqdm(range(0, len(dataset), batch_size), desc="detect", unit="batch", disable=not progress):
+        samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
+        output = model(collate(samples).to(device))
+        for k, (sample, det) in enumerate(zip(samples, model.detect(output))):
+            frame = dataset.scans[start + k]
+            occupancy = None if output.occupancy_cartesian is None else \
+                _occupancy_bev(output.occupancy_cartesian, k, config.data.point_cloud_range)
+            yield FrameDetections(
+                frame, sample.points, det.boxes.detach().cpu().double().numpy(),
+                [classes[int(c) - 1] for c in det.labels.cpu()], det.scores.detach().cpu().double().numpy(),
+                detections_to_labels(det, classes, frame.calib, frame.image_size), occupancy)
+
+
+_BOX_FIELDS = ("x", "y", "z", "l", "w", "h", "yaw")
+_CAMERA_FIELDS = ("alpha", "bbox_left", "bbox_top", "bbox_right", "bbox_bottom", "height", "width", "length",
+                  "cam_x", "cam_y", "cam_z", "rotation_y")
+
+
+def detections_table(results: Sequence[FrameDetections], checkpoint: str | Path) -> pa.Table:
+    """One row per detection: frame_id, class, score, the LiDAR box and the KITTI camera fields. The metadata
+    lists every frame, so frames without detections are told apart from frames never processed."""
+    cols: dict[str, list] = {"frame_id": [], "class": [], "score": []}
+    cols.update({name: [] for name in _BOX_FIELDS + _CAMERA_FIELDS})
+    for r in results:
+        lab = r.labels
+        camera = np.column_stack([lab.alpha, lab.bbox, lab.dimensions, lab.location, lab.rotation_y]) \
+            if len(lab) else np.zeros((0, len(_CAMERA_FIELDS)))
+        cols["frame_id"] += [r.frame.frame_id] * len(r.names)
+        cols["class"] += r.names
+        cols["score"] += r.scores.tolist()
+        for j, name in enumerate(_BOX_FIELDS):
+            cols[name] += r.boxes[:, j].tolist()
+        for j, name in enumerate(_CAMERA_FIELDS):
+            cols[name] += camera[:, j].tolist()
+    arrays = {k: pa.array(v, pa.string() if k in ("frame_id", "class") else pa.float64()) for k, v in cols.items()}
+    return with_metadata(pa.table(arrays), {
+        "schema": DETECTIONS_SCHEMA, "checkpoint": str(checkpoint),
+        "frame_ids": [r.frame.frame_id for r in results],
+        "box_frame": "LiDAR centre (x, y, z, l, w, h, yaw); camera fields as in KITTI label_2 (docs/conventions.md)"})
+
+
+@dataclass
+class DetectSummary:
+    frames: int
+    detections: int
+    out_dir: Path | None
+    parquet: Path | None
+
+    def format(self) -> str:
+        where = [str(p) for p in (self.out_dir, self.parquet) if p is not None]
+        return f"{self.detections} detections in {self.frames} frames -> {', '.join(where)}\n"
+
+
+def run_detect(checkpoint: str | Path, frames: Sequence[ScanFrame], out_dir: str | Path | None = None,
+               parquet: str | Path | None = None, device: str = "cpu", batch_size: int = 1,
+               progress: bool = False) -> DetectSummary:
+    """btc-detect: OUT/<frame>.txt for every frame (empty when nothing was found), committed together, and
+    optionally all detections as one Parquet table."""
+    if out_dir is None and parquet is None:
+        raise ValueError("run_detect needs out_dir or parquet")
+    inputs = [Path(checkpoint), *frame_inputs(frames)]
+    check_output_files([parquet], inputs)
+    model = model_from_checkpoint(checkpoint, device)
+    results = []
+    with contextlib.ExitStack() as stack:
+        stage = stack.enter_context(OutputStage(out_dir, inputs=inputs)) if out_dir is not None else None
+        for det in detect_frames(model, frames, device, batch_size, progress):
+            if stage is not None:
+                write_label(stage.file(Path(out_dir) / f"{det.frame.frame_id}.txt"), det.labels)
+            # The table needs the boxes only; holding every scan until the end would cost gigabytes.
+            results.append(dataclasses.replace(det, points=det.points[:0], occupancy=None))
+        if parquet is not None:
+            write_table(detections_table(results, checkpoint), stack.enter_context(atomic_path(parquet)))
+    return DetectSummary(len(results), sum(len(r.names) for r in results),
+                         Path(out_dir) if out_dir is not None else None, Path(parquet) if parquet is not None else None)
+
+
+def visualize_frames(model: BtcDet | None, frames: Sequence[ScanFrame], out_dir: str | Path,
+                     pr_curves: PrCurves | None = None, device: str = "cpu", batch_size: int = 1,
+                     progress: bool = False, inputs: Sequence[str | Path] = ()) -> list[Path]:
+    """btc-viz: OUT/<frame>_bev.png per frame, OUT/<frame>_camera.png where image_2 exists, OUT/pr_curves.png
+    with `pr_curves`; committed together. `model` may be None when there are no frames. Returns the files
+    written."""
+    out_dir = Path(out_dir)
+    written = []
+    with OutputStage(out_dir, inputs=[*inputs, *frame_inputs(frames)]) as stage:
+        if pr_curves is not None:
+            written.append(out_dir / "pr_curves.png")
+            write_curves_png(stage.file(written[-1]), pr_curves)
+        for det in detect_frames(model, frames, device, batch_size, progress) if frames else ():
+            fid, gt = det.frame.frame_id, det.ground_truth()
+            point_range = model.config.data.point_cloud_range
+            written.append(out_dir / f"{fid}_bev.png")
+            occ = det.occupancy
+            fig, _ = bev_figure(written[-1], det.points, point_range, det.boxes, det.scores, gt,
+                                None if occ is None else occ.probability, None if occ is None else occ.extent,
+                                title=f"frame {fid}: bird's-eye view")
+            save_png(fig, stage.file(written[-1]))
+            if det.frame.image is not None:
+                written.append(out_dir / f"{fid}_camera.png")
+                fig, _ = camera_figure(written[-1], read_image(det.frame.image), det.frame.calib, det.boxes,
+                                       det.scores, gt, title=f"frame {fid}: camera 2")
+                save_png(fig, stage.file(written[-1]))
+    return written
