@@ -1,5 +1,5 @@
 """Figure for docs/occupancy.md: R_OC, R_SM and the occupancy labels of one real KITTI frame, in range view and
-in a bird's-eye slice.
+in a bird's-eye slice (matplotlib, the `viz` extra).
 
     .venv/bin/python benchmarks/figure_occupancy.py [--kitti ROOT] [--frame 000008] [--out docs/figures]
 
@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from btc_model.viz import pyplot, save_png
 from btc_prep.geometry import box_corners
 from btc_prep.gtdb import frame_objects
 from btc_prep.kitti import KittiLayout
 from btc_prep.labels import compute_labels
-from btc_prep.png import draw_line, draw_points, draw_text, new_image, write_png
 from btc_prep.spherical import OCCLUDED, OCCUPIED, SIGNAL_MISS, SphericalGrid, voxel_indices
 
 BLACK, GREY, BLUE, RED, ORANGE, WHITE, GREEN = (0, 0, 0), (90, 90, 90), (40, 90, 255), (230, 30, 30), \
@@ -52,14 +52,14 @@ def main() -> None:
     grid = SphericalGrid.kitti()
     points, boxes, shapes = scene(args.kitti, args.frame)
     labels = compute_labels(points, boxes, shapes, [len(s) for s in shapes], grid)
-    mask, label, weight = labels.dense()
+    _, label, weight = labels.dense()
     flags = labels.region().flags.copy()
     c = labels.coords.astype(int)
     flags[c[:, 0], c[:, 1], c[:, 2]] = labels.flags
     n_r, n_phi, n_theta = grid.shape
 
-    # range view: one pixel block per (phi, theta) ray. Rays with a return (R_OC from the first hit on) are grey,
-    # brighter when nearer; R_SM rays blue; rays holding positive voxels red (some w = 1) or orange (w = delta only)
+    # Range view: one cell per (phi, theta) ray. Rays with a return (R_OC from the first hit on) are grey,
+    # brighter when nearer; R_SM rays blue; rays holding positive voxels red (some w = 1) or orange (w = delta only).
     first = labels.region().first_hit
     depth = grid.r_range[0] + first * grid.bin_size[0]
     rv = np.zeros((n_phi, n_theta, 3), dtype=np.uint8)
@@ -71,10 +71,8 @@ def main() -> None:
     rv[(pos & (weight < 1)).any(axis=0)] = ORANGE
     rv[(pos & (weight == 1)).any(axis=0)] = RED
     rv = rv.transpose(1, 0, 2)[::-1, ::-1]          # rows: theta high -> low; columns: phi left (+) -> right (-)
-    scale = 5
-    rv = np.repeat(np.repeat(rv, scale, axis=0), scale, axis=1)
 
-    # bird's-eye slice at z = SLICE_Z: x 0..X_MAX m up, y +Y_MAX..-Y_MAX m left to right
+    # Bird's-eye slice at z = SLICE_Z: x 0..X_MAX m up, y +Y_MAX..-Y_MAX m left to right.
     res, x_max, y_max = 0.05, 40.0, 20.0
     xs = x_max - (np.arange(int(x_max / res)) + 0.5) * res
     ys = y_max - (np.arange(int(2 * y_max / res)) + 0.5) * res
@@ -86,33 +84,30 @@ def main() -> None:
     vox = colour(flags, label, weight)
     bev[ok] = vox[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
     bev = bev.reshape(len(xs), len(ys), 3)
-    near = points[np.abs(points[:, 2] - SLICE_Z) < 0.25]
-    draw_points(bev, (y_max - near[:, 1]) / res, (x_max - near[:, 0]) / res, WHITE, radius=0)
-    for corners in box_corners(boxes):
-        cx, cy = (y_max - corners[:4, 1]) / res, (x_max - corners[:4, 0]) / res
-        for a in range(4):
-            draw_line(bev, cx[a], cy[a], cx[(a + 1) % 4], cy[(a + 1) % 4], GREEN)
 
-    width = max(rv.shape[1], bev.shape[1]) + 20
-    img = new_image(rv.shape[0] + bev.shape[0] + 110, width, (255, 255, 255))
-    draw_text(img, 10, 8, f"KITTI {args.frame}: RANGE VIEW (PHI +40.7 LEFT .. -40.7 RIGHT, THETA +4 TOP .. -16.6 BOTTOM), "
-              "GREY: RAY WITH A RETURN (BRIGHTER = NEARER)",
-              BLACK)
-    img[25:25 + rv.shape[0], 10:10 + rv.shape[1]] = rv
-    y0 = 25 + rv.shape[0] + 20
-    draw_text(img, 10, y0, f"BIRD-EYE SLICE AT Z = {SLICE_Z} M (X 0..{x_max:.0f} M UP, Y +{y_max:.0f}..-{y_max:.0f} M), "
-              "GT BOXES GREEN, SCAN POINTS NEAR THE SLICE WHITE", BLACK)
-    img[y0 + 17:y0 + 17 + bev.shape[0], 10:10 + bev.shape[1]] = bev
-    y1 = y0 + 17 + bev.shape[0] + 12
-    x = 10
-    for name, col in (("R_OC", GREY), ("R_SM", BLUE), ("OCCUPIED", WHITE), ("LABEL 1, W = 1", RED),
-                      ("LABEL 1, W = DELTA", ORANGE), ("OUTSIDE R_OC+R_SM", BLACK)):
-        img[y1 - 1:y1 + 13, x - 1:x + 13] = BLACK  # outline, so the white swatch shows
-        img[y1:y1 + 12, x:x + 12] = col
-        draw_text(img, x + 16, y1 + 2, name, BLACK)
-        x += 16 + 8 * len(name) + 20
     out = args.out / f"occupancy_{args.frame}.png"
-    write_png(out, img)
+    plt = pyplot(out)
+    fig, (ax_rv, ax_bev) = plt.subplots(2, 1, figsize=(12, 11), gridspec_kw={"height_ratios": [1, 2.2]})
+    phi, theta = grid.phi_range, grid.theta_range
+    ax_rv.imshow(rv, extent=(phi[1], phi[0], theta[0], theta[1]), aspect="auto", interpolation="nearest")
+    ax_rv.set(title=f"KITTI {args.frame}: range view (grey: a ray with a return, brighter = nearer)",
+              xlabel="azimuth phi (deg)", ylabel="elevation theta (deg)")
+    ax_bev.imshow(bev, extent=(y_max, -y_max, 0, x_max), interpolation="nearest")
+    near = points[np.abs(points[:, 2] - SLICE_Z) < 0.25]
+    ax_bev.scatter(near[:, 1], near[:, 0], s=0.5, c="white", linewidths=0)
+    for corners in box_corners(boxes):
+        loop = corners[[0, 1, 2, 3, 0]]
+        ax_bev.plot(loop[:, 1], loop[:, 0], color=np.array(GREEN) / 255, linewidth=1.2)
+    ax_bev.set(title=f"bird's-eye slice at z = {SLICE_Z} m (GT boxes green, scan points near the slice white)",
+               xlabel="y (m, LiDAR frame)", ylabel="x (m, LiDAR frame)", xlim=(y_max, -y_max), ylim=(0, x_max))
+    from matplotlib.patches import Patch
+
+    swatches = [Patch(facecolor=np.array(c) / 255, edgecolor="black", label=n) for n, c in (
+        ("R_OC", GREY), ("R_SM", BLUE), ("occupied", WHITE), ("label 1, w = 1", RED), ("label 1, w = delta", ORANGE),
+        ("outside R_OC + R_SM", BLACK))]
+    fig.legend(handles=swatches, loc="lower center", ncol=6, frameon=False)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    save_png(fig, out)
     regions = labels.region()
     print(f"{out}: |R_OC| {regions.num_occluded}, |R_SM| {regions.num_signal_miss}, "
           f"positives {int(labels.label.sum())}, delta-weighted {int(((labels.weight < 1) & (labels.weight > 0)).sum())}")

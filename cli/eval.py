@@ -10,6 +10,7 @@ import click
 from btc_model.evaluation import CLASSES, evaluate, format_table, load_frames, write_json
 from btc_model.evaluation.kitti import missing_message
 from btc_model.evaluation.pr_plot import write_pr_png
+from btc_model.viz import pyplot
 from btc_prep.runtime import check_output_files
 from cli.errors import Command
 
@@ -57,6 +58,8 @@ def main(gt_dir, pred_dir, ids_file, allow_missing, checkpoint, config_path, dat
          out_dir, device, classes, loose, out_json, pr_png) -> None:
     """Evaluate KITTI predictions with the official devkit's protocol (R11 and R40; bbox, BEV, 3D, AOS)."""
     overlap_sets = ("strict", "loose") if loose else ("strict",)
+    if pr_png:
+        pyplot(pr_png)  # a missing matplotlib is reported now, not after the evaluation
     if checkpoint:
         if gt_dir or pred_dir:
             raise click.UsageError("use either --checkpoint or --gt/--pred")

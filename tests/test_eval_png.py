@@ -1,15 +1,11 @@
-"""btc_prep.png: the encoder against an independent decoder (chunk walk, CRC, zlib, filter bytes), drawing
-helpers against hand-counted pixels; the PR-curve figure (matplotlib): its pixels, its JSON source, and the
-one-line error when matplotlib is missing."""
+"""The PR-curve figure (matplotlib): its pixels, its JSON source, and the one-line error when matplotlib is
+missing."""
 
 from __future__ import annotations
 
-import struct
 import sys
-import zlib
 
 import numpy as np
-import pytest
 
 from click.testing import CliRunner
 
@@ -17,69 +13,8 @@ from btc_model.evaluation import evaluate, write_json
 from btc_model.evaluation.pr_plot import DIFFICULTY_COLORS, curves_from_json, curves_from_result, pr_figure, \
     write_pr_png
 from btc_model.viz import save_png
-from btc_prep import png
 from btc_prep.kitti import Labels
 from cli.eval import main as eval_cli
-
-
-def _decode(data: bytes) -> np.ndarray:
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, chunks = 8, []
-    while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos:pos + 4])
-        kind, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
-        (crc,) = struct.unpack(">I", data[pos + 8 + length:pos + 12 + length])
-        assert crc == zlib.crc32(kind + body) & 0xFFFFFFFF, kind
-        chunks.append((kind, body))
-        pos += 12 + length
-    assert chunks[0][0] == b"IHDR" and chunks[-1] == (b"IEND", b"")
-    width, height, depth, color, comp, filt, interlace = struct.unpack(">IIBBBBB", chunks[0][1])
-    assert (depth, color, comp, filt, interlace) == (8, 2, 0, 0, 0)
-    raw = zlib.decompress(b"".join(body for kind, body in chunks if kind == b"IDAT"))
-    rows = np.frombuffer(raw, np.uint8).reshape(height, 1 + 3 * width)
-    assert np.all(rows[:, 0] == 0)
-    return rows[:, 1:].reshape(height, width, 3)
-
-
-def test_encode_round_trip(tmp_path):
-    rng = np.random.default_rng(0)
-    image = rng.integers(0, 256, (17, 23, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(_decode(png.encode_png(image)), image)
-    path = tmp_path / "x.png"
-    png.write_png(path, image)
-    np.testing.assert_array_equal(_decode(path.read_bytes()), image)
-    assert [p.name for p in tmp_path.iterdir()] == ["x.png"]  # no temp file left behind
-    with pytest.raises(ValueError, match="uint8"):
-        png.encode_png(image.astype(np.float32))
-    with pytest.raises(ValueError, match="empty"):
-        png.encode_png(np.zeros((0, 4, 3), np.uint8))
-
-
-def test_drawing_helpers():
-    img = png.new_image(10, 12, (0, 0, 0))
-    png.draw_line(img, 1, 2, 8, 2, (255, 0, 0))  # horizontal: pixels x = 1..8 on row 2
-    red = np.all(img == (255, 0, 0), axis=2)
-    assert red.sum() == 8 and red[2, 1:9].all()
-    png.draw_line(img, 0, 0, 9, 9, (0, 255, 0))  # diagonal: exactly (k, k)
-    green = np.all(img == (0, 255, 0), axis=2)
-    assert green.sum() == 10 and all(green[k, k] for k in range(10))
-    png.fill_rect(img, 10, 8, 30, 30, (0, 0, 255))  # clipped to the image
-    blue = np.all(img == (0, 0, 255), axis=2)
-    assert blue[8:, 10:].all() and blue.sum() == 2 * 2
-    pts = png.new_image(5, 5, (0, 0, 0))
-    png.draw_points(pts, [2, -3], [2, 1], (9, 9, 9), radius=1)  # one 3x3 dot; the other is off-image
-    assert np.all(pts[1:4, 1:4] == 9) and np.count_nonzero(pts[..., 0]) == 9
-
-
-def test_text_glyphs():
-    img = png.new_image(7, 11, (0, 0, 0))
-    png.draw_text(img, 0, 0, "l1", (255, 255, 255))  # lower case drawn as upper case: L then 1
-    on = img[..., 0] > 0
-    assert on[:, 0].all() and on[6, :5].all() and on[:6, 1:5].sum() == 0  # L: left column and bottom row
-    assert on[:, 8].all()  # 1: centre column of the second glyph (x offset 6 + 2)
-    assert png.text_width("abc", scale=2) == 36
-    with pytest.raises(ValueError, match="glyph"):
-        png.draw_text(img, 0, 0, "~", (1, 1, 1))
 
 
 def _perfect_result():
@@ -140,3 +75,4 @@ def test_pr_png_without_matplotlib(tmp_path, monkeypatch):
     last = res.stderr.strip().splitlines()[-1]
     assert last.startswith(f"error: {tmp_path / 'pr.png'}: ") and "matplotlib" in last and "btcdet[viz]" in last
     assert not (tmp_path / "pr.png").exists()
+    assert "Car AP" not in res.stdout  # refused before evaluating, not after printing the table
