@@ -31,6 +31,9 @@ case "$cmd" in
         ;;
     test)
         setup
+        # The gate first: lint the whole tree and type-check btc_prep (settings in pyproject.toml), then the tests.
+        "$VENV/bin/ruff" check .
+        "$VENV/bin/python" -m mypy
         exec "$VENV/bin/python" -m pytest -q tests "$@"
         ;;
     gpu-check)

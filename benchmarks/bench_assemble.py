@@ -40,7 +40,8 @@ from btc_prep.shapes import assemble_shapes, objects_from_table
 
 # The dense brute force is a test reference (tests/references.py), not part of the package.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from references import brute_force_terms  # noqa: E402
+from references import brute_force_terms
+import itertools
 
 KITTI_COUNTS = {"Car": 14400, "Pedestrian": 2200, "Cyclist": 700}
 # (mean, std) of l, w, h per class, roughly KITTI's train statistics.
@@ -125,7 +126,7 @@ def synthetic_pool(cls: str, n: int, seed: int) -> ObjectSet:
 def write_pool(path: Path, pools: list[ObjectSet]) -> None:
     """One objects_train.parquet with every class: the gtdb columns assemble-shapes reads."""
     def rows(objs, values, offsets):
-        return [np.column_stack([values[a:b], np.zeros(b - a, np.float32)]) for a, b in zip(offsets, offsets[1:])]
+        return [np.column_stack([values[a:b], np.zeros(b - a, np.float32)]) for a, b in itertools.pairwise(offsets)]
 
     def column(name, fn):
         return [v for p in pools for v in fn(p)]
@@ -220,7 +221,7 @@ def run_benchmark(args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         gtdb, out = Path(tmp) / "gtdb", Path(tmp) / "out"
         t0 = time.perf_counter()
-        pools = {c: synthetic_pool(c, max(8, int(round(KITTI_COUNTS[c] * args.scale))), args.seed + j)
+        pools = {c: synthetic_pool(c, max(8, round(KITTI_COUNTS[c] * args.scale)), args.seed + j)
                  for j, c in enumerate(classes)}
         write_pool(gtdb / "objects_train.parquet", list(pools.values()))
         print(f"generated pool in {time.perf_counter() - t0:.0f} s")

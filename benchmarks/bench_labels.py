@@ -17,22 +17,22 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import sys
+import time
+from pathlib import Path
 
-import numba  # noqa: E402
-import numpy as np  # noqa: E402
+import numba
+import numpy as np
 
-from btc_prep.gtdb import frame_objects  # noqa: E402
-from btc_prep.kitti import KittiLayout  # noqa: E402
-from btc_prep.labels import compute_labels  # noqa: E402
-from btc_prep.spherical import SphericalGrid, compute_regions, voxelize  # noqa: E402
+from btc_prep.gtdb import frame_objects
+from btc_prep.kitti import KittiLayout
+from btc_prep.labels import compute_labels
+from btc_prep.spherical import SphericalGrid, compute_regions, voxelize
 
 # The dense numpy formulation is a test reference (tests/references.py), not part of the package.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from references import compute_labels_numpy  # noqa: E402
+from references import compute_labels_numpy
 
 
 def load(root: Path, fid: str, rng: np.random.Generator):

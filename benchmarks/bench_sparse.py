@@ -27,9 +27,9 @@ from torch import nn
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from btc_model import sparse as ours  # noqa: E402
-from btc_model.sparse import SparseTensor, build_conv, build_subm, weight_to_spconv2  # noqa: E402
-from btc_prep.kitti import fov_mask, png_size, read_calib, read_velodyne  # noqa: E402
+from btc_model import sparse as ours
+from btc_model.sparse import SparseTensor, build_conv, build_subm, weight_to_spconv2
+from btc_prep.kitti import fov_mask, png_size, read_calib, read_velodyne
 
 GRID_LO = np.array([0.0, -40.0, -3.0])
 VOXEL = np.array([0.05, 0.05, 0.1])

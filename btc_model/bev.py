@@ -79,7 +79,7 @@ class BEVBackbone(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     @classmethod
-    def from_config(cls, in_channels: int, config: BevConfig) -> "BEVBackbone":
+    def from_config(cls, in_channels: int, config: BevConfig) -> BEVBackbone:
         return cls(in_channels, config.layer_nums, config.layer_strides, config.num_filters,
                    config.upsample_strides, config.num_upsample_filters)
 

@@ -34,10 +34,10 @@ class Boxes:
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
 
-    def select(self, index: Tensor) -> "Boxes":
+    def select(self, index: Tensor) -> Boxes:
         return Boxes(self.boxes[index], self.scores[index], self.labels[index])
 
-    def to(self, device: torch.device | str) -> "Boxes":
+    def to(self, device: torch.device | str) -> Boxes:
         return Boxes(self.boxes.to(device), self.scores.to(device), self.labels.to(device))
 
 

@@ -66,7 +66,7 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
     synth = dataclasses.replace(SynthConfig(), frames=frames, seed=seed, distance_range=(5.0, 0.95 * x_max))
     log(stage("synth", lambda: write_dataset(data, synth, progress=progress, workers=2)).format())
     for split in ("train", "val"):
-        log(stage(f"build-gtdb {split}", lambda: build_gtdb(data, split, gtdb, progress=progress)).format())
+        log(stage(f"build-gtdb {split}", lambda split=split: build_gtdb(data, split, gtdb, progress=progress)).format())
     classes = tuple(config.data.classes)
     stage("assemble-shapes", lambda: assemble_shapes(gtdb, shapes, PaperHeuristic(ShapeConfig()), classes=classes,
                                                      progress=progress))

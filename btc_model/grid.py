@@ -41,7 +41,7 @@ class PsiShapes:
     out: Shape3
 
     @classmethod
-    def of(cls, input_shape: Shape3) -> "PsiShapes":
+    def of(cls, input_shape: Shape3) -> PsiShapes:
         shapes = [tuple(input_shape)]
         for i in (2, 3, 4):
             shapes.append(layer_output_shape(shapes[-1], STAGE_LAYERS[i]))

@@ -78,7 +78,7 @@ class OccupancyNet(nn.Module):
         self.head = SubMConv3d(c4, 1, 3, bias=True, indice_key="occ_fine")
         nn.init.constant_(self.head.bias, -2.0)  # start near P = 0.12: most region voxels are empty
 
-    def forward(self, x: SparseTensor, region: "RegionSites | None" = None) -> SparseTensor:
+    def forward(self, x: SparseTensor, region: RegionSites | None = None) -> SparseTensor:
         """1-channel logits of P(O_S) at the output sites.
 
         region: where R_OC u R_SM lies in this network's index space. The sites an up-sampling layer creates

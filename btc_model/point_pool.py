@@ -16,6 +16,8 @@ the points near proposals, not (queries x points).
 
 from __future__ import annotations
 
+import itertools
+
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -38,7 +40,7 @@ class PointSet:
     batch: Tensor
 
     @classmethod
-    def from_samples(cls, samples: Sequence[Tensor], feature_column: int = 3) -> "PointSet":
+    def from_samples(cls, samples: Sequence[Tensor], feature_column: int = 3) -> PointSet:
         """From per-sample (N_i, >= 4) tensors whose columns 0-2 are x, y, z."""
         dev = samples[0].device if samples else torch.device("cpu")
         xyz = torch.cat([s[:, :3] for s in samples]) if samples else torch.zeros(0, 3, device=dev)
@@ -115,7 +117,7 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
 
 def _mlp(widths: Sequence[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for cin, cout in zip(widths[:-1], widths[1:]):
+    for cin, cout in itertools.pairwise(widths):
         layers += [nn.Linear(cin, cout, bias=False), nn.BatchNorm1d(cout, eps=1e-3, momentum=0.01), nn.ReLU()]
     return nn.Sequential(*layers)
 

@@ -195,7 +195,7 @@ def subsample_rois(max_iou: Tensor, settings: RoiConfig, generator: torch.Genera
     hard = torch.nonzero((cpu < fg_threshold) & (cpu >= settings.bg_low_threshold)).view(-1)
     n_bg = hard.numel() + easy.numel()
     if fg.numel() and n_bg:
-        fg = fg[_pick(fg.numel(), min(int(round(settings.fg_ratio * total)), fg.numel()), False, generator)]
+        fg = fg[_pick(fg.numel(), min(round(settings.fg_ratio * total), fg.numel()), False, generator)]
     elif fg.numel():
         fg = fg[_pick(fg.numel(), total, True, generator)]
     bg_count = total - fg.numel()
@@ -356,7 +356,7 @@ class RoiHead(nn.Module):
         return nn.Sequential(*layers)
 
     @classmethod
-    def from_config(cls, config: BtcDetConfig, stage_channels: tuple[int, int, int, int]) -> "RoiHead":
+    def from_config(cls, config: BtcDetConfig, stage_channels: tuple[int, int, int, int]) -> RoiHead:
         return cls(config.data.voxel_grid(), stage_channels, config.model.occupancy.fuse_fgeo, config.model.roi)
 
     # ------------------------------------------------------------------------------------- forward

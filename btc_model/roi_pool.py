@@ -34,13 +34,13 @@ class MapFrame:
     step: tuple[float, float, float]
 
     @classmethod
-    def after_convs(cls, grid: VoxelGrid, paddings: list[tuple[int, int, int]]) -> "MapFrame":
+    def after_convs(cls, grid: VoxelGrid, paddings: list[tuple[int, int, int]]) -> MapFrame:
         """The frame of the output of kernel-3 stride-2 convs with these (z, y, x) paddings on `grid`."""
         return cls.after_layers(grid, [((3, 3, 3), (2, 2, 2), p) for p in paddings])
 
     @classmethod
     def after_layers(cls, grid: VoxelGrid,
-                     layers: list[tuple[tuple[int, int, int], tuple[int, int, int], tuple[int, int, int]]]) -> "MapFrame":
+                     layers: list[tuple[tuple[int, int, int], tuple[int, int, int], tuple[int, int, int]]]) -> MapFrame:
         """The frame of the output of conv (or pool) layers, each (kernel, stride, padding) in (z, y, x), on `grid`.
 
         Output cell o of such a layer reads input cells s o - p .. s o - p + k - 1, so its centre is input cell

@@ -282,7 +282,7 @@ class AnchorHead(nn.Module):
         nn.init.zeros_(self.conv_box.bias)
 
     @classmethod
-    def from_config(cls, config: BtcDetConfig, in_channels: int) -> "AnchorHead":
+    def from_config(cls, config: BtcDetConfig, in_channels: int) -> AnchorHead:
         return cls(in_channels, config.data.bev_feature_shape, config.data.point_cloud_range,
                    anchor_classes(config), config.model.rpn)
 

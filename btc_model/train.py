@@ -135,7 +135,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise InputError(path, "empty file, not a checkpoint")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as err:  # unpickling arbitrary bytes raises nearly any type (OSError, OverflowError, ...)
+    except Exception as err:  # noqa: BLE001 - unpickling arbitrary bytes raises nearly any type (OSError, ...)
         raise InputError(path, f"not a readable torch checkpoint ({_load_failure(err)})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(path, f"not a btcdet checkpoint (expected format {CHECKPOINT_FORMAT})")

@@ -608,7 +608,7 @@ def eval_some_predictions_missing(env, tmp):
 @case
 def eval_prediction_without_score(env, tmp):
     pred = _predictions(env, tmp)
-    path = sorted(pred.iterdir())[0]
+    path = min(pred.iterdir())
     lines = path.read_text().splitlines()
     lines[0] = " ".join(lines[0].split()[:15])
     path.write_text("\n".join(lines) + "\n")

@@ -37,8 +37,8 @@ def test_imports_come_from_the_install(installed, tmp_path):
     target, env = installed
     res = _run([sys.executable, "-c", "import btc_model, btc_prep, cli; print(btc_model.__file__)"], env, tmp_path)
     assert res.returncode == 0 and res.stdout.startswith(str(target)), res.stdout + res.stderr
-    res = _run([sys.executable, "-c", "from btc_model.config import load_config, packaged_configs; "
-                "print(packaged_configs()); load_config('kitti_car'); load_config('synth_tiny.toml')"], env, tmp_path)
+    res = _run([sys.executable, "-c", ("from btc_model.config import load_config, packaged_configs; "
+                "print(packaged_configs()); load_config('kitti_car'); load_config('synth_tiny.toml')")], env, tmp_path)
     assert res.returncode == 0 and "kitti_car" in res.stdout, res.stderr
 
 

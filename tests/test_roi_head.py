@@ -307,7 +307,7 @@ def test_loss_against_hand_computation():
     targets = RoiTargets(torch.tensor([0.8, 0.5, 0.1]), rois.clone(), torch.tensor([1.0, 0.5, 0.0]),
                          torch.zeros(3, 7), torch.tensor([True, False, False]))
     terms = head.loss(output, targets)
-    sig = lambda v: 1 / (1 + math.exp(-v))  # noqa: E731
+    sig = lambda v: 1 / (1 + math.exp(-v))
     bce = -(math.log(sig(0.5)) + 0.5 * math.log(sig(-1.0)) + 0.5 * math.log(1 - sig(-1.0)) + math.log(1 - sig(2.0)))
     beta = 1 / 9
     reg = 0.5 * 0.05 ** 2 / beta + (0.5 - 0.5 * beta)  # only the first RoI regresses

@@ -26,6 +26,7 @@ from btc_prep.shapes_released import ReleasedConfig, select_released
 from cli.prep import main as prep_cli
 
 import references as R
+import itertools
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -272,7 +273,7 @@ def test_released_variant_equals_direct_greedy(cfg):
 def write_objects(path: Path, objs: H.ObjectSet, split: str) -> None:
     """A gtdb objects table with the columns assemble-shapes reads (x, y, z + intensity 0)."""
     def pts4(values, offsets):
-        return [np.column_stack([values[a:b], np.zeros(b - a, np.float32)]) for a, b in zip(offsets, offsets[1:])]
+        return [np.column_stack([values[a:b], np.zeros(b - a, np.float32)]) for a, b in itertools.pairwise(offsets)]
 
     table = pa.table({
         "frame_id": pa.array(list(objs.frame_id), pa.string()),

@@ -180,7 +180,7 @@ def test_transpose_conv_generates_dense_support(device, kernel, stride, padding,
 
     out = check_against_dense(x, layer, op)
     ones = torch.ones(1, 1, *k, dtype=torch.float64, device=device)
-    dense_support = lambda m: F.conv_transpose3d(m, ones, stride=s, padding=p, output_padding=op_)  # noqa: E731
+    dense_support = lambda m: F.conv_transpose3d(m, ones, stride=s, padding=p, output_padding=op_)
     expected = support(occupancy(x), dense_support)
     assert site_set(out.indices) == expected and len(expected) == out.num_sites
     assert out.num_sites > x.num_sites  # new (empty-voxel) sites appear
@@ -678,10 +678,10 @@ def test_narrow_output_layers_match_dense(kind):
         layer, op = SubMConv3d(16, 1, 3, bias=True), lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, padding=1)
     elif kind == "conv":
         layer = SparseConv3d(16, 1, 3, 2, 1, bias=True)
-        op = lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=2, padding=1)  # noqa: E731
+        op = lambda d, w, b: F.conv3d(d, w.permute(4, 3, 0, 1, 2), b, stride=2, padding=1)
     else:
         layer = SparseConvTranspose3d(16, 1, 3, 2, 1, bias=True)
-        op = lambda d, w, b: F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=2, padding=1)  # noqa: E731
+        op = lambda d, w, b: F.conv_transpose3d(d, w.permute(3, 4, 0, 1, 2), b, stride=2, padding=1)
     layer = init_layer(layer, 51).double()
     assert conv_module._multiply_first(layer.weight.reshape(27, 16, 1))
     check_against_dense(x, layer, op)

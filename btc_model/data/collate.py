@@ -40,9 +40,9 @@ class Batch:
             return None
         return OccupancyTargets(self.regions, self.occupancy_label, self.occupancy_weight)
 
-    def to(self, device: torch.device | str) -> "Batch":
-        move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
-        maybe = lambda t: None if t is None else move(t)  # noqa: E731
+    def to(self, device: torch.device | str) -> Batch:
+        move = lambda t: t.to(device, non_blocking=True)
+        maybe = lambda t: None if t is None else move(t)
         return Batch(self.frame_ids, move(self.voxel_coords), move(self.voxel_features),
                      move(self.spherical_coords), move(self.spherical_features),
                      [move(b) for b in self.gt_boxes], [move(l) for l in self.gt_labels], move(self.rotation),

@@ -39,7 +39,7 @@ class Scene:
         if not (len(self.names) == len(self.shapes) == m):
             raise ValueError(f"scene {self.frame_id}: {m} boxes, {len(self.names)} names, {len(self.shapes)} shapes")
 
-    def copy(self) -> "Scene":
+    def copy(self) -> Scene:
         return replace(self, points=self.points.copy(), boxes=self.boxes.copy(), names=list(self.names),
                        shapes=[s.copy() for s in self.shapes], shape_num_own=self.shape_num_own.copy(),
                        pasted=self.pasted.copy())

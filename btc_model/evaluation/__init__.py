@@ -9,7 +9,20 @@ from .kitti import (CLASSES, DIFFICULTIES, KINDS, OVERLAP_SETS, EvalResult, Fram
 from .report import format_table, to_json_dict, write_json
 
 __all__ = [
-    "CLASSES", "DIFFICULTIES", "KINDS", "OVERLAP_SETS", "EvalResult", "Frames", "ap_from_precision", "evaluate",
-    "load_frames", "format_table", "to_json_dict", "write_json", "image_overlap", "bev_overlap", "box3d_overlap",
-    "camera_boxes",
+                    "CLASSES",
+                    "DIFFICULTIES",
+                    "KINDS",
+                    "OVERLAP_SETS",
+                    "EvalResult",
+                    "Frames",
+                    "ap_from_precision",
+                    "bev_overlap",
+                    "box3d_overlap",
+                    "camera_boxes",
+                    "evaluate",
+                    "format_table",
+                    "image_overlap",
+                    "load_frames",
+                    "to_json_dict",
+                    "write_json",
 ]

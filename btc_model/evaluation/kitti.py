@@ -19,7 +19,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numba
 import numpy as np
@@ -82,7 +82,7 @@ class EvalResult:
     # printed and written to JSON next to the APs. Add with with_extra().
     extra: dict[str, dict[str, float]] = field(default_factory=dict)
 
-    def with_extra(self, group: str, metrics: Mapping[str, float]) -> "EvalResult":
+    def with_extra(self, group: str, metrics: Mapping[str, float]) -> EvalResult:
         """A copy with one more metric group, e.g. result.with_extra("occupancy", {"f1": 0.8})."""
         if group in self.extra:
             raise ValueError(f"metric group {group!r} already present")
@@ -279,7 +279,7 @@ def _max_to_the_right(values: np.ndarray, n_thresholds: int) -> np.ndarray:
     for i in range(n_thresholds):
         best = values[i]
         for v in values[i + 1:]:
-            if best < v:  # std::max_element keeps the first element when comparisons with NaN fail
+            if best < v:  # noqa: PLR1730 - max() differs with NaN; std::max_element keeps the first element
                 best = v
         out[i] = best
     return out

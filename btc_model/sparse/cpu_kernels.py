@@ -9,7 +9,7 @@ two parts of a layer run truly in parallel on two Python threads.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numba
 import numpy as np

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import os
-from functools import lru_cache
+from functools import cache
 
 import numba
 import numpy as np
@@ -21,7 +21,7 @@ import torch
 _N, _T = ord("N"), ord("T")
 
 
-@lru_cache(maxsize=None)
+@cache
 def _blas_function(name: str):
     path = os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so")
     try:
@@ -33,7 +33,7 @@ def _blas_function(name: str):
     return function
 
 
-@lru_cache(maxsize=None)
+@cache
 def available(dtype: torch.dtype) -> bool:
     """Whether the kernels run for this dtype: the BLAS symbol is there and, called through them, gives what
     torch.mm gives on a small check (guarding against a build whose symbol takes other integer widths)."""
@@ -150,7 +150,7 @@ def _compile(blas_gemm):
     return forward_part, backward_part
 
 
-@lru_cache(maxsize=None)
+@cache
 def _kernels(dtype: torch.dtype):
     return _compile(_blas_function(_GEMM_NAMES[dtype]))
 

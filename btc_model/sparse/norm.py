@@ -53,7 +53,7 @@ def _affine_relu(x: np.ndarray, out: np.ndarray, scale: np.ndarray, shift: np.nd
     for i in range(n):
         for c in range(channels):
             v = x[i, c] * scale[c] + shift[c]
-            out[i, c] = v if v > 0 else 0
+            out[i, c] = max(0, v)
 
 
 @numba.njit(nogil=True, cache=True)

@@ -7,7 +7,7 @@ Weight layouts: ours and spconv 1.x = (kz, ky, kx, Cin, Cout); spconv 2.x = (Cou
 from __future__ import annotations
 
 import importlib.util
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 from torch import nn

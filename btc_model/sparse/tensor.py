@@ -48,7 +48,7 @@ class SparseTensor:
         coords: torch.Tensor,
         spatial_shape: Shape3,
         batch_size: int | None = None,
-    ) -> "SparseTensor":
+    ) -> SparseTensor:
         """Checked construction from voxel features (N, C) and coords (N, 4) = (batch, z, y, x).
 
         Coordinates must lie inside the grid and be unique; the row order is kept as given.
@@ -73,7 +73,7 @@ class SparseTensor:
                 raise ValueError("duplicate voxel coordinates: each (batch, z, y, x) may appear once")
         return cls(features, coords, tuple(spatial_shape), int(batch_size))
 
-    def replace_feature(self, features: torch.Tensor) -> "SparseTensor":
+    def replace_feature(self, features: torch.Tensor) -> SparseTensor:
         """Same sites (and shared indice_dict), new features (N, C')."""
         return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict)
 
