@@ -5,7 +5,8 @@ Order of the training transforms, and why:
 2. GT sampling: database objects pasted where they were observed, hiding and hidden correctly;
 3. random flip about the x axis and random scaling (both keep the sensor at the origin);
 4. occupancy labels and spherical voxels computed now, in the sensor's frame before rotation, so the
-   spherical grid's azimuth range stays aligned with the camera's field of view (notes §2.1);
+   spherical grid's azimuth range stays aligned with the camera's field of view (reference notes sec. 2.1,
+   ../shared/reference/original_implementation_notes.md);
 5. random rotation about the sensor; the angle is returned so spherical voxel centres can be rotated into
    the detection frame (the R_OC / R_SM of a rotated scan are the rotated regions);
 6. boxes whose centre left the detection range are dropped; Cartesian voxelization.

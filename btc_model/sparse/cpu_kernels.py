@@ -1,10 +1,10 @@
 """numba kernels of the CPU path: the gather of input rows, the scatter-add of product rows, and where pair lists
 split by row range.
 
-torch's index_add_ on CPU moved 32-channel product rows at about 3.4 GB/s (10.4 ms for the 273k pairs of a
-stage-2 SubM layer of a KITTI frame); this loop does the same adds in about 4.3 ms. Its index_select gathered
-8k 32-channel rows in 149 us, this loop in 68 us (equal at 64 channels). The kernels release the GIL, so the
-two parts of a layer run truly in parallel on two Python threads.
+torch's CPU index_add_ and index_select pay a per-row dispatch that dominates at the narrow (16-64 channel)
+rows of a sparse backbone; these loops do the same adds and gathers without it (docs/sparse.md has the
+measurements). The kernels release the GIL, so the two parts of a layer run truly in parallel on two Python
+threads.
 """
 
 from __future__ import annotations
@@ -56,8 +56,8 @@ def row_gather(source: torch.Tensor, rows: torch.Tensor, max_rows: int) -> Calla
 def row_scatter(target: torch.Tensor, rows: torch.Tensor, row_offset: int) -> Callable[[int, int, torch.Tensor], None]:
     """add(start, end, src): target[rows[start:end] - row_offset] += src, in place (rows may repeat).
 
-    The numpy views are taken once per target, not once per call: at ~50 calls per layer the per-call tensor
-    conversions measured about 2% of a backbone pass. `target` and `src` must not require grad (true inside an
+    The numpy views are taken once per target, not once per call: a layer makes tens of calls, and the tensor
+    conversions are not free. `target` and `src` must not require grad (true inside an
     autograd.Function)."""
     if (target.device.type == "cpu" and target.dtype in _NUMBA_DTYPES and target.is_contiguous()
             and rows.dtype == torch.int64):

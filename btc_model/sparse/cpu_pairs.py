@@ -2,10 +2,10 @@
 
 The GEMM is torch's own: the MKL `sgemm_` / `dgemm_` that libtorch_cpu exports (and torch.mm calls), reached
 from numba through ctypes, so the products are bitwise those of torch.mm. Run from Python instead, a step is a
-gather call, a torch.mm and a scatter call, each taking and releasing the GIL: about 10 us of interpreter work
-per step, and when the two threads of a split layer both want the GIL each handover waits for a thread wake-up
-(50-250 us on this VM), which measured a 64-channel stage-4 layer at half speed per thread. Where the symbols
-are missing (torch builds without MKL) `available()` is False and conv.py keeps its torch loop.
+gather call, a torch.mm and a scatter call, each taking and releasing the GIL, and when the two threads of a
+split layer both want the GIL each handover waits for a thread wake-up: the second thread then buys little
+(docs/sparse.md). Where the symbols are missing (torch builds without MKL) `available()` is False and conv.py
+keeps its torch loop.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """Rulebooks: the (input row, output row) pairs of each kernel offset, built vectorised in torch (any device)
-or, for CPU tensors, by the numba builders of rulebook_cpu.py (same pairs, same order, 5-10x faster there).
+or, for CPU tensors, by the numba builders of rulebook_cpu.py (same pairs, same order, faster there:
+docs/sparse.md).
 
 Kernel offsets are flattened z-major: k = (kz_i * ky + ky_i) * kx + kx_i. A pair (i, o) of offset k means
 input site i contributes x[i] @ W[k] to output site o. For a convolution, input coordinate
