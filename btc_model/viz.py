@@ -97,12 +97,16 @@ def bev_figure(path: str | Path, points: np.ndarray, point_range: Sequence[float
     ax.set_ylabel("y (m, left)")
     ax.grid(True, color="#dddddd", lw=0.5, zorder=0)
     ax.set_axisbelow(True)
+    _legend_and_title(ax, title)
+    return fig, ax
+
+
+def _legend_and_title(ax, title: str) -> None:
     handles, _ = ax.get_legend_handles_labels()
     if handles:
         ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     if title:
         ax.set_title(title)
-    return fig, ax
 
 
 def _image_edges(boxes: np.ndarray, calib: Calib) -> list[np.ndarray]:
@@ -139,11 +143,7 @@ def camera_figure(path: str | Path, image: np.ndarray, calib: Calib, predictions
     ax.set_ylim(h, 0)
     ax.set_xlabel("u (px)")
     ax.set_ylabel("v (px)")
-    handles, _ = ax.get_legend_handles_labels()
-    if handles:
-        ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
-    if title:
-        ax.set_title(title)
+    _legend_and_title(ax, title)
     return fig, ax
 
 
