@@ -1,6 +1,7 @@
 """Every GPU question in one call (`./run.sh gpu-check`): CUDA tests, the sparse engine against spconv's CUDA
-build, a training step and an inference pass of btc_model/configs/kitti_car.toml in fp32 and under autocast with peak
-memory, and a short learning check on synthetic frames. Prints one table; meant to finish in under 8 minutes.
+build, a training step and an inference pass of btc_model/configs/kitti_car.toml in fp32 and with the config's
+mixed precision (precision = "bf16", or "fp16" without bf16 support) with peak memory, and a short learning
+check on synthetic frames. Prints one table; meant to finish in under 8 minutes.
 
     python benchmarks/gpu_check.py [--budget 480] [--device cuda]
 
@@ -16,7 +17,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import nullcontext
 from pathlib import Path
 
 import torch
@@ -122,6 +122,7 @@ def detector_steps(table: Table, device: str, repeats: int, tmp: Path) -> None:
     from btc_model.data.collate import collate
     from btc_model.data.dataset import DataSources
     from btc_model.detector import BtcDet
+    from btc_model.precision import autocast, float_outputs, grad_scaler
     from btc_model.train import dataset_from_config
     from btc_prep.gtdb import build_gtdb
 
@@ -136,24 +137,26 @@ def detector_steps(table: Table, device: str, repeats: int, tmp: Path) -> None:
     test_batch = collate([dataset_from_config(config, sources, training=False)[0]]).to(device)
     torch.manual_seed(0)
     model = BtcDet(config).to(device)
-    dtype = torch.bfloat16 if device == "cpu" or torch.cuda.is_bf16_supported() else torch.float16
-    for precision in ("fp32", f"autocast {str(dtype).split('.')[-1]}"):
-        def cast():
-            return torch.autocast(device.split(":")[0], dtype=dtype) if precision != "fp32" else nullcontext()
+    mixed = "bf16" if device == "cpu" or torch.cuda.is_bf16_supported() else "fp16"
+    # The config's precision switch, as btc-train and btc-eval apply it (fp16 with its GradScaler).
+    for run_config in (config, dataclasses.replace(config, precision=mixed)):
+        precision = run_config.precision
+        scaler = grad_scaler(precision, device)
 
         def train_step():
             model.train()
-            with cast():
+            with autocast(precision, device):
                 output = model(train_batch)
                 loss = model.loss(output, train_batch)["total"]
             model.zero_grad(set_to_none=True)
-            loss.backward()
+            scaler.scale(loss).backward()
 
         @torch.no_grad()
         def infer_step():
             model.eval()
-            with cast():
-                model.detect(model(test_batch))
+            with autocast(precision, device):
+                output = float_outputs(model(test_batch))
+            model.detect(output)
 
         for name, fn in (("train step", train_step), ("inference", infer_step)):
             if device.startswith("cuda"):
@@ -163,7 +166,8 @@ def detector_steps(table: Table, device: str, repeats: int, tmp: Path) -> None:
             except Exception as exc:  # noqa: BLE001 - a failing precision mode is a finding, not a crash
                 table.add(f"kitti_car {name}, {precision}", "FAIL", f"{type(exc).__name__}: {str(exc)[:80]}")
                 continue
-            memory = f"peak {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB" if device.startswith("cuda") else ""
+            memory = f"peak {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB" if device.startswith("cuda") else \
+                "" if precision == "fp32" else "ignored on CPU: fp32"
             table.add(f"kitti_car {name}, {precision}", f"{seconds:.3f} s", memory)
 
 

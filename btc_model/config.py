@@ -356,6 +356,10 @@ class BtcDetConfig:
     variant: str = ""
     # numpy's global seed (np.random.seed) takes 0 .. 2**32 - 1
     seed: int = field(default=0, metadata=_range(ge=0, lt=2**32))
+    # Mixed precision (torch.autocast) for the training and inference forwards: "fp32" is the paper's setting;
+    # "bf16" / "fp16" trade accuracy for GPU speed and memory, fp16 with a GradScaler against gradient
+    # underflow. Applies on CUDA devices only: on CPU it is ignored, so CPU results equal fp32's exactly.
+    precision: str = field(default="fp32", metadata=_choices("fp32", "bf16", "fp16"))
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)

@@ -36,6 +36,7 @@ from .data.voxelize import VoxelGrid
 from .detector import BtcDet
 from .evaluation.pr_plot import PrCurves, write_curves_png
 from .infer import detections_to_labels
+from .precision import autocast, float_outputs
 from .train import model_from_checkpoint
 from .viz import bev_figure, camera_figure, read_image, save_png
 
@@ -176,7 +177,8 @@ def detect_frames(model: BtcDet, frames: Sequence[ScanFrame], device: str = "cpu
     dataset = ScanDataset(frames, config)
     for start in tqdm(range(0, len(dataset), batch_size), desc="detect", unit="batch", disable=not progress):
         samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
-        output = model(collate(samples).to(device))
+        with autocast(config.precision, device):
+            output = float_outputs(model(collate(samples).to(device)))
         for k, (sample, det) in enumerate(zip(samples, model.detect(output))):
             frame = dataset.scans[start + k]
             occupancy = None if output.occupancy_cartesian is None else \

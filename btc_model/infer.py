@@ -20,6 +20,7 @@ from .data.collate import collate
 from .data.dataset import BtcDataset, DataSources
 from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
+from .precision import autocast, float_outputs
 from .train import dataset_from_config, model_from_checkpoint, require_frames
 
 RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
@@ -74,7 +75,8 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
     for start in tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress):
         samples = [dataset[i] for i in indices[start:start + batch_size]]
         batch = collate(samples).to(device)
-        output = model(batch)
+        with autocast(model.config.precision, device):
+            output = float_outputs(model(batch))
         detections = model.detect(output)
         for k, (sample, det) in enumerate(zip(samples, detections)):
             index = indices[start + k]

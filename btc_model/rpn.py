@@ -317,7 +317,9 @@ class AnchorHead(nn.Module):
 
     def decode(self, output: RPNOutput) -> Tensor:
         """(B, A, 7) boxes: codes applied to the anchors, yaw put into the predicted direction bin."""
-        boxes = decode_boxes(output.box_codes, self.anchor_boxes.to(output.box_codes.dtype)[None])
+        # At least float32: under autocast the head's codes are half precision, too coarse for box geometry.
+        codes = output.box_codes.to(torch.promote_types(output.box_codes.dtype, torch.float32))
+        boxes = decode_boxes(codes, self.anchor_boxes.to(codes.dtype)[None])
         bins = output.dir_logits.argmax(dim=-1)
         yaw = apply_direction(boxes[..., 6], bins, self.settings.dir_offset, self.settings.num_dir_bins)
         return torch.cat([boxes[..., :6], yaw[..., None]], dim=-1)
@@ -327,7 +329,8 @@ class AnchorHead(nn.Module):
         """Per sample: score = max sigmoid over classes (label = argmax + 1), top nms.pre_max, class-agnostic
         rotated NMS at nms.iou_threshold, at most nms.post_max boxes, by decreasing score."""
         boxes = self.decode(output)
-        scores, labels = torch.sigmoid(output.cls_logits).max(dim=-1)
+        logits = output.cls_logits.to(torch.promote_types(output.cls_logits.dtype, torch.float32))
+        scores, labels = torch.sigmoid(logits).max(dim=-1)
         result = []
         for b in range(boxes.shape[0]):
             keep = rotated_nms(boxes[b], scores[b], nms.iou_threshold, nms.pre_max, nms.post_max)

@@ -9,7 +9,7 @@ import math
 import os
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ from .data.collate import collate
 from .data.dataset import BtcDataset, DataSources
 from .data.voxelize import VoxelGrid
 from .detector import BtcDet
+from .precision import autocast, grad_scaler
 
 CHECKPOINT_FORMAT = "btcdet.checkpoint/1"
 
@@ -75,6 +76,9 @@ class EpochSampler(torch.utils.data.Sampler):
 class TrainState:
     epoch: int = 0  # epochs completed
     step: int = 0  # optimizer steps taken
+    # The GradScaler's state_dict (fp16's loss scale; {} while the scaler is disabled): resuming without it
+    # would restart the scale search and change the steps after the resume.
+    scaler: dict = field(default_factory=dict)
 
 
 def build_optimizer(model: BtcDet, config: BtcDetConfig, steps_total: int
@@ -110,7 +114,7 @@ def save_checkpoint(path: Path, model: BtcDet, optimizer, scheduler, state: Trai
     with atomic_path(path) as tmp:
         torch.save({"format": CHECKPOINT_FORMAT, "config": config_to_dict(config), "model": model.state_dict(),
                     "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "epoch": state.epoch, "step": state.step, "rng": _rng_state()}, tmp)
+                    "epoch": state.epoch, "step": state.step, "rng": _rng_state(), "scaler": state.scaler}, tmp)
 
 
 def _load_failure(err: Exception) -> str:
@@ -149,6 +153,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise InputError(path, f"corrupt checkpoint: epoch {ckpt['epoch']}, step {ckpt['step']}")
     if any(k not in ckpt["rng"] for k in _RNG_KEYS):
         raise InputError(path, f"corrupt checkpoint: rng needs {', '.join(_RNG_KEYS)}")
+    # Optional: checkpoints from before the precision switch have no scaler, and resume fine without one.
+    if not isinstance(ckpt.get("scaler", {}), dict):
+        raise InputError(path, "corrupt checkpoint: wrong type for scaler")
     return ckpt
 
 
@@ -268,6 +275,7 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
     steps_per_epoch = math.ceil(len(sampler) / per_rank_batch)
     model = BtcDet(config).to(device)
     optimizer, scheduler = build_optimizer(model, config, steps_per_epoch * config.optim.epochs)
+    scaler = grad_scaler(config.precision, device)
     state = TrainState()
     latest = out_dir / "latest.pt"
     log_path = out_dir / "log.jsonl"
@@ -279,10 +287,13 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
             model.load_state_dict(ckpt["model"])
             optimizer.load_state_dict(ckpt["optimizer"])
             scheduler.load_state_dict(ckpt["scheduler"])
+            # A disabled scaler saves {}, which an enabled one refuses: it then starts from its initial scale.
+            if ckpt.get("scaler"):
+                scaler.load_state_dict(ckpt["scaler"])
             _set_rng_state(ckpt["rng"])
         except (RuntimeError, ValueError, KeyError, TypeError) as err:
             raise InputError(latest, f"corrupt checkpoint: {str(err).splitlines()[0]}") from None
-        state = TrainState(ckpt["epoch"], ckpt["step"])
+        state = TrainState(ckpt["epoch"], ckpt["step"], ckpt.get("scaler", {}))
         if rank == 0:
             _cut_log(log_path, state.step)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
@@ -299,13 +310,16 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
         for batch in loader:
             t0 = time.perf_counter()
             batch = batch.to(device)
-            output = net(batch)
-            losses = model.loss(output, batch)
+            with autocast(config.precision, device):
+                output = net(batch)
+                losses = model.loss(output, batch)
             optimizer.zero_grad(set_to_none=True)
-            losses["total"].backward()
+            scaler.scale(losses["total"]).backward()
+            scaler.unscale_(optimizer)  # clip the true gradients, not the loss-scaled ones
             for group in optimizer.param_groups:
                 torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip)
-            optimizer.step()
+            scaler.step(optimizer)
+            scaler.update()
             scheduler.step()
             state.step += 1
             last = {k: float(v.detach()) for k, v in losses.items()}
@@ -323,6 +337,7 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
         finished_epoch = state.step >= (epoch + 1) * steps_per_epoch
         if finished_epoch:
             state.epoch = epoch + 1
+        state.scaler = scaler.state_dict()  # where it is saved, not per step: it copies the scale to the host
         if rank == 0:
             save_checkpoint(latest, model, optimizer, scheduler, state, config)
             if finished_epoch:

@@ -9,6 +9,7 @@ the (Cin, Cout) matrix of kernel offset k. The dense equivalents are
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from dataclasses import dataclass
@@ -258,7 +259,7 @@ class _PairConv(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         threads = torch.get_num_threads()
-        with single_intra_op_thread(grad_out.device):
+        with single_intra_op_thread(grad_out.device), _without_autocast(grad_out.device):
             return _PairConv._backward(ctx, grad_out, threads)
 
     @staticmethod
@@ -369,7 +370,23 @@ def pair_conv(
     w = weight.reshape(-1, weight.shape[-2], weight.shape[-1]).contiguous()  # the CPU kernels index it densely
     if features.shape[1] != w.shape[1]:
         raise ValueError(f"features have {features.shape[1]} channels, the layer expects {w.shape[1]}")
-    return _PairConv.apply(features, w, bias, pair_in, pair_out, counts, num_out, identity)
+    if not torch.is_autocast_enabled(features.device.type):
+        return _PairConv.apply(features, w, bias, pair_in, pair_out, counts, num_out, identity)
+    with _without_autocast(features.device):
+        return _PairConv.apply(features.float(), w.float(), None if bias is None else bias.float(), pair_in,
+                               pair_out, counts, num_out, identity)
+
+
+def _without_autocast(device: torch.device) -> contextlib.AbstractContextManager:
+    """Autocast (mixed precision) switched off on the device, if on. Under autocast the products come out in
+    half precision while the scatter-adds accumulate into buffers of the features' dtype, which index_add_
+    refuses. The pairs run in float32 instead: a sum over up to 27 offsets keeps full precision, and the
+    engine's output stays float32 for the layers that index into it. The cost is the half-precision GEMM
+    speed-up, on a loop whose gathers and scatters bound its time on CPU (docs/sparse.md); on GPU it is not
+    measured yet."""
+    if torch.is_autocast_enabled(device.type):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def cached_rulebook(
