@@ -18,7 +18,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from btc_prep.errors import InputError
 
@@ -36,10 +36,6 @@ class ConfigError(ValueError):
 
 def _bad(key: str, reason: str) -> ConfigError:
     return ConfigError(key, f"{key}: {reason}")
-
-
-def _choices(*names: str) -> dict[str, tuple[str, ...]]:
-    return {"choices": names}
 
 
 class _Range(typing.NamedTuple):
@@ -151,11 +147,11 @@ class OccupancyConfig:
     channels: tuple[int, ...] = field(default=(16, 32, 64, 32, 32), metadata=_range(ge=1))
     # What is fused: "learned" P(O_S) from Omega; "region_map" = the binary R_OC u R_SM map (BtcDet_2,
     # no Omega); "none" = no occupancy at all (BtcDet_1, the base detector).
-    source: str = field(default="learned", metadata=_choices("learned", "region_map", "none"))
+    source: Literal["learned", "region_map", "none"] = "learned"
     # Coordinates Omega predicts in: "spherical" (paper main) or "cartesian" (BtcDet_3).
-    coords: str = field(default="spherical", metadata=_choices("spherical", "cartesian"))
+    coords: Literal["spherical", "cartesian"] = "spherical"
     # "soft" fuses the probability (paper main); "hard" fuses 1(P >= hard_threshold) (BtcDet_4).
-    integration: str = field(default="soft", metadata=_choices("soft", "hard"))
+    integration: Literal["soft", "hard"] = "soft"
     hard_threshold: float = field(default=0.5, metadata=_range(gt=0, lt=1))  # paper Table 4
     # paper Table 5: Psi layers whose inputs get P(O_S) (Psi has four)
     fusion_layers: tuple[int, ...] = field(default=(1, 2), metadata=_range(ge=1, le=4))
@@ -166,7 +162,7 @@ class OccupancyConfig:
     # Omega's up-sampling layers: "transpose" convs create sites around the observed voxels, so empty occluded
     # voxels get predictions (paper Fig. 4, released SparseConvTranspose3d); "inverse" restores the
     # down-sampling layers' sites (cheaper, predicts only near the first conv's dilated sites).
-    up_mode: str = field(default="transpose", metadata=_choices("transpose", "inverse"))
+    up_mode: Literal["transpose", "inverse"] = "transpose"
     # Spherical voxels fused into Psi: P >= fusion_min_probability (released OCC_THRESH 0.3; lower values add
     # mostly near-zero voxels that cost sites), at most max_fused_voxels per sample, most probable first
     # (released keeps 40000 at test time).
@@ -235,7 +231,7 @@ class RpnConfig:
     )
     # Overlap used for matching: "rotated" = exact rotated BEV IoU (the paper says "IoU"); "nearest_bev" =
     # OpenPCDet's axis-aligned approximation (each box snapped to the nearer of 0 / 90 deg).
-    assign_iou: str = field(default="rotated", metadata=_choices("rotated", "nearest_bev"))
+    assign_iou: Literal["rotated", "nearest_bev"] = "rotated"
     focal_alpha: float = field(default=0.25, metadata=_range(ge=0, le=1))  # paper App. C
     focal_gamma: float = field(default=2.0, metadata=_range(ge=0))  # paper App. C
     cls_weight: float = field(default=1.0, metadata=_range(ge=0))  # paper Eq. 13
@@ -286,7 +282,7 @@ class RoiConfig:
     channels: int = field(default=128, metadata=_range(ge=1))  # f_geo and local-grid feature channels
     # f_geo's grid: "paper" (App. D: 400 x 352 x 5 on KITTI, 0.2 x 0.2 x 0.8 m cells) or "released" (the
     # authors' x_combine on Psi's stride-8 grid, 200 x 176 x 5, 0.4 x 0.4 x 0.8 m).
-    fgeo_layout: str = field(default="paper", metadata=_choices("paper", "released"))
+    fgeo_layout: Literal["paper", "released"] = "paper"
     # Point branches (paper App. D: "we also aggregate the nearby points of the proposal"; released notes
     # sec. 4.3): ball-query pooling of the raw points and of the P(O_S)_perp voxel centres at the 27 grid
     # centres, concatenated with the pooled f_geo. On CPU they add about a third to the refinement's time
@@ -301,7 +297,7 @@ class RoiConfig:
     # The local-grid aggregation convs: "sparse" over the non-empty cells (paper Sec. 3.3 and the released
     # head) or "dense" over all cells (empty cells then take BatchNorm's shift). Dense is faster on CPU, where
     # it runs as a few large oneDNN calls (docs/detector.md), so the tiny CPU config uses it.
-    aggregation: str = field(default="sparse", metadata=_choices("sparse", "dense"))
+    aggregation: Literal["sparse", "dense"] = "sparse"
     shared_fc: tuple[int, ...] = field(default=(256, 128), metadata=_range(ge=1))
     branch_fc: tuple[int, ...] = field(default=(64,), metadata=_range(ge=1))
     dropout: float = field(default=0.3, metadata=_range(ge=0, lt=1))
@@ -359,7 +355,7 @@ class BtcDetConfig:
     # Mixed precision (torch.autocast) for the training and inference forwards: "fp32" is the paper's setting;
     # "bf16" / "fp16" trade accuracy for GPU speed and memory, fp16 with a GradScaler against gradient
     # underflow. Applies on CUDA devices only: on CPU it is ignored, so CPU results equal fp32's exactly.
-    precision: str = field(default="fp32", metadata=_choices("fp32", "bf16", "fp16"))
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -428,11 +424,11 @@ def _convert(tp: Any, value: Any, key: str, meta: typing.Mapping[str, Any], base
         if not math.isfinite(value):  # TOML has inf and nan; no field means either
             raise _bad(key, f"must be finite, got {value!r}")
         return _in_range(float(value), key, meta)
-    if tp is str:
+    if tp is str or origin is Literal:
         if not isinstance(value, str):
             raise _bad(key, f"expected a string, got {_type_name(value)} {value!r}")
-        choices = meta.get("choices")
-        if choices is not None and value not in choices:
+        choices = typing.get_args(tp)
+        if choices and value not in choices:
             raise _bad(key, f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
         return value
     raise TypeError(f"{key}: unsupported annotation {tp!r}")  # a bug in this module, not in the input
@@ -554,41 +550,55 @@ def anchor_classes(config: BtcDetConfig) -> tuple[AnchorClassConfig, ...]:
 
 
 def validate(config: BtcDetConfig) -> None:
-    """Cross-field checks that the types and the fields' ranges alone cannot express."""
-    data, model = config.data, config.model
+    """Cross-field checks that the types and the fields' ranges alone cannot express, one function per section."""
+    _validate_data(config.data, config.model.bev)
+    _validate_anchors(config.data, config.model.rpn)
+    _validate_occupancy(config.model.occupancy)
+    _validate_bev(config.model.bev)
+    _validate_roi(config.model.roi, config.data)
+
+
+def _validate_data(data: DataConfig, bev: BevConfig) -> None:
     r, v = data.point_cloud_range, data.voxel_size
     for i, axis in enumerate("xyz"):
         _check(r[i + 3] > r[i], "data.point_cloud_range", f"{axis} max must exceed {axis} min")
         cells = (r[i + 3] - r[i]) / v[i]
         _check(abs(cells - round(cells)) < 1e-4, "data.voxel_size",
                f"the {axis} extent {r[i + 3] - r[i]:g} m is not a whole number of {v[i]:g} m voxels")
-    bev_stride = BACKBONE_STRIDE * math.prod(model.bev.layer_strides)
+    bev_stride = BACKBONE_STRIDE * math.prod(bev.layer_strides)
     nx, ny, _ = data.grid_size
     _check(nx % bev_stride == 0 and ny % bev_stride == 0, "data.point_cloud_range",
            f"the grid is {nx} x {ny} voxels (x, y); both must be divisible by {bev_stride} "
-           f"(Psi's stride {BACKBONE_STRIDE} times the BEV strides {list(model.bev.layer_strides)})")
+           f"(Psi's stride {BACKBONE_STRIDE} times the BEV strides {list(bev.layer_strides)})")
     _check(len(data.classes) > 0, "data.classes", "at least one class is needed")
     _check(len(set(data.classes)) == len(data.classes), "data.classes", "classes must be unique")
-    names = [a.name for a in model.rpn.anchors]
-    _check(len(set(names)) == len(names), "model.rpn.anchors", "anchor class names must be unique")
-    for c in data.classes:
-        _check(c in names, "data.classes", f"class {c!r} has no entry in model.rpn.anchors ({', '.join(names)})")
-    for i, a in enumerate(model.rpn.anchors):
-        key = f"model.rpn.anchors[{i}]"
-        _check(a.unmatched_threshold <= a.matched_threshold, key, "need unmatched_threshold <= matched_threshold")
-        _check(len(a.rotations) > 0, f"{key}.rotations", "at least one rotation is needed")
     aug = data.augment
     for name in ("rotation_range", "scale_range"):
         lo, hi = getattr(aug, name)
         _check(lo <= hi, f"data.augment.{name}", "min must not exceed max")
-    occ = model.occupancy
+
+
+def _validate_anchors(data: DataConfig, rpn: RpnConfig) -> None:
+    names = [a.name for a in rpn.anchors]
+    _check(len(set(names)) == len(names), "model.rpn.anchors", "anchor class names must be unique")
+    for c in data.classes:
+        _check(c in names, "data.classes", f"class {c!r} has no entry in model.rpn.anchors ({', '.join(names)})")
+    for i, a in enumerate(rpn.anchors):
+        key = f"model.rpn.anchors[{i}]"
+        _check(a.unmatched_threshold <= a.matched_threshold, key, "need unmatched_threshold <= matched_threshold")
+        _check(len(a.rotations) > 0, f"{key}.rotations", "at least one rotation is needed")
+
+
+def _validate_occupancy(occ: OccupancyConfig) -> None:
     _check(list(occ.fusion_layers) == sorted(set(occ.fusion_layers)), "model.occupancy.fusion_layers",
            "layers must be distinct and increasing")
     if occ.source == "none":
         _check(not occ.fusion_layers and not occ.fuse_fgeo, "model.occupancy.source",
                "'none' fuses nothing: fusion_layers must be empty and fuse_fgeo false")
     _check(len(occ.channels) == 5, "model.occupancy.channels", "Omega has five layers (App. D)")
-    bev = model.bev
+
+
+def _validate_bev(bev: BevConfig) -> None:
     n = len(bev.layer_nums)
     _check(n > 0 and all(len(getattr(bev, k)) == n for k in ("layer_strides", "num_filters", "upsample_strides",
                                                                "num_upsample_filters")),
@@ -599,7 +609,9 @@ def validate(config: BtcDetConfig) -> None:
         down *= bev.layer_strides[i]
         _check(bev.upsample_strides[i] == down, f"model.bev.upsample_strides[{i}]",
                f"must equal the cumulative layer stride {down} so every block returns to the input resolution")
-    roi = model.roi
+
+
+def _validate_roi(roi: RoiConfig, data: DataConfig) -> None:
     _check(roi.cls_bg_threshold < roi.cls_fg_threshold, "model.roi", "need cls_bg_threshold < cls_fg_threshold")
     # Hard backgrounds are the RoIs with IoU in [bg_low_threshold, the lower foreground threshold).
     _check(roi.bg_low_threshold <= min(roi.reg_fg_threshold, roi.cls_fg_threshold), "model.roi.bg_low_threshold",
