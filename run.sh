@@ -16,8 +16,8 @@ setup() {
         # The CPU wheel of torch 2.13.0 first, so pip never picks a multi-GB CUDA build for the range.
         "$VENV/bin/python" -m pip install -q torch==2.13.0
         "$VENV/bin/python" -m pip install -q -e ".[test]"
-        # Compile the evaluator's numba kernels into their cache now, not in the first btc-eval (15-25 s).
-        "$VENV/bin/python" -m btc_model.evaluation.warmup
+        # Compile the numba kernels into their cache now, not in the first btc-eval / btc-detect (10-25 s).
+        "$VENV/bin/python" -m btc_model.warmup
         touch "$VENV/.btcdet-installed"
     fi
 }
