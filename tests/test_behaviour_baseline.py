@@ -12,7 +12,9 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numba
@@ -33,12 +35,20 @@ def machine() -> dict:
             "pyarrow": pyarrow.__version__, "torch": torch.__version__}
 
 
+# The gtdb records its data root's absolute path, so the run reads the sample from a fixed place: the bytes
+# then depend on the inputs only, not on where the checkout is.
+FIXED_ROOT = Path(tempfile.gettempdir()) / "btcdet-behaviour-record" / "kitti"
+
+
 def prep_hashes(kitti_root: Path, work: Path) -> dict[str, str]:
     """build-gtdb (train, val), assemble-shapes (paper heuristic) and bake-labels (val) on the sample."""
     from btc_prep.gtdb import build_gtdb
     from btc_prep.labels import bake_labels
     from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
 
+    shutil.rmtree(FIXED_ROOT, ignore_errors=True)
+    shutil.copytree(kitti_root, FIXED_ROOT)
+    kitti_root = FIXED_ROOT
     gtdb, shapes, labels = work / "gtdb", work / "shapes", work / "labels"
     for split in ("train", "val"):
         build_gtdb(kitti_root, split, gtdb)
@@ -88,8 +98,6 @@ def test_training_losses_unchanged(tmp_path):
 
 
 if __name__ == "__main__" and "--record" in sys.argv:
-    import tempfile
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from conftest import kitti_sample_root
 
