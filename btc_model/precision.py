@@ -41,6 +41,7 @@ def _float_fields(obj):
 def float_outputs(output):
     """A DetectorOutput with its proposals and ROI outputs in float32, as box decoding, NMS and IoU take them:
     under autocast the heads give half precision, and bf16's 8 significant bits resolve a box centre 30 m out
-    only to 0.125 m. (The RPN's proposals are decoded inside the forward, still in the autocast dtype.)"""
+    only to 0.125 m. (The RPN already decodes its proposals in at least float32; this also covers the ROI
+    head's outputs.)"""
     roi = None if output.roi is None else _float_fields(output.roi)
     return dataclasses.replace(output, proposals=[_float_fields(p) for p in output.proposals], roi=roi)
