@@ -87,10 +87,10 @@ class OccupancyNet(nn.Module):
         """
         x = self.down2(self.down1(self.conv0(x)))
         if region is not None and self.up_mode == "transpose":  # an inverse conv needs its forward conv's sites
-            x = self.refine1(_keep(self.up1(x), region.coarse))
+            x = self.refine1(keep_sites(self.up1(x), region.coarse))
         else:
             x = self.refine1(self.up1(x))
-        x = self.refine2(_keep(self.up2(x), region.fine if region is not None else None))
+        x = self.refine2(keep_sites(self.up2(x), region.fine if region is not None else None))
         return self.head(x)
 
 
@@ -112,7 +112,7 @@ class RegionSites:
         return self.pooled[i[:, 0], i[:, 1], i[:, 2], i[:, 3]]
 
 
-def _keep(x: SparseTensor, test) -> SparseTensor:
+def keep_sites(x: SparseTensor, test) -> SparseTensor:
     """The sites of x for which test(indices) is True (all when test is None), in a tensor with its own
     indice_dict: the index set may change, so the rulebooks of later layers belong to the kept sites."""
     if test is None:

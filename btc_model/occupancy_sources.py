@@ -21,7 +21,7 @@ from .config import OccupancyConfig
 from .data.collate import Batch
 from .data.voxelize import VoxelGrid
 from .fusion import CartesianRegionSites, spherical_index_of_sites, spherical_to_cartesian_max
-from .occupancy_net import (OccupancyNet, OccupancyTargets, RegionSites, _keep, focal_loss_at_sites,
+from .occupancy_net import (OccupancyNet, OccupancyTargets, RegionSites, keep_sites, focal_loss_at_sites,
                             occupancy_focal_loss, spherical_input, spherical_sparse_shape)
 from .sparse import SparseTensor
 from .timing import no_timer
@@ -122,7 +122,7 @@ class SphericalOmega(_Omega):
             x = spherical_input(batch.spherical_coords, batch.spherical_features, self.spherical_grid,
                                 batch.batch_size)
             region = RegionSites(batch.regions)
-            logits = _keep(self.network(x, region), region.fine)
+            logits = keep_sites(self.network(x, region), region.fine)
         prob = torch.sigmoid(logits.features[:, 0])
         with timer("fusion"):
             cartesian = self._spherical_to_cartesian(prob, logits.indices, batch)
@@ -142,7 +142,7 @@ class CartesianOmega(_Omega):
     def forward(self, batch: Batch, voxels: SparseTensor, timer=no_timer) -> OccupancyOutput:
         with timer("omega"):
             region = CartesianRegionSites(batch.regions, self.voxel_grid, self.spherical_grid, batch.rotation)
-            logits = _keep(self.network(voxels, region), region.fine)
+            logits = keep_sites(self.network(voxels, region), region.fine)
         with timer("fusion"):
             prob, sites = self.fused(torch.sigmoid(logits.features[:, 0]), logits.indices, batch.batch_size)
             cartesian = SparseTensor(torch.stack([prob, torch.ones_like(prob)], dim=1), sites,
