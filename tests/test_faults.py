@@ -3,6 +3,7 @@ kill -9 each end in one error line (or a clean rerun) with earlier outputs untou
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import signal
@@ -44,12 +45,21 @@ def _one_error_line(result) -> str:
     return result.stderr.strip().splitlines()[-1]
 
 
+@contextlib.contextmanager
+def _tmpfs_with_val_tables(kitti_root: Path, where: Path, size: str):
+    """A tmpfs of `size` at `where`, holding the sample's val gtdb (the earlier outputs that must survive)."""
+    _mount_tmpfs(where, size)
+    try:
+        out = where / "gtdb"
+        build_gtdb(kitti_root, "val", out)
+        yield out
+    finally:
+        _umount(where)
+
+
 def test_full_disk_keeps_earlier_outputs(kitti_root, tmp_path):
     disk = tmp_path / "disk"
-    _mount_tmpfs(disk, "3m")
-    try:
-        out = disk / "gtdb"
-        build_gtdb(kitti_root, "val", out)
+    with _tmpfs_with_val_tables(kitti_root, disk, "3m") as out:
         used = sum(p.stat().st_size for p in out.iterdir())
         free = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
         (disk / "filler").write_bytes(b"\0" * max(0, free - used // 4))  # room for a quarter of a split's tables
@@ -59,16 +69,11 @@ def test_full_disk_keeps_earlier_outputs(kitti_root, tmp_path):
         line = _one_error_line(result)
         assert "No space left on device" in line and "free space and run again" in line
         assert _snapshot(out) == before  # the val tables as they were; no train table, no temp, no lock file
-    finally:
-        _umount(disk)
 
 
 def test_read_only_output(kitti_root, tmp_path):
     disk = tmp_path / "ro"
-    _mount_tmpfs(disk, "8m")
-    try:
-        out = disk / "gtdb"
-        build_gtdb(kitti_root, "val", out)
+    with _tmpfs_with_val_tables(kitti_root, disk, "8m") as out:
         before = _snapshot(out)
         res = subprocess.run(["mount", "-o", "remount,ro", str(disk)], capture_output=True)
         if res.returncode != 0:
@@ -78,8 +83,6 @@ def test_read_only_output(kitti_root, tmp_path):
         line = _one_error_line(result)
         assert str(out) in line and "Read-only file system" in line
         assert _snapshot(out) == before
-    finally:
-        _umount(disk)
 
 
 _HOLDER = """
