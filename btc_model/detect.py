@@ -23,21 +23,18 @@ from btc_prep.errors import InputError
 from btc_prep.geometry import camera_to_lidar_boxes
 from btc_prep.kitti import (DEFAULT_IMAGE_SIZE, OBJECT_CLASSES, Calib, KittiLayout, Labels, fov_mask, png_size,
                             read_calib, read_image_set, read_label, read_velodyne, write_label)
-from btc_prep.labels import LabelConfig
 from btc_prep.parquet_io import with_metadata, write_table
 from btc_prep.runtime import OutputStage, atomic_path, check_output_files
-from btc_prep.spherical import SphericalGrid
 
 from .config import BtcDetConfig
 from .data.collate import collate
 from .data.dataset import BtcDataset
 from .data.scene import Scene
-from .data.voxelize import VoxelGrid
 from .detector import BtcDet
 from .evaluation.pr_plot import PrCurves, write_curves_png
 from .infer import detections_to_labels
 from .precision import autocast, float_outputs
-from .train import model_from_checkpoint
+from .train import dataset_settings, model_from_checkpoint
 from .viz import bev_figure, camera_figure, read_image, save_png
 
 DETECTIONS_SCHEMA = "btcdet.detections/1"
@@ -101,20 +98,11 @@ class ScanDataset(BtcDataset):
 
     # BtcDataset.__init__ is not called: it opens a GT database, which unlabelled scans do not have.
     def __init__(self, frames: Sequence[ScanFrame], config: BtcDetConfig):
-        data, occ = config.data, config.model.occupancy
+        self._set_transforms(**{**dataset_settings(config, training=False), "with_labels": False})
+        self.bank = None
         self.scans = list(frames)
         self.frames = [{"frame_id": f.frame_id, "image_width": f.image_size[0], "image_height": f.image_size[1]}
                        for f in self.scans]
-        self.classes = tuple(data.classes)
-        self.grid = VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size))
-        self.spherical_grid = SphericalGrid.named(occ.grid)
-        self.label_config = LabelConfig(delta=occ.delta)
-        self.training = False
-        self.sampler = self.global_aug = self.bank = None
-        self.with_labels = False
-        self.seed = config.seed
-        self.fov_only = data.fov_only
-        self.epoch = 0
 
     def calib(self, index: int) -> Calib:
         return self.scans[index].calib

@@ -33,17 +33,23 @@ from .precision import autocast, grad_scaler
 CHECKPOINT_FORMAT = "btcdet.checkpoint/1"
 
 
-def dataset_from_config(config: BtcDetConfig, sources: DataSources, training: bool) -> BtcDataset:
-    """The dataset a config describes (augmentation only when training)."""
+def dataset_settings(config: BtcDetConfig, training: bool) -> dict:
+    """The per-frame transforms a config describes, as BtcDataset's arguments after `sources` (augmentation
+    only when training)."""
     data, occ = config.data, config.model.occupancy
     aug = data.augment
     sampler = SamplerConfig(counts=tuple((name, count) for name, count in aug.gt_sample_counts),
                             min_points=aug.gt_min_points) if aug.gt_sampling else None
     global_aug = GlobalAugConfig(aug.flip_probability, tuple(aug.scale_range), tuple(aug.rotation_range))
-    return BtcDataset(sources, tuple(data.classes), VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size)),
-                      SphericalGrid.named(occ.grid), LabelConfig(delta=occ.delta), training=training,
-                      sampler=sampler, global_aug=global_aug, with_labels=occ.source == "learned", seed=config.seed,
-                      fov_only=data.fov_only)
+    return dict(classes=tuple(data.classes), grid=VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size)),
+                spherical_grid=SphericalGrid.named(occ.grid), label_config=LabelConfig(delta=occ.delta),
+                training=training, sampler=sampler, global_aug=global_aug, with_labels=occ.source == "learned",
+                seed=config.seed, fov_only=data.fov_only)
+
+
+def dataset_from_config(config: BtcDetConfig, sources: DataSources, training: bool) -> BtcDataset:
+    """The dataset a config describes (augmentation only when training)."""
+    return BtcDataset(sources, **dataset_settings(config, training))
 
 
 class EpochSampler(torch.utils.data.Sampler):

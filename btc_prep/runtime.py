@@ -136,17 +136,12 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_temps(directory: Path) -> list[Path]:
+def remove_stale_temps(directory: Path) -> None:
     """Remove temp files and directories in `directory` whose writing process is dead (a kill leaves them)."""
-    removed: list[Path] = []
-    if not directory.is_dir():
-        return removed
     for entry in directory.iterdir():
         match = _TEMP_RE.match(entry.name)
         if match and int(match.group(1)) != os.getpid() and not _pid_alive(int(match.group(1))):
             _remove(entry)
-            removed.append(entry)
-    return removed
 
 
 class _Lock:
@@ -206,14 +201,13 @@ class OutputStage:
         self._created: list[Path] = []
         self._lock = _Lock(self.out_dir)
         self._discard = False
-        self.stale_removed: list[Path] = []
 
     def __enter__(self) -> Self:
         check_apart(self.outputs, self.inputs)
         self._makedirs(self.out_dir)
         try:
             self._lock.acquire()
-            self.stale_removed = remove_stale_temps(self.out_dir)
+            remove_stale_temps(self.out_dir)
         except BaseException:
             self._rollback()
             raise
@@ -284,20 +278,18 @@ def set_numba_one_thread() -> None:
     numba.set_num_threads(1)
 
 
-def map_frames(fn: Callable[[T], R], tasks: Sequence[T] | Iterable[T], workers: int = 1, desc: str = "",
-               progress: bool = False, total: int | None = None, chunksize: int | None = None) -> Iterator[R]:
+def map_frames(fn: Callable[[T], R], tasks: Sequence[T], workers: int = 1, desc: str = "", progress: bool = False,
+               chunksize: int | None = None) -> Iterator[R]:
     """Yield fn(task) in task order, in `workers` spawned processes (numba at one thread each) or in this one.
 
     Spawn, not fork: the parent may hold torch or numba threads that a fork would copy mid-state. An
     InputError raised in a worker reaches the caller as itself (it pickles by its parts).
     """
-    if total is None and hasattr(tasks, "__len__"):
-        total = len(tasks)  # type: ignore[arg-type]
-    with tqdm(total=total, desc=desc, unit="frame", disable=not progress) as bar:
-        if workers > 1 and (total is None or total > 1):
+    with tqdm(total=len(tasks), desc=desc, unit="frame", disable=not progress) as bar:
+        if workers > 1 and len(tasks) > 1:
             ctx = multiprocessing.get_context("spawn")
-            size = max(1, min(16, (total or 64) // (4 * workers))) if chunksize is None else chunksize
-            with ctx.Pool(workers if total is None else min(workers, total), initializer=set_numba_one_thread) as pool:
+            size = max(1, min(16, len(tasks) // (4 * workers))) if chunksize is None else chunksize
+            with ctx.Pool(min(workers, len(tasks)), initializer=set_numba_one_thread) as pool:
                 for result in pool.imap(fn, tasks, chunksize=size):
                     bar.update()
                     yield result

@@ -136,6 +136,21 @@ class BtcDataset(torch.utils.data.Dataset):
                  global_aug: GlobalAugConfig | None = GlobalAugConfig(), with_labels: bool = True, seed: int = 0,
                  fov_only: bool = True):
         self.sources = sources
+        self._set_transforms(classes, grid, spherical_grid, label_config, training, sampler, global_aug, with_labels,
+                             seed, fov_only)
+        gtdb = open_split(sources.gtdb_dir, sources.split)
+        # Checked once here, not per read: an error raised inside a DataLoader worker reaches the user as a
+        # traceback, and every scan is read in the first epoch anyway.
+        verify_data_root(Path(sources.data_root), gtdb)
+        self.frames = gtdb.frames.to_pylist()
+        self.objects = _read_objects(sources, sources.split, gtdb)
+        self._rows = self.objects.rows_of_frame()
+        self.bank = build_object_bank(sources, self.classes, self.sampler) if self.sampler else None
+
+    def _set_transforms(self, classes: tuple[str, ...], grid: VoxelGrid, spherical_grid: SphericalGrid,
+                        label_config: LabelConfig, training: bool, sampler: SamplerConfig | None,
+                        global_aug: GlobalAugConfig | None, with_labels: bool, seed: int, fov_only: bool) -> None:
+        """What __getitem__ applies to a frame; apart from where frames come from (detect.ScanDataset)."""
         self.classes = tuple(classes)
         self.grid = grid
         self.spherical_grid = spherical_grid
@@ -147,14 +162,6 @@ class BtcDataset(torch.utils.data.Dataset):
         self.seed = seed
         self.fov_only = fov_only
         self.epoch = 0
-        gtdb = open_split(sources.gtdb_dir, sources.split)
-        # Checked once here, not per read: an error raised inside a DataLoader worker reaches the user as a
-        # traceback, and every scan is read in the first epoch anyway.
-        verify_data_root(Path(sources.data_root), gtdb)
-        self.frames = gtdb.frames.to_pylist()
-        self.objects = _read_objects(sources, sources.split, gtdb)
-        self._rows = self.objects.rows_of_frame()
-        self.bank = build_object_bank(sources, self.classes, self.sampler) if self.sampler else None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
