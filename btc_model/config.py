@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from btc_prep.errors import InputError
+from btc_prep.kitti import DATASET_CLASSES
 
 from .data.voxelize import VoxelGrid
 from .grid import BACKBONE_STRIDE, PsiShapes
@@ -107,12 +108,16 @@ class AugmentConfig:
 class DataConfig:
     """Point-cloud range, detection voxels and classes (released kitti_dataset.yaml / btcdet_kitti_car.yaml)."""
 
+    # The dataset the gtdb holds (its metadata `dataset`; the training data refuses another): its class names,
+    # and whether a camera bounds the labels (KITTI) or the scene is labelled all around (Waymo).
+    dataset: Literal["kitti", "waymo"] = "kitti"
     classes: tuple[str, ...] = ("Car",)  # released: the only published model config is Car-only
     point_cloud_range: tuple[float, float, float, float, float, float] = field(
         default=(0.0, -40.0, -3.0, 70.4, 40.0, 1.0),
         metadata=_unbounded("metres in the sensor frame, any sign; validate() orders each min / max pair"))
     voxel_size: tuple[float, float, float] = field(default=(0.05, 0.05, 0.1), metadata=_range(gt=0))
-    fov_only: bool = True  # released: only points that project into the camera image
+    # released: only points that project into the camera image (KITTI; Waymo has no camera calib here)
+    fov_only: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def voxel_grid(self) -> VoxelGrid:
@@ -571,6 +576,11 @@ def _validate_data(data: DataConfig, bev: BevConfig) -> None:
            f"the grid is {nx} x {ny} voxels (x, y); both must be divisible by {bev_stride} "
            f"(Psi's stride {BACKBONE_STRIDE} times the BEV strides {list(bev.layer_strides)})")
     _check(len(data.classes) > 0, "data.classes", "at least one class is needed")
+    known = DATASET_CLASSES[data.dataset]
+    for c in data.classes:
+        _check(c in known, "data.classes", f"{c!r} is not a {data.dataset} class ({', '.join(known)})")
+    _check(not (data.fov_only and data.dataset == "waymo"), "data.fov_only",
+           "must be false for waymo: its scenes are labelled all around and have no camera calib")
     _check(len(set(data.classes)) == len(data.classes), "data.classes", "classes must be unique")
     aug = data.augment
     for name in ("rotation_range", "scale_range"):

@@ -1,4 +1,5 @@
-"""Inference over a split: detections as KITTI label files, proposal recall, occupancy metrics, KITTI AP."""
+"""Inference over a split: detections as KITTI label files, proposal recall, occupancy metrics, KITTI AP; on a
+Waymo gtdb, the detections table in the vehicle frame that the Waymo metric reads (waymo_detections)."""
 
 from __future__ import annotations
 
@@ -6,13 +7,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import torch
 from tqdm import tqdm
 
 from btc_prep.geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
 from btc_prep.kitti import Calib, KittiLayout, Labels, read_label, write_label
 from btc_prep.occupancy_metrics import OccupancyEvaluator, OccupancyMetrics
-from btc_prep.runtime import OutputStage, check_writable_dir
+from btc_prep.parquet_io import with_metadata, write_table
+from btc_prep.runtime import OutputStage, atomic_path, check_output_files, check_writable_dir
 
 from .boxes import Boxes, iou3d
 from .config import load_config
@@ -45,9 +48,19 @@ def detections_to_labels(detections: Boxes, classes: tuple[str, ...], calib: Cal
 
 
 @dataclass
+class FrameBoxes:
+    """A frame's final detections in the dataset's sensor frame."""
+
+    boxes: np.ndarray  # (M, 7) float64 x, y, z, l, w, h, yaw
+    names: list[str]
+    scores: np.ndarray  # (M,) float64
+
+
+@dataclass
 class InferenceResult:
     frame_ids: list[str]
-    predictions: list[Labels]
+    predictions: list[Labels]  # KITTI result lines per frame; empty for frames without a calib (Waymo)
+    detections: list[FrameBoxes]
     recall: dict[float, float]  # IoU threshold -> share of GT boxes matched by a final detection (3D IoU)
     proposal_recall: dict[float, float]  # the same for the RPN's proposals (after NMS)
     num_gt: int
@@ -69,7 +82,7 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
     classes = tuple(model.config.data.classes)
     evaluator = OccupancyEvaluator(dataset.spherical_grid) if model.occupancy_net is not None and \
         dataset.with_labels else None
-    predictions, ids, num_gt = [], [], 0
+    predictions, found, ids, num_gt = [], [], [], 0
     hits = {kind: {t: 0 for t in RECALL_THRESHOLDS} for kind in ("detections", "proposals")}
     indices = list(range(len(dataset)))
     for start in tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress):
@@ -80,11 +93,15 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
         detections = model.detect(output)
         for k, (sample, det) in enumerate(zip(samples, detections)):
             index = indices[start + k]
-            labels = detections_to_labels(det, classes, sample.calib, _image_size(dataset, index))
-            predictions.append(labels)
+            found.append(FrameBoxes(det.boxes.detach().cpu().double().numpy(),
+                                    [classes[int(c) - 1] for c in det.labels.cpu()],
+                                    det.scores.detach().cpu().double().numpy()))
             ids.append(sample.frame_id)
-            if out_dir is not None:
-                write_label(Path(out_dir) / f"{sample.frame_id}.txt", labels)
+            if sample.calib is not None:
+                labels = detections_to_labels(det, classes, sample.calib, _image_size(dataset, index))
+                predictions.append(labels)
+                if out_dir is not None:
+                    write_label(Path(out_dir) / f"{sample.frame_id}.txt", labels)
             gt = batch.gt_boxes[k]
             num_gt += len(gt)
             for kind, boxes in (("detections", det), ("proposals", output.proposals[k])):
@@ -96,7 +113,7 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
             _add_occupancy(evaluator, output, batch, samples)
     recall = {kind: {t: h / num_gt if num_gt else float("nan") for t, h in counts.items()}
               for kind, counts in hits.items()}
-    return InferenceResult(ids, predictions, recall["detections"], recall["proposals"], num_gt,
+    return InferenceResult(ids, predictions, found, recall["detections"], recall["proposals"], num_gt,
                            evaluator.result() if evaluator else [])
 
 
@@ -157,3 +174,43 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir:
         result, _ = evaluate_model(model, dataset, device=device, out_dir=out_dir, classes=classes,
                                    overlap_sets=overlap_sets, progress=progress)
     return result
+
+
+_BOX_FIELDS = ("x", "y", "z", "l", "w", "h", "yaw")
+
+
+def waymo_detections(checkpoint: str | Path, gtdb_dir: str | Path, split: str, out: str | Path | None = None,
+                     config_path: str | Path | None = None, device: str = "cpu", batch_size: int = 1,
+                     progress: bool = False) -> pa.Table:
+    """A checkpoint over a Waymo gtdb split: one row per detection (frame_id, class, score, x, y, z, l, w, h,
+    yaw) in the **vehicle frame** (the sensor-frame box moved by the frame's sensor_x/y/z; the heading is
+    unchanged by a translation). Metadata: `schema` btcdet.detections/1 and `frame_ids`, every frame of the
+    split, so frames without detections are told apart from frames never processed. Written to `out` when
+    given (atomically), and returned."""
+    from .detect import DETECTIONS_SCHEMA  # here, not at the top: detect imports this module
+
+    if out is not None:
+        check_output_files([out], [Path(checkpoint), Path(gtdb_dir)])
+    model = model_from_checkpoint(checkpoint, device, load_config(config_path) if config_path else None)
+    dataset = dataset_from_config(model.config, DataSources(None, Path(gtdb_dir), split), training=False)
+    require_frames(dataset)
+    inference = run_inference(model, dataset, device=device, batch_size=batch_size, progress=progress)
+    origin = {f["frame_id"]: np.array([f["sensor_x"], f["sensor_y"], f["sensor_z"]]) for f in dataset.frames}
+    cols: dict[str, list] = {"frame_id": [], "class": [], "score": [], **{name: [] for name in _BOX_FIELDS}}
+    for fid, det in zip(inference.frame_ids, inference.detections):
+        boxes = det.boxes.copy()
+        boxes[:, :3] += origin[fid]
+        cols["frame_id"] += [fid] * len(boxes)
+        cols["class"] += det.names
+        cols["score"] += det.scores.tolist()
+        for j, name in enumerate(_BOX_FIELDS):
+            cols[name] += boxes[:, j].tolist()
+    arrays = {k: pa.array(v, pa.string() if k in ("frame_id", "class") else pa.float64()) for k, v in cols.items()}
+    table = with_metadata(pa.table(arrays), {
+        "schema": DETECTIONS_SCHEMA, "checkpoint": str(checkpoint), "split": split,
+        "frame_ids": list(inference.frame_ids),
+        "box_frame": "Waymo vehicle frame, box centre (x, y, z, l, w, h, yaw) (docs/conventions.md)"})
+    if out is not None:
+        with atomic_path(out) as tmp:
+            write_table(table, tmp)
+    return table

@@ -10,6 +10,7 @@ import os
 import random
 import time
 from dataclasses import dataclass, field
+from glob import escape as glob_escape
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from btc_prep.errors import InputError
+from btc_prep.gtdb import train_split_of
 from btc_prep.labels import LabelConfig
 from btc_prep.runtime import OutputStage, atomic_path, check_writable_dir, write_bytes_atomic
 from btc_prep.spherical import SphericalGrid
@@ -44,7 +46,7 @@ def dataset_settings(config: BtcDetConfig, training: bool) -> dict:
     return dict(classes=tuple(data.classes), grid=VoxelGrid(tuple(data.point_cloud_range), tuple(data.voxel_size)),
                 spherical_grid=SphericalGrid.named(occ.grid), label_config=LabelConfig(delta=occ.delta),
                 training=training, sampler=sampler, global_aug=global_aug, with_labels=occ.source == "learned",
-                seed=config.seed, fov_only=data.fov_only)
+                seed=config.seed, fov_only=data.fov_only, dataset=data.dataset)
 
 
 def dataset_from_config(config: BtcDetConfig, sources: DataSources, training: bool) -> BtcDataset:
@@ -256,10 +258,12 @@ def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resum
     if not resume and (latest.exists() or log_path.exists()):
         raise InputError(out_dir, "holds a training run (latest.pt, log.jsonl): continue it with --resume or "
                                   "choose another output directory")
-    inputs = [Path(sources.data_root) / "training", Path(sources.gtdb_dir) / f"frames_{sources.split}.parquet",
-              *(Path(sources.gtdb_dir) / f"objects_{s}.parquet" for s in {sources.split, "train"}),
-              *([Path(sources.shapes_dir) / f"shapes_{s}.parquet" for s in {sources.split, "train"}]
-                if sources.shapes_dir else [])]
+    gtdb_dir, splits = Path(sources.gtdb_dir), {sources.split, train_split_of(sources.gtdb_dir)}
+    # The tables (a sharded split's too) and the scans: KITTI's under the data root, Waymo's points stores.
+    inputs = [*([Path(sources.data_root) / "training"] if sources.data_root is not None else []),
+              *gtdb_dir.glob(f"frames_{glob_escape(sources.split)}*.parquet"), *gtdb_dir.glob("scans_*"),
+              *(p for s in splits for p in gtdb_dir.glob(f"objects_{glob_escape(s)}*.parquet")),
+              *([Path(sources.shapes_dir) / f"shapes_{s}.parquet" for s in splits] if sources.shapes_dir else [])]
     with OutputStage(out_dir, inputs=inputs, outputs=[latest, log_path]):
         return _train(config, sources, out_dir, resume, device, workers, max_steps, progress, rank, world)
 

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections import Counter
 from dataclasses import asdict, dataclass, field
+from glob import escape as glob_escape
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +23,7 @@ from .geometry import camera_to_lidar_boxes, mirror_canonical, points_in_boxes, 
 from .kitti import OBJECT_CLASSES, Calib, KittiLayout, Labels, difficulty, fov_mask, read_calib, \
     read_image_set, read_label, read_text_lines, read_velodyne, require_object_classes
 from .parquet_io import list_column, read_table, row_list, table_metadata, with_metadata, write_table
-from .provenance import ScanRecord, check_scan_sizes, file_sha256, table_fingerprint, verify_scan
+from .provenance import file_sha256, table_fingerprint
 from .runtime import OutputStage, map_frames
 
 GTDB_SCHEMA = "btcdet.gtdb/1"
@@ -116,17 +118,25 @@ def frame_objects(layout: KittiLayout, frame_id: str, config: GtdbConfig = GtdbC
     keep = np.array([name in config.classes for name in labels.names], dtype=bool)
     labels = labels.select(keep)
     boxes = camera_to_lidar_boxes(labels.location, labels.dimensions, labels.rotation_y, calib)
+    own, mirrored = cut_objects(points, boxes, labels.names, config.mirror_classes, config.mirror_tolerance)
+    return FrameObjects(calib, points, labels, np.flatnonzero(keep), boxes, own, mirrored)
+
+
+def cut_objects(points: np.ndarray, boxes: np.ndarray, names: list[str] | tuple[str, ...],
+                mirror_classes: tuple[str, ...], mirror_tolerance: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per box, its points in the canonical box frame (float32 (n_i, 4), scan order) and, for mirror_classes,
+    their de-duplicated reflection (empty otherwise). Points and boxes in the sensor frame."""
     inside = points_in_boxes(points, boxes)
     # One pass over the mask for all boxes: member point indices of each box, in scan order.
     box_of, point_of = np.nonzero(inside.T)
-    members = np.split(point_of, np.searchsorted(box_of, np.arange(1, len(labels))))
+    members = np.split(point_of, np.searchsorted(box_of, np.arange(1, len(boxes))))
     own, mirrored = [], []
-    for k in range(len(labels)):
+    for k in range(len(boxes)):
         canonical = to_canonical(points[members[k]], boxes[k]).astype(np.float32)
         own.append(canonical)
-        mirrored.append(mirror_canonical(canonical, config.mirror_tolerance)
-                        if labels.names[k] in config.mirror_classes else np.zeros((0, 4), np.float32))
-    return FrameObjects(calib, points, labels, np.flatnonzero(keep), boxes, own, mirrored)
+        mirrored.append(mirror_canonical(canonical, mirror_tolerance)
+                        if names[k] in mirror_classes else np.zeros((0, 4), np.float32))
+    return own, mirrored
 
 
 def _process_frame(layout: KittiLayout, frame_id: str, config: GtdbConfig) -> _FrameResult:
@@ -201,7 +211,9 @@ _FRAME_SCHEMA = pa.schema([
 ])
 _OBJECT_TYPES = {"frame_id": pa.string(), "object_index": pa.int32(), "class": pa.string(),
                  "occluded": pa.int8(), "difficulty": pa.int8(), "num_points": pa.int32(),
-                 "num_mirrored": pa.int32()}
+                 "num_mirrored": pa.int32(),
+                 # Waymo's own columns (btc_prep/waymo/gtdb.py)
+                 "object_id": pa.string(), "num_lidar_points_in_box": pa.int32(), "stated_difficulty": pa.int8()}
 
 
 def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: GtdbConfig = GtdbConfig(),
@@ -223,15 +235,8 @@ def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: G
 
         frames = pa.Table.from_pylist([r.frame for r in results], schema=_FRAME_SCHEMA)
         columns = {name: [v for r in results for v in r.objects[name]] for name in _OBJECT_SCALARS}
-        arrays = {name: pa.array(values, type=_OBJECT_TYPES.get(name, pa.float64()))
-                  for name, values in columns.items()}
-        arrays["points"] = list_column([p for r in results for p in r.points])
-        arrays["mirrored"] = list_column([m for r in results for m in r.mirrored])
-        order = ["frame_id", "object_index", "class", "truncated", "occluded", "alpha", "bbox_left", "bbox_top",
-                 "bbox_right", "bbox_bottom", "dim_h", "dim_w", "dim_l", "loc_x", "loc_y", "loc_z", "rotation_y",
-                 "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw", "difficulty", "num_points",
-                 "points", "num_mirrored", "mirrored"]
-        objects = pa.table({name: arrays[name] for name in order})
+        objects = objects_table(columns, [p for r in results for p in r.points],
+                                [m for r in results for m in r.mirrored])
 
         config_meta = _config_meta(config)
         fingerprint = _fingerprint(split, config_meta, results)
@@ -239,15 +244,42 @@ def build_gtdb(data_root: str | Path, split: str, out_dir: str | Path, config: G
                     **config_meta)
         write_table(with_metadata(objects, {**meta, "table": "objects"}), stage.file(objects_path))
         write_table(with_metadata(frames, {**meta, "table": "frames"}), stage.file(frames_path))
+    return gtdb_summary(split, len(ids), columns, int(sum(r.frame["num_points"] for r in results)), frames_path,
+                        objects_path)
 
+
+OBJECT_COLUMNS = ("frame_id", "object_index", "class", "truncated", "occluded", "alpha", "bbox_left", "bbox_top",
+                  "bbox_right", "bbox_bottom", "dim_h", "dim_w", "dim_l", "loc_x", "loc_y", "loc_z", "rotation_y",
+                  "box_x", "box_y", "box_z", "box_l", "box_w", "box_h", "box_yaw", "difficulty", "num_points",
+                  "points", "num_mirrored", "mirrored")
+
+
+def objects_table(columns: dict[str, list], points: list[np.ndarray], mirrored: list[np.ndarray]) -> pa.Table:
+    """The objects table: OBJECT_COLUMNS in order (a scalar column `columns` lacks is all null: KITTI label
+    fields of another dataset's objects), then the dataset's own scalar columns in the order given."""
+    n = len(points)
+    arrays = {}
+    for name in OBJECT_COLUMNS:
+        if name in ("points", "mirrored"):
+            arrays[name] = list_column(points if name == "points" else mirrored)
+        else:
+            arrays[name] = pa.array(columns.get(name, [None] * n), type=_OBJECT_TYPES.get(name, pa.float64()))
+    for name, values in columns.items():
+        if name not in arrays:
+            arrays[name] = pa.array(values, type=_OBJECT_TYPES.get(name, pa.float64()))
+    return pa.table(arrays)
+
+
+def gtdb_summary(split: str, frames: int, columns: dict[str, list], total_points: int, frames_path: Path,
+                 objects_path: Path) -> GtdbSummary:
     names = columns["class"]
     per_class_points: Counter = Counter()
     for name, n in zip(names, columns["num_points"]):
         per_class_points[name] += n
-    return GtdbSummary(split=split, frames=len(ids), objects_per_class=dict(Counter(names)),
+    return GtdbSummary(split=split, frames=frames, objects_per_class=dict(Counter(names)),
                        objects_without_points=sum(1 for n in columns["num_points"] if n == 0),
-                       total_points=int(sum(r.frame["num_points"] for r in results)),
-                       frames_path=frames_path, objects_path=objects_path, per_class_points=dict(per_class_points))
+                       total_points=total_points, frames_path=frames_path, objects_path=objects_path,
+                       per_class_points=dict(per_class_points))
 
 
 def _fingerprint(split: str, config_meta: dict, results: list[_FrameResult]) -> str:
@@ -268,16 +300,84 @@ def read_objects(path: str | Path) -> pa.Table:
     return read_table(path, GTDB_SCHEMA)
 
 
+# ------------------------------------------------------------------------------------------------ splits
+DATASETS = ("kitti", "waymo")
+# The split whose objects are the shape donors and the GT-sampling bank, and the splits assemble-shapes gives
+# shapes by default.
+TRAIN_SPLIT = {"kitti": "train", "waymo": "training"}
+DEFAULT_TARGETS = {"kitti": ("train", "val"), "waymo": ("training", "validation")}
+
+
+def table_dataset(meta: dict) -> str:
+    """The dataset a gtdb table holds, from its metadata; KITTI tables have no `dataset` key."""
+    return str(meta.get("dataset", "kitti"))
+
+
+def train_split_of(gtdb_dir: str | Path) -> str:
+    """The training split of the gtdb in `gtdb_dir`: the first of TRAIN_SPLIT's whose objects are there (KITTI's
+    when none is, so that the missing table is what open_split reports)."""
+    for dataset in DATASETS:
+        split = TRAIN_SPLIT[dataset]
+        if table_path(gtdb_dir, "objects", split).exists() or _shard_files(Path(gtdb_dir), split):
+            return split
+    return TRAIN_SPLIT["kitti"]
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Shard `index` (1-based) of `count`: every count-th item of a sorted list, starting at item index - 1."""
+
+    index: int
+    count: int
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.index <= self.count:
+            raise InputError("shard", f"shard {self.index}/{self.count}: need 1 <= K <= N")
+
+    @staticmethod
+    def parse(text: str) -> Shard:
+        """'2/4' -> Shard(2, 4)."""
+        match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+        if not match:
+            raise InputError("shard", f"{text!r} is not K/N (e.g. 1/4)")
+        return Shard(int(match.group(1)), int(match.group(2)))
+
+    @property
+    def suffix(self) -> str:
+        """What the shard's file names carry after the split: `.shard-K-of-N`."""
+        return f".shard-{self.index}-of-{self.count}"
+
+    def take(self, items: list) -> list:
+        return items[self.index - 1::self.count]
+
+
+def table_path(gtdb_dir: str | Path, table: str, split: str, shard: Shard | None = None) -> Path:
+    """DIR/{table}_{split}.parquet, or DIR/{table}_{split}.shard-K-of-N.parquet for a shard."""
+    return Path(gtdb_dir) / f"{table}_{split}{shard.suffix if shard else ''}.parquet"
+
+
 @dataclass
 class GtdbSplit:
-    """The frames and objects tables of one split, checked to come from the same build."""
+    """The frames and objects tables of one split, checked to come from the same build (or from the shards of
+    one build, merged)."""
 
-    frames_path: Path
+    frames_path: Path  # the frames table (of a sharded split: shard 1's), named in messages
     objects_path: Path
     frames: pa.Table
     objects: pa.Table
     fingerprint: str
-    data_root: str  # where the build read the scans (for messages; a moved dataset is fine)
+    data_root: str  # where the build read its inputs (for messages; a moved dataset is fine)
+    split: str
+    dataset: str  # DATASETS
+    paths: tuple[Path, ...]  # every table file read (two, or two per shard)
+
+    @property
+    def gtdb_dir(self) -> Path:
+        return self.frames_path.parent
+
+    @property
+    def train_split(self) -> str:
+        return TRAIN_SPLIT[self.dataset]
 
 
 def _checked_meta(path: Path, table: str, split: str) -> dict:
@@ -289,35 +389,127 @@ def _checked_meta(path: Path, table: str, split: str) -> dict:
     return meta
 
 
+@dataclass
+class GtdbObjects:
+    """The objects table of one split alone (what assemble-shapes needs), with its build's fingerprint."""
+
+    objects_path: Path  # of a sharded split: shard 1's, named in messages
+    objects: pa.Table
+    fingerprint: str
+    split: str
+    dataset: str
+    paths: tuple[Path, ...]
+
+    @property
+    def train_split(self) -> str:
+        return TRAIN_SPLIT[self.dataset]
+
+
+_TABLES = ("frames", "objects")
+
+
+def _open_set(gtdb_dir: Path, split: str, tables: tuple[str, ...]
+              ) -> tuple[dict[str, Path], dict, dict[str, pa.Table], str, tuple[Path, ...]]:
+    """(first file of each table, the first's metadata, each table, fingerprint, every file read) of the split:
+    the unsharded files, or without them the shards merged (`_open_shards`)."""
+    paths = {t: table_path(gtdb_dir, t, split) for t in tables}
+    if not any(p.exists() for p in paths.values()) and _shard_files(gtdb_dir, split):
+        return _open_shards(gtdb_dir, split, tables)
+    return _open_set_files(paths, split)
+
+
 def objects_fingerprint(path: Path, split: str) -> str:
     """The fingerprint of an objects table of `split` (what shapes tables record they were made from)."""
     return _checked_meta(path, "objects", split)["fingerprint"]
 
 
 def open_split(gtdb_dir: str | Path, split: str) -> GtdbSplit:
-    """Read frames_{split} and objects_{split}; refuse a pair that did not come from one build-gtdb run."""
-    gtdb_dir = Path(gtdb_dir)
-    frames_path, objects_path = gtdb_dir / f"frames_{split}.parquet", gtdb_dir / f"objects_{split}.parquet"
-    frames_meta = _checked_meta(frames_path, "frames", split)
-    if objects_fingerprint(objects_path, split) != frames_meta["fingerprint"]:
-        raise InputError(objects_path, f"comes from another build-gtdb run than {frames_path}; rebuild the split")
-    return GtdbSplit(frames_path, objects_path, read_table(frames_path, GTDB_SCHEMA),
-                     read_table(objects_path, GTDB_SCHEMA), frames_meta["fingerprint"],
-                     str(frames_meta.get("data_root")))
+    """Read frames_{split} and objects_{split}; refuse a pair that did not come from one build-gtdb run.
+
+    Without the unsharded pair, the shards frames_{split}.shard-K-of-N / objects_... are read as one split."""
+    paths, meta, tables, fingerprint, files = _open_set(Path(gtdb_dir), split, _TABLES)
+    return GtdbSplit(paths["frames"], paths["objects"], tables["frames"], tables["objects"], fingerprint,
+                     str(meta.get("data_root")), split, table_dataset(meta), files)
 
 
-def scan_records(split: GtdbSplit) -> list[ScanRecord]:
-    return [ScanRecord(f, v, b, h) for f, v, b, h in zip(*(split.frames.column(c).to_pylist() for c in (
-        "frame_id", "velodyne_path", "scan_bytes", "scan_sha256")))]
+def open_objects(gtdb_dir: str | Path, split: str) -> GtdbObjects:
+    """The objects table of a split (or its shards, merged) without its frames table."""
+    paths, meta, tables, fingerprint, files = _open_set(Path(gtdb_dir), split, ("objects",))
+    return GtdbObjects(paths["objects"], tables["objects"], fingerprint, split, table_dataset(meta), files)
 
 
-def verify_data_root(data_root: Path, split: GtdbSplit) -> None:
-    """Every scan the frames table lists is under `data_root` with the recorded size and content (sizes first:
-    a wrong data root fails at once, before any scan is hashed)."""
-    records = scan_records(split)
-    check_scan_sizes(data_root, records, split.frames_path, split.data_root)
-    for rec in records:
-        verify_scan(data_root / rec.velodyne_path, rec, split.frames_path, split.data_root)
+_SHARD_RE = re.compile(r"^(frames|objects)_(.+)\.shard-(\d+)-of-(\d+)\.parquet$")
+# Metadata that differs between the shards of one build; everything else must be equal.
+_PER_SHARD_META = ("fingerprint", "shard", "data_root")
+_SORT_KEYS = {"frames": [("frame_id", "ascending")],
+              "objects": [("frame_id", "ascending"), ("object_index", "ascending")]}
+
+
+def _shard_files(gtdb_dir: Path, split: str) -> dict[tuple[str, int, int], Path]:
+    """(table, K, N) -> path of every shard file of the split."""
+    found = {}
+    for path in gtdb_dir.glob(f"*_{glob_escape(split)}.shard-*-of-*.parquet"):
+        match = _SHARD_RE.match(path.name)
+        if match and match.group(2) == split:
+            found[(match.group(1), int(match.group(3)), int(match.group(4)))] = path
+    return found
+
+
+def _open_shards(gtdb_dir: Path, split: str, tables: tuple[str, ...]
+                 ) -> tuple[dict[str, Path], dict, dict[str, pa.Table], str, tuple[Path, ...]]:
+    """The shards of one sharded build as one split: all N present, from the same settings, no frame in two.
+    Rows come sorted as an unsharded build writes them; the fingerprint is a hash of the shards' ones."""
+    files = {key: p for key, p in _shard_files(gtdb_dir, split).items() if key[0] in tables}
+    counts = sorted({n for _, _, n in files})
+    if len(counts) != 1:
+        odd = next(p for (_, _, n), p in sorted(files.items()) if n != counts[0]) if counts else \
+            table_path(gtdb_dir, tables[0], split)
+        raise InputError(odd, f"shards of split {split!r} with different counts ({', '.join(map(str, counts))}) in "
+                              f"{gtdb_dir}; remove the shards of the other run" if counts else "Parquet file not found")
+    n = counts[0]
+    for k in range(1, n + 1):
+        for table in tables:
+            if (table, k, n) not in files:
+                raise InputError(table_path(gtdb_dir, table, split, Shard(k, n)),
+                                 f"missing: shard {k} of {n} of split {split!r} (run build-gtdb --shard {k}/{n})")
+    metas: list[dict] = []
+    parts: dict[str, list[pa.Table]] = {t: [] for t in tables}
+    seen: dict[str, Path] = {}
+    first_path = files[(tables[0], 1, n)]
+    for k in range(1, n + 1):
+        shard_paths, meta, read, _, _ = _open_set_files({t: files[(t, k, n)] for t in tables}, split)
+        path = shard_paths[tables[0]]
+        if meta.get("shard") != f"{k}/{n}":
+            raise InputError(path, f"is named shard {k}/{n} but was written as shard {meta.get('shard')!r}")
+        same = {key: v for key, v in meta.items() if key not in _PER_SHARD_META}
+        first = {key: v for key, v in metas[0].items() if key not in _PER_SHARD_META} if metas else same
+        if same != first:
+            differ = sorted(key for key in set(same) | set(first) if same.get(key) != first.get(key))
+            raise InputError(path, f"was built with other settings than {first_path} ({', '.join(differ)} "
+                                   "differ); rebuild the shards with one command line")
+        for fid in set(read[tables[0]].column("frame_id").to_pylist()):
+            if fid in seen:
+                raise InputError(path, f"frame {fid} is also in {seen[fid]}: the shards overlap")
+            seen[fid] = path
+        metas.append(meta)
+        for t in tables:  # the shards' metadata differ (fingerprints); the merged tables carry none
+            parts[t].append(read[t].replace_schema_metadata(None))
+    fingerprint = hashlib.sha256(json.dumps([m["fingerprint"] for m in metas]).encode()).hexdigest()
+    merged = {t: pa.concat_tables(parts[t]).sort_by(_SORT_KEYS[t]) for t in tables}
+    every = tuple(files[(t, k, n)] for k in range(1, n + 1) for t in tables)
+    return {t: files[(t, 1, n)] for t in tables}, metas[0], merged, fingerprint, every
+
+
+def _open_set_files(paths: dict[str, Path], split: str) -> tuple[dict[str, Path], dict, dict[str, pa.Table], str,
+                                                               tuple[Path, ...]]:
+    """The tables at `paths` (one build's), checked as _open_set checks the unsharded files."""
+    tables = tuple(paths)
+    metas = {t: _checked_meta(paths[t], t, split) for t in tables}
+    for t in tables[1:]:
+        if metas[t]["fingerprint"] != metas[tables[0]]["fingerprint"]:
+            raise InputError(paths[t], f"comes from another build-gtdb run than {paths[tables[0]]}; rebuild the split")
+    read = {t: read_table(paths[t], GTDB_SCHEMA) for t in tables}
+    return paths, metas[tables[0]], read, metas[tables[0]]["fingerprint"], tuple(paths.values())
 
 
 def object_points(table: pa.Table, index: int) -> np.ndarray:

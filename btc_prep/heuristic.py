@@ -22,6 +22,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .kitti import settings_class
+
 FIT_MODES = ("clip", "none")
 CHAMFER_REDUCE = ("sum", "mean")
 # Voxel indices are packed into one int64: 21 bits per axis, offset so negative indices stay positive.
@@ -35,7 +37,8 @@ TIE_SLACK = 1e-9
 
 
 # (alpha, beta) per class: the ratios of the terms' spreads measured on the real KITTI sample (docs/shapes.md).
-# Classes not listed use the Car values.
+# Another dataset's class takes the values of its KITTI counterpart (kitti.settings_class: Waymo's Vehicle
+# those of Car); classes with none use the Car values.
 CLASS_WEIGHTS = {"Car": (400.0, 5500.0), "Cyclist": (900.0, 4500.0), "Pedestrian": (25.0, 55.0)}
 
 
@@ -77,7 +80,7 @@ class ShapeConfig:
 
     def for_class(self, cls: str) -> ShapeConfig:
         """This config with alpha / beta left as None filled in from CLASS_WEIGHTS."""
-        alpha, beta = CLASS_WEIGHTS.get(cls, CLASS_WEIGHTS["Car"])
+        alpha, beta = CLASS_WEIGHTS.get(settings_class(cls), CLASS_WEIGHTS["Car"])
         return replace(self, alpha=alpha if self.alpha is None else self.alpha,
                        beta=beta if self.beta is None else self.beta)
 

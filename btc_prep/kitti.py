@@ -14,6 +14,7 @@ import numpy as np
 
 from .errors import InputError
 from .runtime import write_bytes_atomic
+from .waymo.frame import WAYMO_CLASSES
 
 # Classes that may appear in a KITTI label file (DontCare included).
 KITTI_LABEL_CLASSES = (
@@ -22,11 +23,28 @@ KITTI_LABEL_CLASSES = (
 OBJECT_CLASSES = tuple(c for c in KITTI_LABEL_CLASSES if c != "DontCare")
 
 
-def require_object_classes(classes: tuple[str, ...], where: str | Path) -> None:
-    """InputError naming `where` (the table the classes select from) for a name that is not a KITTI class."""
-    unknown = [c for c in classes if c not in OBJECT_CLASSES]
+# The object classes of each dataset btcdet reads (a gtdb's metadata `dataset` names one; none means KITTI),
+# the name each is printed with, and the KITTI class whose per-class settings (shape heuristics, anchors) a
+# class of another dataset takes.
+DATASET_CLASSES = {"kitti": OBJECT_CLASSES, "waymo": WAYMO_CLASSES}
+DATASET_NAMES = {"kitti": "KITTI", "waymo": "Waymo"}
+SETTINGS_CLASS = {"Vehicle": "Car", "Pedestrian": "Pedestrian", "Cyclist": "Cyclist"}
+# The classes stages work on when none are given (assemble-shapes, bake-labels): the three the benchmarks score.
+DETECTION_CLASSES = {"kitti": ("Car", "Pedestrian", "Cyclist"), "waymo": WAYMO_CLASSES}
+
+
+def settings_class(name: str) -> str:
+    """The KITTI class whose per-class settings `name` takes (itself for a KITTI class)."""
+    return SETTINGS_CLASS.get(name, name)
+
+
+def require_object_classes(classes: tuple[str, ...], where: str | Path, dataset: str = "kitti") -> None:
+    """InputError naming `where` (the table the classes select from) for a name that is not a class of
+    `dataset`."""
+    known = DATASET_CLASSES[dataset]
+    unknown = [c for c in classes if c not in known]
     if unknown:
-        raise InputError(where, f"class {unknown[0]!r} is not a KITTI class ({', '.join(OBJECT_CLASSES)})")
+        raise InputError(where, f"class {unknown[0]!r} is not a {DATASET_NAMES[dataset]} class ({', '.join(known)})")
 
 
 # Used when image_2 is absent: the most common KITTI image size (width, height).

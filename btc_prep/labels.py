@@ -21,10 +21,11 @@ import pyarrow.compute as pc
 from . import __version__
 from .errors import InputError
 from .geometry import from_canonical
-from .gtdb import GtdbSplit, open_split, scan_records
-from .kitti import read_velodyne, require_object_classes
+from .gtdb import open_split
+from .kitti import DETECTION_CLASSES, require_object_classes
 from .parquet_io import METADATA_KEY, flat_list_column, list_column, read_table, table_metadata, table_writer
-from .provenance import ScanRecord, check_scan_sizes, read_shapes, table_fingerprint, verify_scan
+from .provenance import ScanRecord, read_shapes, table_fingerprint
+from .scans import ScanSource, scan_source
 from .runtime import OutputStage, map_frames
 from .spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, Regions, SphericalGrid, mark_box_voxels,
                         regions_from_indices, voxel_indices, voxel_of)
@@ -242,7 +243,6 @@ def compute_labels(points: np.ndarray, boxes: np.ndarray, shapes: Sequence[np.nd
 # ----------------------------------------------------------------------------------------------
 # scene inputs from the GT database (+ shapes table) and baking to Parquet
 LABELS_SCHEMA = "btcdet.labels/1"
-DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
 
 
 @dataclass
@@ -250,9 +250,9 @@ class SceneTask:
     """What one frame's labels need, apart from the scan itself."""
 
     frame_id: str
-    velodyne_path: Path
+    velodyne_path: Path        # the file the scan is in (a velodyne file, or a Waymo segment's points store)
     scan: ScanRecord           # what the gtdb recorded of the scan, checked before it is used
-    gtdb: GtdbSplit            # the tables the scan record comes from (named when the scan does not match)
+    scans: ScanSource          # where it is read from (named when the scan does not match)
     boxes: np.ndarray          # (M, 7)
     names: list[str]
     object_index: np.ndarray   # (M,) int32
@@ -261,36 +261,34 @@ class SceneTask:
     from_shapes_table: np.ndarray  # (M,) bool: S-bar from the shapes table, else the own + mirrored fallback
 
     def read_scan(self) -> np.ndarray:
-        verify_scan(self.velodyne_path, self.scan, self.gtdb.frames_path, self.gtdb.data_root)
-        return read_velodyne(self.velodyne_path, allow_empty=True)
+        return self.scans.read(self.scan)
 
 
 class SceneSource:
     """Frames, objects and (optionally) assembled shapes of one split, read by the Parquet schemas.
 
-    Objects of `classes` are labelled; an object without a shapes-table row (or with no shapes table) uses its
+    Objects of `classes` (default: the dataset's DETECTION_CLASSES) are labelled; an object without a shapes-table row (or with no shapes table) uses its
     own points plus its mirrored points from the objects table as S-bar.
     """
 
-    def __init__(self, data_root: str | Path, gtdb_dir: str | Path, split: str, shapes_dir: str | Path | None = None,
-                 classes: tuple[str, ...] | None = DEFAULT_CLASSES):
-        self.data_root = Path(data_root)
+    def __init__(self, data_root: str | Path | None, gtdb_dir: str | Path, split: str,
+                 shapes_dir: str | Path | None = None, classes: tuple[str, ...] | None = None):
         self.gtdb = open_split(gtdb_dir, split)
+        self.scan_source = scan_source(self.gtdb, data_root)
         frames, objects = self.gtdb.frames, self.gtdb.objects
         _require_columns(self.gtdb.objects_path, objects, ("frame_id", "object_index", "class", "points", "mirrored",
                                                            "box_x", "box_y", "box_z", "box_l", "box_w", "box_h",
                                                            "box_yaw"))
         self.frame_ids = frames.column("frame_id").to_pylist()
-        self.scans = {rec.frame_id: rec for rec in scan_records(self.gtdb)}
-        check_scan_sizes(self.data_root, list(self.scans.values()), self.gtdb.frames_path, self.gtdb.data_root)
-        self.velodyne = {fid: rec.velodyne_path for fid, rec in self.scans.items()}
+        self.scans = {rec.frame_id: rec for rec in self.scan_source.records(self.gtdb)}
+        self.scan_source.check(list(self.scans.values()))
         # label / calib paths (relative to the data root) for commands that copy a split
         self.frame_files = {name: dict(zip(self.frame_ids, frames.column(f"{name}_path").to_pylist()))
                             for name in ("label", "calib") if f"{name}_path" in frames.column_names}
-        if classes is not None:
-            require_object_classes(classes, self.gtdb.objects_path)
+        classes = DETECTION_CLASSES[self.gtdb.dataset] if classes is None else classes
+        require_object_classes(classes, self.gtdb.objects_path, self.gtdb.dataset)
         names = objects.column("class").to_pylist()
-        keep = np.array([classes is None or n in classes for n in names], dtype=bool)
+        keep = np.array([n in classes for n in names], dtype=bool)
         self.classes = classes
         obj_frames = np.array(objects.column("frame_id").to_pylist(), dtype=object)
         self._rows: dict[str, list[int]] = {}
@@ -312,9 +310,8 @@ class SceneSource:
 
     def input_paths(self) -> list[Path]:
         """What commands reading this source must not write into: the scan folders and the tables."""
-        scan_dirs = {(self.data_root / rel).parent for rel in self.velodyne.values()}
-        tables = [self.gtdb.frames_path, self.gtdb.objects_path] + ([self.shapes_path] if self.shapes_path else [])
-        return sorted(scan_dirs) + tables
+        tables = list(self.gtdb.paths) + ([self.shapes_path] if self.shapes_path else [])
+        return self.scan_source.input_paths(list(self.scans.values())) + tables
 
     def _read_shapes(self, path: Path) -> None:
         table = read_shapes(path, self.gtdb.fingerprint, self.gtdb.objects_path)
@@ -349,8 +346,8 @@ class SceneSource:
             shapes.append(hit[0])
             num_own.append(hit[1])
             from_table.append((fid, int(self._index[r])) in self._shapes)
-        return SceneTask(frame_id=fid, velodyne_path=self.data_root / self.velodyne[fid], scan=self.scans[fid],
-                         gtdb=self.gtdb,
+        scan = self.scans[fid]
+        return SceneTask(frame_id=fid, velodyne_path=self.scan_source.file(scan), scan=scan, scans=self.scan_source,
                          boxes=self._boxes[rows].reshape(-1, 7), names=[self._names[r] for r in rows],
                          object_index=self._index[rows], shapes=shapes, num_own=np.asarray(num_own, dtype=np.int64),
                          from_shapes_table=np.asarray(from_table, dtype=bool))
@@ -438,15 +435,15 @@ def _objects_without_positives(task: SceneTask, labels: OccupancyLabels) -> int:
     return missing
 
 
-def bake_labels(data_root: str | Path, gtdb_dir: str | Path, split: str, out_dir: str | Path,
+def bake_labels(data_root: str | Path | None, gtdb_dir: str | Path, split: str, out_dir: str | Path,
                 shapes_dir: str | Path | None = None, grid: SphericalGrid = SphericalGrid(),
-                config: LabelConfig = LabelConfig(), classes: tuple[str, ...] | None = DEFAULT_CLASSES,
+                config: LabelConfig = LabelConfig(), classes: tuple[str, ...] | None = None,
                 workers: int = 1, progress: bool = False) -> BakeSummary:
     """Write out_dir/labels_{split}.parquet: one row per frame of the gtdb frames table (same order)."""
     source = SceneSource(data_root, gtdb_dir, split, shapes_dir, classes)
     out_path = Path(out_dir) / f"labels_{split}.parquet"
     meta = {"schema": LABELS_SCHEMA, "table": "labels", "split": split, "grid": grid.to_json(),
-            "config": config.to_json(), "classes": None if classes is None else list(classes),
+            "config": config.to_json(), "classes": list(source.classes),
             "version": __version__,
             # What the labels were made from, by content: paths would make the bytes depend on where the
             # run happened.

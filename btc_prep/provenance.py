@@ -36,12 +36,15 @@ def table_fingerprint(path: Path, meta: dict, key: str = "fingerprint") -> str:
 
 @dataclass(frozen=True)
 class ScanRecord:
-    """A frame's scan as the gtdb saw it: where it is (relative to the data root), its size and its hash."""
+    """A frame's scan as the gtdb saw it: where it is (relative to its scan source's root: the KITTI data root,
+    or the gtdb folder for a points store, btc_prep/scans.py), its size and its hash (of the file, or of the
+    frame's stored points)."""
 
     frame_id: str
-    velodyne_path: str
+    path: str
     scan_bytes: int
     scan_sha256: str
+    row: int = 0  # the frame's row in its file: a points store holds a segment's frames, a velodyne file one
 
 
 def _mismatch(path: Path, record: ScanRecord, frames_path: Path, data_root: str, what: str) -> InputError:
@@ -53,7 +56,7 @@ def _mismatch(path: Path, record: ScanRecord, frames_path: Path, data_root: str,
 def check_scan_sizes(data_root: Path, records: list[ScanRecord], frames_path: Path, built_root: str) -> None:
     """Cheap first check of a data root against a frames table: every scan exists and has its recorded size."""
     for rec in records:
-        path = data_root / rec.velodyne_path
+        path = data_root / rec.path
         if not path.is_file():
             raise InputError(path, f"missing: {frames_path} lists frame {rec.frame_id} (data root at build time: "
                                    f"{built_root})")

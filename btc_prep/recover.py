@@ -20,10 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .geometry import from_canonical, points_in_boxes
 from .kitti import write_velodyne
 from .labels import SceneSource, SceneTask
 from .runtime import OutputStage, map_frames
+from .scans import VelodyneScans
 from .spherical import OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, SphericalGrid, regions_from_indices, \
     voxel_indices
 
@@ -135,9 +137,12 @@ def recover_split(data_root: str | Path, gtdb_dir: str | Path, split: str, out_r
     kinds = parse_mode(mode)
     data_root, out_root = Path(data_root), Path(out_root)
     source = SceneSource(data_root, gtdb_dir, split, shapes_dir, classes)
+    if not isinstance(source.scan_source, VelodyneScans):
+        raise InputError(source.gtdb.frames_path, f"recover-shapes writes a KITTI layout; this is a "
+                                                  f"{source.gtdb.dataset} gtdb")
     totals = {k: 0 for k in KINDS}
     objects = 0
-    rel = {fid: Path(source.velodyne[fid]) for fid in source.frame_ids}
+    rel = {fid: Path(source.scans[fid].path) for fid in source.frame_ids}
     copies: list[Path] = []  # label_2, calib and image_2 files, relative to the data root
     for fid in source.frame_ids:
         for name in ("label", "calib"):

@@ -147,8 +147,8 @@ def remove_stale_temps(directory: Path) -> None:
 class _Lock:
     """An fcntl lock on OUT/.btcdet.lock holding the writer's pid; the kernel drops it when the process dies."""
 
-    def __init__(self, directory: Path):
-        self.path = directory / LOCK_NAME
+    def __init__(self, directory: Path, name: str = LOCK_NAME):
+        self.path = directory / name
         self.fd: int | None = None
 
     def acquire(self) -> None:
@@ -190,16 +190,20 @@ class OutputStage:
     the temp path a final file is written to; on a clean exit every staged file is renamed into place, on
     an exception none is, the temps are removed and a directory this stage created is removed again if it is
     empty, so a failed run leaves the output directory as it found it.
+
+    tag: stages with different tags lock and stage apart, so they may write one directory at the same time
+    (the shards of a build-gtdb, whose files all differ by name); "" is the one lock every other stage takes.
     """
 
     def __init__(self, out_dir: str | Path, inputs: Iterable[str | Path] = (),
-                 outputs: Iterable[str | Path] | None = None):
+                 outputs: Iterable[str | Path] | None = None, tag: str = ""):
         self.out_dir = Path(out_dir)
         self.inputs = list(inputs)
         self.outputs = [self.out_dir] if outputs is None else list(outputs)
+        self.tag = tag
         self._staged: list[tuple[Path, Path]] = []
         self._created: list[Path] = []
-        self._lock = _Lock(self.out_dir)
+        self._lock = _Lock(self.out_dir, f".btcdet{tag}.lock" if tag else LOCK_NAME)
         self._discard = False
 
     def __enter__(self) -> Self:
@@ -215,7 +219,7 @@ class OutputStage:
 
     @property
     def stage_dir(self) -> Path:
-        return self.out_dir / f".btcdet-stage.tmp{os.getpid()}"
+        return self.out_dir / f".btcdet-stage{self.tag}.tmp{os.getpid()}"
 
     def file(self, final: str | Path) -> Path:
         """Register `final` (inside the output directory) and return the temp path to write it to."""
@@ -239,7 +243,10 @@ class OutputStage:
         if d.exists() and not d.is_dir():
             raise InputError(directory, f"cannot create the output directory: {d} is a file")
         for m in reversed(missing):
-            m.mkdir()
+            try:
+                m.mkdir()
+            except FileExistsError:  # made meanwhile by a stage of another tag: not ours to remove
+                continue
             self._created.append(m)
 
     def _commit(self) -> None:

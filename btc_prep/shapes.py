@@ -1,7 +1,7 @@
 """The assemble-shapes stage: run a shape heuristic (btc_prep/heuristic.py, or the released-code variant in
 btc_prep/shapes_released.py) for every target object of a gtdb and write out_dir/shapes_{split}.parquet.
 
-Sources come from objects_train only. The work is cut into chunks of targets, each committed to its own file
+Sources come from the training split only (objects_train; Waymo's objects_training). The work is cut into chunks of targets, each committed to its own file
 under a key of the inputs and parameters, so a killed run resumes where it stopped and still gives the bytes
 of an uninterrupted run. Chunks run in forked workers, which share the parent's source pools copy-on-write.
 docs/shapes.md describes the table and the options.
@@ -26,20 +26,17 @@ from tqdm import tqdm
 
 from . import __version__
 from .errors import InputError
-from .gtdb import GTDB_SCHEMA, objects_fingerprint
+from .gtdb import DEFAULT_TARGETS, GtdbObjects, open_objects, train_split_of
 # PaperHeuristic and ShapeConfig are re-exported: with assemble_shapes they are what a caller of the stage needs.
 from .heuristic import Assembly, ObjectSet, PaperHeuristic, Selection, ShapeConfig, SourcePool
-from .kitti import require_object_classes
-from .parquet_io import flat_list_column, list_column, read_table, read_verified, table_writer, with_metadata, \
-    write_table_atomic
+from .kitti import DETECTION_CLASSES, require_object_classes
+from .parquet_io import flat_list_column, list_column, read_verified, table_writer, with_metadata, write_table_atomic
 from .provenance import SHAPES_SCHEMA
 from .runtime import OutputStage, set_numba_one_thread, write_bytes_atomic
 
-__all__ = ["DEFAULT_CLASSES", "SHAPES_ARROW_SCHEMA", "SHAPES_SCHEMA", "SOURCE_SPLIT", "Heuristic", "PaperHeuristic",
-           "ShapeConfig", "SplitSummary", "assemble_shapes", "objects_from_table", "resolve_classes"]
+__all__ = ["SHAPES_ARROW_SCHEMA", "SHAPES_SCHEMA", "Heuristic", "PaperHeuristic", "ShapeConfig", "SplitSummary",
+           "assemble_shapes", "objects_from_table", "resolve_classes"]
 
-SOURCE_SPLIT = "train"
-DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
 _ABORT_ENV = "BTCDET_SHAPES_ABORT_AFTER"       # test hook: hard-exit after this many chunks (simulates a kill)
 SHAPES_ARROW_SCHEMA = pa.schema([
     ("frame_id", pa.string()), ("object_index", pa.int32()), ("class", pa.string()),
@@ -79,28 +76,31 @@ def objects_from_table(table: pa.Table, classes: tuple[str, ...] | None = None) 
                      np.ascontiguousarray(own_v[:, :3]), own_o, np.ascontiguousarray(mir_v[:, :3]), mir_o)
 
 
-def _read_objects(path: Path, split: str) -> pa.Table:
-    objects_fingerprint(path, split)  # the right table of the right split, with provenance
-    table = read_table(path, GTDB_SCHEMA)
+def _read_objects(gtdb_dir: Path, split: str) -> GtdbObjects:
+    """The split's objects (the right table of the right split, with provenance) with the columns needed here."""
+    gtdb = open_objects(gtdb_dir, split)
     missing = {"frame_id", "object_index", "class", "box_l", "box_w", "box_h", "num_points", "points",
-               "mirrored"} - set(table.column_names)
+               "mirrored"} - set(gtdb.objects.column_names)
     if missing:
-        raise InputError(path, f"objects table lacks columns {sorted(missing)}")
-    return table
+        raise InputError(gtdb.objects_path, f"objects table lacks columns {sorted(missing)}")
+    return gtdb
 
 
-def resolve_classes(classes: tuple[str, ...] | None, source_path: Path, source_table: pa.Table) -> tuple[str, ...]:
-    """The classes to assemble: the given ones, each known and present among the sources, or by default those
-    of DEFAULT_CLASSES that the source table holds. A class without sources would give an empty table."""
+def resolve_classes(classes: tuple[str, ...] | None, source_path: Path, source_table: pa.Table,
+                    dataset: str = "kitti") -> tuple[str, ...]:
+    """The classes to assemble: the given ones, each a class of `dataset` and present among the sources, or by
+    default those of the dataset's DETECTION_CLASSES that the source table holds. A class without sources would
+    give an empty table."""
     present = set(source_table.column("class").to_pylist())
     if classes is None:
-        chosen = tuple(c for c in DEFAULT_CLASSES if c in present)
+        defaults = DETECTION_CLASSES[dataset]
+        chosen = tuple(c for c in defaults if c in present)
         if not chosen:
-            raise InputError(source_path, f"holds none of the default classes {', '.join(DEFAULT_CLASSES)}")
+            raise InputError(source_path, f"holds none of the default classes {', '.join(defaults)}")
         return chosen
     if not classes:
         raise InputError(source_path, "no classes given")
-    require_object_classes(classes, source_path)
+    require_object_classes(classes, source_path, dataset)
     for c in classes:
         if c not in present:
             raise InputError(source_path, f"holds no {c} objects (it holds {', '.join(sorted(present)) or 'none'})")
@@ -191,10 +191,11 @@ def _prepare_work_dir(work_dir: Path, key: str, n_chunks: int) -> set[int]:
 
 
 def assemble_shapes(gtdb_dir: str | Path, out_dir: str | Path, heuristic: Heuristic,
-                    targets: tuple[str, ...] = ("train", "val"), classes: tuple[str, ...] | None = None,
+                    targets: tuple[str, ...] | None = None, classes: tuple[str, ...] | None = None,
                     workers: int = 1, chunk_size: int = 64, progress: bool = False,
                     stop_after_chunks: int | None = None) -> list[SplitSummary]:
-    """Write out_dir/shapes_{split}.parquet for each target split; sources come from objects_train only.
+    """Write out_dir/shapes_{split}.parquet for each target split (default: the dataset's DEFAULT_TARGETS);
+    sources come from the training split only (objects_train, Waymo's objects_training).
 
     Resumable: chunks of `chunk_size` targets are committed to out_dir/.shapes_work/{split}/ under a key of the
     inputs and parameters; a rerun skips finished chunks, and the final table has the same bytes as an
@@ -206,17 +207,22 @@ def assemble_shapes(gtdb_dir: str | Path, out_dir: str | Path, heuristic: Heuris
     gtdb_dir, out_dir = Path(gtdb_dir), Path(out_dir)
     if chunk_size < 1 or workers < 1:
         raise ValueError("chunk_size and workers must be >= 1")
-    train_path = gtdb_dir / f"objects_{SOURCE_SPLIT}.parquet"
-    target_paths = {split: gtdb_dir / f"objects_{split}.parquet" for split in targets}
+    source_split = train_split_of(gtdb_dir)
+    source_gtdb = _read_objects(gtdb_dir, source_split)
+    if source_gtdb.train_split != source_split:
+        raise InputError(source_gtdb.objects_path, f"holds {source_gtdb.dataset} objects, whose training split is "
+                                                   f"{source_gtdb.train_split!r}")
+    targets = DEFAULT_TARGETS[source_gtdb.dataset] if targets is None else targets
+    target_gtdbs = {split: source_gtdb if split == source_split else _read_objects(gtdb_dir, split)
+                    for split in targets}
     finals = {split: out_dir / f"shapes_{split}.parquet" for split in targets}
     work_root = out_dir / ".shapes_work"
-    inputs = sorted({train_path, *target_paths.values()})
+    inputs = sorted({p for g in (source_gtdb, *target_gtdbs.values()) for p in g.paths})
     with OutputStage(out_dir, inputs=inputs, outputs=[*finals.values(), work_root]) as stage:
-        source_table = _read_objects(train_path, SOURCE_SPLIT)
-        classes = resolve_classes(classes, train_path, source_table)
-        train_fingerprint = objects_fingerprint(train_path, SOURCE_SPLIT)
-        target_tables = {split: source_table if split == SOURCE_SPLIT else _read_objects(path, split)
-                         for split, path in target_paths.items()}
+        source_table = source_gtdb.objects
+        classes = resolve_classes(classes, source_gtdb.objects_path, source_table, source_gtdb.dataset)
+        train_fingerprint = source_gtdb.fingerprint
+        target_tables = {split: g.objects for split, g in target_gtdbs.items()}
         sources = objects_from_table(source_table, classes)
         pools: dict[str, SourcePool] = {}
         for cls in classes:
@@ -228,16 +234,16 @@ def assemble_shapes(gtdb_dir: str | Path, out_dir: str | Path, heuristic: Heuris
         for split in targets:
             target_set = objects_from_table(target_tables[split], classes)
             n_chunks = (len(target_set) + chunk_size - 1) // chunk_size
-            params = {"schema": SHAPES_SCHEMA, "split": split, "source_split": SOURCE_SPLIT,
+            params = {"schema": SHAPES_SCHEMA, "split": split, "source_split": source_split,
                       "classes": list(classes), "chunk_size": chunk_size, **heuristic.params()}
-            fingerprints = {"gtdb_fingerprint": objects_fingerprint(target_paths[split], split),
+            fingerprints = {"gtdb_fingerprint": target_gtdbs[split].fingerprint,
                             "source_fingerprint": train_fingerprint}
             key_src = {**params, "version": __version__, **fingerprints}
             key = hashlib.sha256(json.dumps(key_src, sort_keys=True).encode()).hexdigest()
             work_dir = work_root / split
             done = _prepare_work_dir(work_dir, key, n_chunks)
             todo = [i for i in range(n_chunks) if i not in done]
-            _JOB = _Job(heuristic, pools, target_set, split == SOURCE_SPLIT, work_dir, chunk_size)
+            _JOB = _Job(heuristic, pools, target_set, split == source_split, work_dir, chunk_size)
             stop = False
             if stop_after_chunks is not None and committed + len(todo) > stop_after_chunks:
                 stop = True

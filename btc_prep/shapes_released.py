@@ -18,6 +18,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .kitti import settings_class
 from .heuristic import (TIE_SLACK, Assembly, ObjectSet, Selection, SourcePool, Target, in_box, make_target,
                         new_voxels_clipped_points, size_iou, top_k_desc, voxel_keys)
 
@@ -141,7 +142,7 @@ class ReleasedHeuristic:
             self.overrides["topk"] = None
 
     def config(self, cls: str) -> ReleasedConfig:
-        return replace(RELEASED_DEFAULTS.get(cls, _OTHER), **self.overrides)
+        return replace(RELEASED_DEFAULTS.get(settings_class(cls), _OTHER), **self.overrides)
 
     def params(self) -> dict:
         return {"heuristic": self.name, "overrides": dict(sorted(self.overrides.items())),

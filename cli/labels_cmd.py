@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from btc_prep.labels import DEFAULT_CLASSES, DELTA_MODES, LabelConfig, bake_labels
+from btc_prep.labels import DELTA_MODES, LabelConfig, bake_labels
 from btc_prep.recover import PAPER_MODES, parse_mode, recover_split
 from btc_prep.spherical import RegionConfig, SphericalGrid
 from cli.errors import Command
@@ -17,8 +17,9 @@ _R = RegionConfig()
 
 
 
-_DATA_ROOT = click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-                          help="KITTI-layout root the gtdb frames table points into.")
+_DATA_ROOT = click.option("--data-root", type=click.Path(exists=True, file_okay=False, path_type=Path),
+                          help="KITTI-layout root the gtdb frames table points into (required for KITTI). A Waymo "
+                               "gtdb holds its scans: omit it, or pass the gtdb folder.")
 _GTDB = click.option("--gtdb", "gtdb_dir", required=True,
                      type=click.Path(exists=True, file_okay=False, path_type=Path),
                      help="Directory with frames_<split>.parquet and objects_<split>.parquet (build-gtdb).")
@@ -39,8 +40,9 @@ _QUIET = click.option("--quiet", is_flag=True, help="No progress bar or summary.
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for labels_<split>.parquet.")
 @_GRID
-@click.option("--classes", default=",".join(DEFAULT_CLASSES), show_default=True,
-              help="Comma-separated classes whose boxes are labelled.")
+@click.option("--classes", default=None,
+              help="Comma-separated classes whose boxes are labelled (default: Car,Pedestrian,Cyclist for KITTI, "
+                   "Vehicle,Pedestrian,Cyclist for Waymo).")
 @click.option("--delta", type=click.FloatRange(0, 1), default=0.2, show_default=True, help="w_v of Eq. 8.")
 @click.option("--delta-mode", type=click.Choice(DELTA_MODES), default="shape_miss", show_default=True,
               help="shape_miss: in-box / S-bar voxels the scan does not show (paper); borrowed: positives from "
@@ -60,7 +62,7 @@ def bake_labels_cmd(data_root, gtdb_dir, shapes_dir, split, out_dir, grid_name, 
                           ground_cut=ground_cut, surface_band=surface_band)
     config = LabelConfig(delta=delta, delta_mode=delta_mode, region=region)
     summary = bake_labels(data_root, gtdb_dir, split, out_dir, shapes_dir=shapes_dir,
-                          grid=SphericalGrid.named(grid_name), config=config, classes=csv_list(classes) or None,
+                          grid=SphericalGrid.named(grid_name), config=config, classes=csv_list(classes) if classes else None,
                           workers=workers, progress=not quiet)
     if not quiet:
         click.echo(summary.format())

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from btc_prep.heuristic import CLASS_WEIGHTS, PaperHeuristic, ShapeConfig
-from btc_prep.shapes import DEFAULT_CLASSES, assemble_shapes
+from btc_prep.shapes import assemble_shapes
 from btc_prep.shapes_released import ReleasedHeuristic
 from cli.errors import Command
 from cli.options import csv_list
@@ -22,10 +22,12 @@ _WEIGHTS = ", ".join(f"{c} alpha {a:g} beta {b:g}" for c, (a, b) in CLASS_WEIGHT
               help="Directory with objects_train.parquet (the source pool) and objects_<split>.parquet.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for shapes_<split>.parquet.")
-@click.option("--targets", default="train,val", show_default=True,
-              help="Comma-separated splits whose objects get a shape (sources are always train).")
+@click.option("--targets", default=None,
+              help="Comma-separated splits whose objects get a shape (default: train,val for KITTI, "
+                   "training,validation for Waymo; sources are always the training split).")
 @click.option("--classes", default=None,
-              help=f"Comma-separated classes (default: those of {','.join(DEFAULT_CLASSES)} that the gtdb holds).")
+              help="Comma-separated classes (default: those of Car,Pedestrian,Cyclist that a KITTI gtdb holds, of "
+                   "Vehicle,Pedestrian,Cyclist for Waymo).")
 @click.option("--heuristic", default="paper", show_default=True, type=click.Choice(["paper", "released"]),
               help="paper: summed half-Chamfer, size IoU, new voxels, top-3. released: the authors' code.")
 @click.option("--alpha", type=float, default=None,
@@ -71,7 +73,7 @@ def assemble_shapes_cmd(gtdb_dir, out_dir, targets, classes, heuristic, alpha, b
             raise click.UsageError("--alpha, --chamfer-reduce and --num-sources apply to --heuristic paper only")
         rule = ReleasedHeuristic(no_prefilter=no_prefilter, beta=beta, cell_size=voxel_size, min_cells=min_points,
                                  fit=fit, ground_clearance=ground_clearance, topk=topk)
-    summaries = assemble_shapes(gtdb_dir, out_dir, rule, targets=csv_list(targets),
+    summaries = assemble_shapes(gtdb_dir, out_dir, rule, targets=None if targets is None else csv_list(targets),
                                 classes=None if classes is None else csv_list(classes),
                                 workers=workers, chunk_size=chunk_size, progress=not quiet)
     if not quiet:

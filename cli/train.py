@@ -15,13 +15,15 @@ from cli.errors import Command
 
 @click.command(cls=Command)
 @click.option("--config", "config_path", required=True, type=click.Path(path_type=Path),
-              help="TOML config file, or the name of a packaged one: kitti_car, kitti_3class, synth_tiny.")
-@click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
+              help="TOML config file, or the name of a packaged one: kitti_car, kitti_3class, synth_tiny, waymo_vehicle.")
+@click.option("--data-root", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="KITTI-layout root the gtdb's scans are under (required for KITTI). A Waymo gtdb holds its "
+                   "scans: omit it, or pass the gtdb folder.")
 @click.option("--gtdb", "gtdb_dir", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="Directory with frames_/objects_<split>.parquet from btc-prep build-gtdb.")
 @click.option("--shapes", "shapes_dir", default=None, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="Directory with shapes_<split>.parquet from btc-prep assemble-shapes (default: own + mirrored points).")
-@click.option("--split", default="train", show_default=True)
+@click.option("--split", default="train", show_default=True, help="The split to train on (Waymo: training).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for checkpoints and log.jsonl.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/latest.pt exactly where it stopped.")

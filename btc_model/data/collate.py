@@ -25,7 +25,7 @@ class Batch:
     regions: torch.Tensor  # (B, n_r, n_phi, n_theta) bool R_OC u R_SM
     occupancy_label: torch.Tensor | None  # (B, n_r, n_phi, n_theta) float 0/1 O_S-bar; None without labels
     occupancy_weight: torch.Tensor | None  # (B, n_r, n_phi, n_theta) float w_v, 0 outside the region
-    calibs: list[Calib]
+    calibs: list[Calib | None]  # None for datasets without a camera calib (Waymo)
     points: list[torch.Tensor]  # per sample (N_i, 4) raw points, detection frame
 
     @property

@@ -1,7 +1,9 @@
-"""A torch Dataset over the Parquet tables and velodyne files: scenes, augmentation, labels, voxels.
+"""A torch Dataset over the Parquet tables and the scans (KITTI velodyne files or a Waymo gtdb's points store,
+btc_prep/scans.py): scenes, augmentation, labels, voxels.
 
 Order of the training transforms, and why:
-1. load the scan, keep field-of-view points (the camera image bounds KITTI's labels);
+1. load the scan, keep field-of-view points (the camera image bounds KITTI's labels; Waymo is labelled all
+   around, so its scenes are read 360 degrees and have no calib);
 2. GT sampling: database objects pasted where they were observed, hiding and hidden correctly;
 3. random flip about the x axis and random scaling (both keep the sensor at the origin);
 4. occupancy labels and spherical voxels computed now, in the sensor's frame before rotation, so the
@@ -21,12 +23,13 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from btc_prep.gtdb import GTDB_SCHEMA, GtdbSplit, lidar_boxes, object_mirrored, object_points, objects_fingerprint, \
-    open_split, verify_data_root
-from btc_prep.kitti import Calib, fov_mask, read_velodyne
+from btc_prep.errors import InputError
+from btc_prep.gtdb import GtdbSplit, lidar_boxes, object_mirrored, object_points, open_split
+from btc_prep.kitti import Calib, fov_mask
 from btc_prep.labels import LabelConfig, OccupancyLabels, compute_labels
-from btc_prep.parquet_io import flat_list_column, read_table
+from btc_prep.parquet_io import flat_list_column
 from btc_prep.provenance import read_shapes
+from btc_prep.scans import scan_source
 from btc_prep.spherical import Regions, SphericalGrid, SphericalVoxels, compute_regions
 from btc_prep.spherical import voxelize as spherical_voxelize
 
@@ -38,9 +41,13 @@ from .voxelize import VoxelGrid, Voxels, voxelize
 
 @dataclass(frozen=True)
 class DataSources:
-    """Where a split's files are: the KITTI-layout root, the GT database and (optionally) the shapes."""
+    """Where a split's files are: the KITTI-layout root, the GT database and (optionally) the shapes.
 
-    data_root: Path
+    data_root: the KITTI root the velodyne scans are under; a Waymo gtdb holds its scans, so None there (or
+    the gtdb folder itself, btc_prep.scans.scan_source).
+    """
+
+    data_root: Path | None
     gtdb_dir: Path
     split: str
     shapes_dir: Path | None = None
@@ -59,7 +66,7 @@ class FrameSample:
     regions: Regions  # R_OC and R_SM, computed from the points alone (valid at test time)
     occupancy: OccupancyLabels | None  # None when labels are not requested (inference)
     rotation: float  # radians; detection frame = rotate(pre-rotation frame, rotation)
-    calib: Calib
+    calib: Calib | None  # None for datasets without a camera calib (Waymo)
 
 
 def _shape_lookup(tables: list[pa.Table]) -> dict[tuple[str, int], tuple[np.ndarray, int]]:
@@ -101,19 +108,17 @@ class _ObjectTable:
         return out
 
 
-def _read_objects(sources: DataSources, split: str, gtdb: GtdbSplit | None = None) -> _ObjectTable:
+def _read_objects(sources: DataSources, gtdb: GtdbSplit) -> _ObjectTable:
     """The objects of a split with their shapes; the shapes table must come from this very objects table."""
-    path = Path(sources.gtdb_dir) / f"objects_{split}.parquet"
-    objects = gtdb.objects if gtdb else read_table(path, GTDB_SCHEMA)
-    fingerprint = gtdb.fingerprint if gtdb else objects_fingerprint(path, split)
-    shapes_path = Path(sources.shapes_dir) / f"shapes_{split}.parquet" if sources.shapes_dir else None
-    shapes = _shape_lookup([read_shapes(shapes_path, fingerprint, path)]) if shapes_path else {}
-    return _ObjectTable(objects, shapes)
+    shapes_path = Path(sources.shapes_dir) / f"shapes_{gtdb.split}.parquet" if sources.shapes_dir else None
+    shapes = _shape_lookup([read_shapes(shapes_path, gtdb.fingerprint, gtdb.objects_path)]) if shapes_path else {}
+    return _ObjectTable(gtdb.objects, shapes)
 
 
-def build_object_bank(sources: DataSources, classes: tuple[str, ...], sampler: SamplerConfig) -> ObjectBank:
+def build_object_bank(sources: DataSources, classes: tuple[str, ...], sampler: SamplerConfig,
+                      train_split: str = "train") -> ObjectBank:
     """The GT-sampling database: objects of the training split only (never the split being evaluated)."""
-    table = _read_objects(DataSources(sources.data_root, sources.gtdb_dir, "train", sources.shapes_dir), "train")
+    table = _read_objects(sources, open_split(sources.gtdb_dir, train_split))
     rows = [i for i, n in enumerate(table.names) if n in classes and table.num_points[i] >= sampler.min_points]
     shapes = [table.shape(i) for i in rows]
     return ObjectBank(
@@ -134,23 +139,31 @@ class BtcDataset(torch.utils.data.Dataset):
                  spherical_grid: SphericalGrid = SphericalGrid(), label_config: LabelConfig = LabelConfig(),
                  training: bool = False, sampler: SamplerConfig | None = SamplerConfig(),
                  global_aug: GlobalAugConfig | None = GlobalAugConfig(), with_labels: bool = True, seed: int = 0,
-                 fov_only: bool = True):
+                 fov_only: bool = True, dataset: str = "kitti"):
         self.sources = sources
         self._set_transforms(classes, grid, spherical_grid, label_config, training, sampler, global_aug, with_labels,
-                             seed, fov_only)
+                             seed, fov_only, dataset)
         gtdb = open_split(sources.gtdb_dir, sources.split)
+        if gtdb.dataset != dataset:
+            raise InputError(gtdb.frames_path, f"holds {gtdb.dataset} frames, but the config is for {dataset} "
+                                               f"(data.dataset); use a {gtdb.dataset} config")
+        self.scan_source = scan_source(gtdb, sources.data_root)
+        self.scan_records = self.scan_source.records(gtdb)
         # Checked once here, not per read: an error raised inside a DataLoader worker reaches the user as a
         # traceback, and every scan is read in the first epoch anyway.
-        verify_data_root(Path(sources.data_root), gtdb)
+        self.scan_source.verify_all(self.scan_records)
         self.frames = gtdb.frames.to_pylist()
-        self.objects = _read_objects(sources, sources.split, gtdb)
+        self.objects = _read_objects(sources, gtdb)
         self._rows = self.objects.rows_of_frame()
-        self.bank = build_object_bank(sources, self.classes, self.sampler) if self.sampler else None
+        self.bank = build_object_bank(sources, self.classes, self.sampler, gtdb.train_split) if self.sampler \
+            else None
 
     def _set_transforms(self, classes: tuple[str, ...], grid: VoxelGrid, spherical_grid: SphericalGrid,
                         label_config: LabelConfig, training: bool, sampler: SamplerConfig | None,
-                        global_aug: GlobalAugConfig | None, with_labels: bool, seed: int, fov_only: bool) -> None:
+                        global_aug: GlobalAugConfig | None, with_labels: bool, seed: int, fov_only: bool,
+                        dataset: str = "kitti") -> None:
         """What __getitem__ applies to a frame; apart from where frames come from (detect.ScanDataset)."""
+        self.dataset = dataset
         self.classes = tuple(classes)
         self.grid = grid
         self.spherical_grid = spherical_grid
@@ -172,8 +185,10 @@ class BtcDataset(torch.utils.data.Dataset):
     def frame_ids(self) -> list[str]:
         return [f["frame_id"] for f in self.frames]
 
-    def calib(self, index: int) -> Calib:
+    def calib(self, index: int) -> Calib | None:
         f = self.frames[index]
+        if "P2" not in f:
+            return None
         return Calib(np.array(f["P2"]).reshape(3, 4), np.array(f["R0_rect"]).reshape(3, 3),
                      np.array(f["Tr_velo_to_cam"]).reshape(3, 4))
 
@@ -182,7 +197,7 @@ class BtcDataset(torch.utils.data.Dataset):
         of the detector's classes."""
         f = self.frames[index]
         calib = self.calib(index)
-        points = read_velodyne(self.sources.data_root / f["velodyne_path"])
+        points = self.scan_source.read(self.scan_records[index], verify=False)
         if self.fov_only:
             points = points[fov_mask(points, calib, (f["image_width"], f["image_height"]))]
         rows = [i for i in self._rows.get(f["frame_id"], []) if self.objects.names[i] in self.classes]
