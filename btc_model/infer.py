@@ -16,6 +16,7 @@ from btc_prep.kitti import Calib, KittiLayout, Labels, read_label, write_label
 from btc_prep.occupancy_metrics import OccupancyEvaluator, OccupancyMetrics
 from btc_prep.parquet_io import with_metadata, write_table
 from btc_prep.runtime import OutputStage, atomic_path, check_output_files, check_writable_dir
+from btc_prep.waymo.frame import WAYMO_CLASSES
 
 from .boxes import Boxes, iou3d
 from .config import load_config
@@ -23,6 +24,7 @@ from .data.collate import collate
 from .data.dataset import BtcDataset, DataSources
 from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
+from .evaluation.waymo import WaymoReport, evaluate_waymo, load_waymo
 from .precision import autocast, float_outputs
 from .train import dataset_from_config, model_from_checkpoint, require_frames
 
@@ -214,3 +216,15 @@ def waymo_detections(checkpoint: str | Path, gtdb_dir: str | Path, split: str, o
         with atomic_path(out) as tmp:
             write_table(table, tmp)
     return table
+
+
+def evaluate_waymo_checkpoint(checkpoint: str | Path, gtdb_dir: str | Path, split: str,
+                              out_dir: str | Path | None = None, config_path: str | Path | None = None,
+                              device: str = "cpu", classes: tuple[str, ...] | None = None,
+                              progress: bool = False) -> tuple[WaymoReport, Path]:
+    """btc-eval --dataset waymo --checkpoint: the checkpoint over a Waymo split, its detections table written to
+    out_dir/detections_<split>.parquet (default: next to the checkpoint), then the Waymo metric of that table."""
+    out = Path(out_dir if out_dir else Path(checkpoint).parent) / f"detections_{split}.parquet"
+    waymo_detections(checkpoint, gtdb_dir, split, out=out, config_path=config_path, device=device, progress=progress)
+    inputs = load_waymo(gtdb_dir, split, out)
+    return evaluate_waymo(inputs.gt, inputs.pred, classes=classes or WAYMO_CLASSES), out

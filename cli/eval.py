@@ -30,8 +30,7 @@ def _parse_classes(value: str | None, known: tuple[str, ...]) -> tuple[str, ...]
 
 
 # Options of the KITTI evaluation that mean nothing for --dataset waymo.
-_KITTI_ONLY = ("gt_dir", "ids_file", "checkpoint", "config_path", "data_root", "shapes_dir", "out_dir", "device",
-               "loose", "pr_png")
+_KITTI_ONLY = ("gt_dir", "ids_file", "data_root", "shapes_dir", "loose", "pr_png")
 
 
 @click.command(cls=Command)
@@ -51,8 +50,8 @@ _KITTI_ONLY = ("gt_dir", "ids_file", "checkpoint", "config_path", "data_root", "
                    "split frames missing from the table's frame_ids.")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
               help="Instead of --gt/--pred: run this btc-train checkpoint over a split, write its predictions "
-                   "to --out-dir and evaluate them (with proposal recall and, for models with Omega, the "
-                   "occupancy metrics).")
+                   "to --out-dir and evaluate them (KITTI: with proposal recall and, for models with Omega, the "
+                   "occupancy metrics; waymo: on --gtdb, no --data-root).")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="With --checkpoint: a TOML config to use instead of the one saved in the checkpoint "
                    "(e.g. other NMS or score settings); the model part must match the weights.")
@@ -64,7 +63,8 @@ _KITTI_ONLY = ("gt_dir", "ids_file", "checkpoint", "config_path", "data_root", "
 @click.option("--split", default=None,
               help="With --checkpoint (default val), or the --gtdb split of --dataset waymo (default validation).")
 @click.option("--out-dir", type=click.Path(file_okay=False), default=None,
-              help="With --checkpoint: where the KITTI prediction files go (default: next to the checkpoint).")
+              help="With --checkpoint: where the KITTI prediction files, or with --dataset waymo the detections "
+                   "table detections_<split>.parquet, go (default: next to the checkpoint).")
 @click.option("--device", default="cpu", show_default=True, help="With --checkpoint.")
 @click.option("--classes", default=None,
               help=f"Comma-separated subset of {','.join(CLASSES)} (default: all), or with --dataset waymo of "
@@ -80,7 +80,7 @@ def main(ctx, dataset, gt_dir, pred_dir, ids_file, allow_missing, checkpoint, co
     Waymo detections with the official Waymo metric (--dataset waymo)."""
     if dataset == "waymo":
         _waymo(ctx, pred_dir, gtdb_dir, split or "validation", _parse_classes(classes, WAYMO_CLASSES), allow_missing,
-               out_json)
+               out_json, checkpoint, config_path, out_dir, device)
         return
     classes = _parse_classes(classes, CLASSES)
     split = split or "val"
@@ -125,20 +125,38 @@ def _param(ctx: click.Context, name: str) -> click.Parameter:
     return next(p for p in ctx.command.params if p.name == name)
 
 
-def _waymo(ctx: click.Context, pred_path, gtdb_dir, split, classes, allow_missing, out_json) -> None:
+def _waymo(ctx: click.Context, pred_path, gtdb_dir, split, classes, allow_missing, out_json, checkpoint, config_path,
+           out_dir, device) -> None:
     given = [_param(ctx, name).opts[0] for name in _KITTI_ONLY
              if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
     if given:
         raise click.UsageError(f"{', '.join(given)}: not an option of --dataset waymo")
-    if not (gtdb_dir and pred_path):
-        raise click.UsageError("--dataset waymo needs --gtdb and --pred")
-    check_output_files([out_json], inputs=[gtdb_dir, pred_path])
-    inputs = load_waymo(gtdb_dir, split, pred_path, allow_missing=allow_missing)
-    if inputs.missing_predictions:
-        click.echo(f"warning: {pred_path}: no entry in frame_ids for {len(inputs.missing_predictions)} of "
-                   f"{len(inputs.gt)} frames: {list_ids(inputs.missing_predictions)} (evaluated as frames without "
-                   "detections)", err=True)
-    report = evaluate_waymo(inputs.gt, inputs.pred, classes=classes, missing_predictions=inputs.missing_predictions)
+    if checkpoint:
+        if pred_path or allow_missing:
+            raise click.UsageError("use either --checkpoint or --pred (with --allow-missing)")
+        if not gtdb_dir:
+            raise click.UsageError("--dataset waymo --checkpoint needs --gtdb")
+        check_output_files([out_json], inputs=[gtdb_dir, checkpoint])
+        # torch is imported only here: file-based evaluation stays numpy-only.
+        from btc_model.infer import evaluate_waymo_checkpoint
+
+        report, written = evaluate_waymo_checkpoint(checkpoint, gtdb_dir, split, out_dir=out_dir,
+                                                    config_path=config_path, device=device, classes=classes,
+                                                    progress=True)
+        click.echo(f"detections: {written}", err=True)
+    else:
+        if config_path or out_dir or ctx.get_parameter_source("device") == click.core.ParameterSource.COMMANDLINE:
+            raise click.UsageError("--config, --out-dir and --device go with --checkpoint")
+        if not (gtdb_dir and pred_path):
+            raise click.UsageError("--dataset waymo needs --gtdb and --pred (or --checkpoint)")
+        check_output_files([out_json], inputs=[gtdb_dir, pred_path])
+        inputs = load_waymo(gtdb_dir, split, pred_path, allow_missing=allow_missing)
+        if inputs.missing_predictions:
+            click.echo(f"warning: {pred_path}: no entry in frame_ids for {len(inputs.missing_predictions)} of "
+                       f"{len(inputs.gt)} frames: {list_ids(inputs.missing_predictions)} (evaluated as frames "
+                       "without detections)", err=True)
+        report = evaluate_waymo(inputs.gt, inputs.pred, classes=classes,
+                                missing_predictions=inputs.missing_predictions)
     click.echo(report.format(), nl=False)
     if out_json:
         report.write_json(out_json)

@@ -462,6 +462,10 @@ def test_cli_waymo_bad_inputs(waymo_files):
     assert res.exit_code == 2 and "Car: choose from Vehicle, Pedestrian, Cyclist" in res.output
     res = _run(["--pred", str(pred)])
     assert res.exit_code == 2 and "needs --gtdb and --pred" in res.output
+    res = _run([*base, "--pred", str(pred), "--config", "kitti_car"])
+    assert res.exit_code == 2 and "--config, --out-dir and --device go with --checkpoint" in res.output
+    res = _run([*base, "--pred", str(pred), "--checkpoint", str(pred)])
+    assert res.exit_code == 2 and "either --checkpoint or --pred" in res.output
     res = _run([*base, "--pred", str(pred), "--out-json", str(pred)])
     assert res.exit_code == 1 and pred.stat().st_size > 0
 

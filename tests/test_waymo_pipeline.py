@@ -4,6 +4,7 @@ inference and the Waymo metric."""
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 from pathlib import Path
@@ -164,6 +165,7 @@ def test_pipeline_end_to_end(v2_root, tmp_path, torch_one_thread):
     from btc_model.train import train
     from btc_prep.labels import bake_labels, read_labels
     from btc_prep.spherical import SphericalGrid
+    from cli.eval import main as eval_main
     from cli.prep import main as prep
 
     gtdb, shapes, labels = tmp_path / "gtdb", tmp_path / "shapes", tmp_path / "labels"
@@ -203,6 +205,15 @@ def test_pipeline_end_to_end(v2_root, tmp_path, torch_one_thread):
     report = evaluate_waymo(inputs.gt, inputs.pred, classes=("Vehicle",))
     values = [(c.ap, c.aph) for (cls, _, level), c in report.curves.items() if cls == "Vehicle" and level in (1, 2)]
     assert values and all(0.0 <= ap <= 1.0 and 0.0 <= aph <= ap + 1e-9 for ap, aph in values)
+
+    # btc-eval --dataset waymo --checkpoint: the same table and the same numbers in one command
+    result = runner.invoke(eval_main, ["--dataset", "waymo", "--checkpoint", str(run.checkpoint), "--gtdb", str(gtdb),
+                                       "--classes", "Vehicle", "--out-dir", str(tmp_path / "eval"),
+                                       "--out-json", str(tmp_path / "eval.json")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "eval" / "detections_validation.parquet").read_bytes() == out.read_bytes()
+    assert json.loads((tmp_path / "eval.json").read_text()) == report.to_json_dict()
+    assert report.format() in result.output
 
 
 def test_copied_gtdb_keeps_its_scans(v2_root, tmp_path):
