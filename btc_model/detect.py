@@ -163,18 +163,20 @@ def detect_frames(model: BtcDet, frames: Sequence[ScanFrame], device: str = "cpu
     config = model.config
     classes = tuple(config.data.classes)
     dataset = ScanDataset(frames, config)
-    for start in tqdm(range(0, len(dataset), batch_size), desc="detect", unit="batch", disable=not progress):
-        samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
-        with autocast(config.precision, device):
-            output = float_outputs(model(collate(samples).to(device)))
-        for k, (sample, det) in enumerate(zip(samples, model.detect(output))):
-            frame = dataset.scans[start + k]
-            occupancy = None if output.occupancy_cartesian is None else \
-                _occupancy_bev(output.occupancy_cartesian, k, config.data.point_cloud_range)
-            yield FrameDetections(
-                frame, sample.points, det.boxes.detach().cpu().double().numpy(),
-                [classes[int(c) - 1] for c in det.labels.cpu()], det.scores.detach().cpu().double().numpy(),
-                detections_to_labels(det, classes, frame.calib, frame.image_size), occupancy)
+    # a with-block: an error inside the loop must end the bar's line before the CLI prints its one line
+    with tqdm(range(0, len(dataset), batch_size), desc="detect", unit="batch", disable=not progress) as bar:
+        for start in bar:
+            samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
+            with autocast(config.precision, device):
+                output = float_outputs(model(collate(samples).to(device)))
+            for k, (sample, det) in enumerate(zip(samples, model.detect(output))):
+                frame = dataset.scans[start + k]
+                occupancy = None if output.occupancy_cartesian is None else \
+                    _occupancy_bev(output.occupancy_cartesian, k, config.data.point_cloud_range)
+                yield FrameDetections(
+                    frame, sample.points, det.boxes.detach().cpu().double().numpy(),
+                    [classes[int(c) - 1] for c in det.labels.cpu()], det.scores.detach().cpu().double().numpy(),
+                    detections_to_labels(det, classes, frame.calib, frame.image_size), occupancy)
 
 
 _BOX_FIELDS = ("x", "y", "z", "l", "w", "h", "yaw")

@@ -87,32 +87,34 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
     predictions, found, ids, num_gt = [], [], [], 0
     hits = {kind: {t: 0 for t in RECALL_THRESHOLDS} for kind in ("detections", "proposals")}
     indices = list(range(len(dataset)))
-    for start in tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress):
-        samples = [dataset[i] for i in indices[start:start + batch_size]]
-        batch = collate(samples).to(device)
-        with autocast(model.config.precision, device):
-            output = float_outputs(model(batch))
-        detections = model.detect(output)
-        for k, (sample, det) in enumerate(zip(samples, detections)):
-            index = indices[start + k]
-            found.append(FrameBoxes(det.boxes.detach().cpu().double().numpy(),
-                                    [classes[int(c) - 1] for c in det.labels.cpu()],
-                                    det.scores.detach().cpu().double().numpy()))
-            ids.append(sample.frame_id)
-            if sample.calib is not None:
-                labels = detections_to_labels(det, classes, sample.calib, _image_size(dataset, index))
-                predictions.append(labels)
-                if out_dir is not None:
-                    write_label(Path(out_dir) / f"{sample.frame_id}.txt", labels)
-            gt = batch.gt_boxes[k]
-            num_gt += len(gt)
-            for kind, boxes in (("detections", det), ("proposals", output.proposals[k])):
-                if len(gt) and len(boxes):
-                    best = iou3d(gt.double(), boxes.boxes.double()).max(dim=1).values
-                    for t in RECALL_THRESHOLDS:
-                        hits[kind][t] += int((best >= t).sum())
-        if evaluator is not None:
-            _add_occupancy(evaluator, output, batch, samples)
+    # a with-block: an error inside the loop must end the bar's line before the CLI prints its one line
+    with tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress) as bar:
+        for start in bar:
+            samples = [dataset[i] for i in indices[start:start + batch_size]]
+            batch = collate(samples).to(device)
+            with autocast(model.config.precision, device):
+                output = float_outputs(model(batch))
+            detections = model.detect(output)
+            for k, (sample, det) in enumerate(zip(samples, detections)):
+                index = indices[start + k]
+                found.append(FrameBoxes(det.boxes.detach().cpu().double().numpy(),
+                                        [classes[int(c) - 1] for c in det.labels.cpu()],
+                                        det.scores.detach().cpu().double().numpy()))
+                ids.append(sample.frame_id)
+                if sample.calib is not None:
+                    labels = detections_to_labels(det, classes, sample.calib, _image_size(dataset, index))
+                    predictions.append(labels)
+                    if out_dir is not None:
+                        write_label(Path(out_dir) / f"{sample.frame_id}.txt", labels)
+                gt = batch.gt_boxes[k]
+                num_gt += len(gt)
+                for kind, boxes in (("detections", det), ("proposals", output.proposals[k])):
+                    if len(gt) and len(boxes):
+                        best = iou3d(gt.double(), boxes.boxes.double()).max(dim=1).values
+                        for t in RECALL_THRESHOLDS:
+                            hits[kind][t] += int((best >= t).sum())
+            if evaluator is not None:
+                _add_occupancy(evaluator, output, batch, samples)
     recall = {kind: {t: h / num_gt if num_gt else float("nan") for t, h in counts.items()}
               for kind, counts in hits.items()}
     return InferenceResult(ids, predictions, found, recall["detections"], recall["proposals"], num_gt,

@@ -315,34 +315,34 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
         sampler.set_epoch(epoch, skip * per_rank_batch)
         dataset.set_epoch(epoch)
         model.train()
-        bar = tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{config.optim.epochs}",
-                   disable=not progress or rank != 0, unit="it")
-        for batch in loader:
-            t0 = time.perf_counter()
-            batch = batch.to(device)
-            with autocast(config.precision, device):
-                output = net(batch)
-                losses = model.loss(output, batch)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(losses["total"]).backward()
-            scaler.unscale_(optimizer)  # clip the true gradients, not the loss-scaled ones
-            for group in optimizer.param_groups:
-                torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip)
-            scaler.step(optimizer)
-            scaler.update()
-            scheduler.step()
-            state.step += 1
-            last = {k: float(v.detach()) for k, v in losses.items()}
-            if rank == 0:
-                record = {"epoch": epoch, "step": state.step, "seconds": round(time.perf_counter() - t0, 4),
-                          "lr": [g["lr"] for g in optimizer.param_groups], **last}
-                with open(log_path, "a") as fh:
-                    fh.write(json.dumps(record) + "\n")
-            bar.set_postfix(loss=f"{last['total']:.3f}")
-            bar.update()
-            if max_steps is not None and state.step >= max_steps:
-                break
-        bar.close()
+        # a with-block: an error inside the loop must end the bar's line before the CLI prints its one line
+        with tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{config.optim.epochs}",
+                  disable=not progress or rank != 0, unit="it") as bar:
+            for batch in loader:
+                t0 = time.perf_counter()
+                batch = batch.to(device)
+                with autocast(config.precision, device):
+                    output = net(batch)
+                    losses = model.loss(output, batch)
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(losses["total"]).backward()
+                scaler.unscale_(optimizer)  # clip the true gradients, not the loss-scaled ones
+                for group in optimizer.param_groups:
+                    torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip)
+                scaler.step(optimizer)
+                scaler.update()
+                scheduler.step()
+                state.step += 1
+                last = {k: float(v.detach()) for k, v in losses.items()}
+                if rank == 0:
+                    record = {"epoch": epoch, "step": state.step, "seconds": round(time.perf_counter() - t0, 4),
+                              "lr": [g["lr"] for g in optimizer.param_groups], **last}
+                    with open(log_path, "a") as fh:
+                        fh.write(json.dumps(record) + "\n")
+                bar.set_postfix(loss=f"{last['total']:.3f}")
+                bar.update()
+                if max_steps is not None and state.step >= max_steps:
+                    break
         skip = 0
         finished_epoch = state.step >= (epoch + 1) * steps_per_epoch
         if finished_epoch:

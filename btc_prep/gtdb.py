@@ -25,6 +25,7 @@ from .kitti import OBJECT_CLASSES, Calib, KittiLayout, Labels, difficulty, fov_m
 from .parquet_io import list_column, read_table, row_list, table_metadata, with_metadata, write_table
 from .provenance import file_sha256, table_fingerprint
 from .runtime import OutputStage, map_frames
+from .waymo.v2 import is_v2_root
 
 GTDB_SCHEMA = "btcdet.gtdb/1"
 
@@ -188,6 +189,9 @@ def _worker(args: tuple[KittiLayout, str, GtdbConfig]) -> _FrameResult:
 
 def _check_frames(layout: KittiLayout, split: str) -> list[str]:
     image_set = layout.image_set(split)
+    if not image_set.is_file() and is_v2_root(layout.root):
+        raise InputError(image_set, "not found: the data root is a Waymo v2 root (SPLIT/lidar/*.parquet); build "
+                                    "it with --dataset waymo")
     ids = read_image_set(image_set)
     if not ids:
         raise InputError(image_set, "lists no frames: an empty split would give empty tables")

@@ -147,6 +147,8 @@ class PointsStore(ScanSource):
         self.check(records)
 
     def read(self, record: ScanRecord, verify: bool = True) -> np.ndarray:
+        """The frame's hash is checked whatever `verify` says: verify_all reads the footers only, so a consumer
+        that verified at its start and then reads unverified (the training dataset) is still checked here."""
         path, row = self.file(record), record.row
         try:
             table = pq.ParquetFile(path, page_checksum_verification=True).read_row_group(row)
@@ -156,7 +158,7 @@ class PointsStore(ScanSource):
             raise InputError(path, f"row group {row} is not frame {record.frame_id}; rebuild the gtdb")
         # a copy: arrow buffers are read-only, and augmentations move points in place
         points = np.array(table.column("points")[0].values, dtype=np.float32).reshape(-1, 4)
-        if verify and points_digest(points) != (record.scan_bytes, record.scan_sha256):
+        if points_digest(points) != (record.scan_bytes, record.scan_sha256):
             raise InputError(path, f"frame {record.frame_id} differs in content from what {self.frames_path} "
                                    "recorded; rebuild the gtdb")
         return points

@@ -2,20 +2,24 @@
 exits 1 with one line `error: PATH[:LINE]: reason` naming the file, prints no traceback and leaves its
 output directory as it was (or absent) and its inputs untouched.
 
-Each case builds its inputs from the real KITTI sample (a private copy where it damages them) and returns
-the command to run, the path (and line) the error must name, and the directories that must not change.
+Each case builds its inputs from the real KITTI sample, or (WAYMO_CASES) from a small synthetic Waymo v2 root
+and the stages' outputs made of it (a private copy where it damages them), and returns the command to run, the
+path (and line) the error must name, and the directories that must not change.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
@@ -23,9 +27,11 @@ from btc_model.config import load_config
 from btc_model.detector import BtcDet
 from btc_model.train import TrainState, build_optimizer, save_checkpoint
 from btc_prep.gtdb import GtdbConfig, build_gtdb
-from btc_prep.parquet_io import read_table, with_metadata, write_table_atomic
+from btc_prep.parquet_io import list_column, read_table, table_writer, with_metadata, write_table, write_table_atomic
 from btc_prep.runtime import OutputStage
 from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
+from btc_prep.waymo import v2 as waymo_v2
+from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 from cli.demo import main as demo_cli
 from cli.eval import main as eval_cli
 from cli.prep import main as prep_cli
@@ -73,6 +79,7 @@ class Case:
     watch: list[Path] = field(default_factory=list)  # must be byte-identical afterwards (or stay absent)
     code: int = 1
     hold_lock: Path | None = None  # a directory another writer holds
+    says: str | None = None  # a part of the reason the error line must give
 
 
 CASES: dict[str, Callable[[Env, Path], Case]] = {}
@@ -684,6 +691,369 @@ def demo_out_under_a_file(env, tmp):
     return Case(demo_cli, ["--out", str(blocker / "demo"), "--frames", "4"], blocker / "demo" / "data", None, [tmp])
 
 
+# ------------------------------------------------------------------------------------------------ Waymo
+# A synthetic v2 root (2 training segments, 1 validation segment, 2 frames each) and what every stage made of
+# it, built once; cases copy what they damage, and every output folder holds an earlier run's output.
+@dataclass
+class WaymoEnv:
+    v2: Path
+    gtdb: Path  # training and validation
+    sharded: Path  # training as shards 1/2 and 2/2
+    other: Path  # shard 2/2 of training built with --first-return-only: other settings
+    shapes: Path
+    labels: Path  # labels_validation.parquet: an earlier bake-labels output
+    run: Path  # a training run (latest.pt, empty log.jsonl) of `config`
+    config: Path  # a tiny Waymo training config
+
+
+WAYMO_CASES: dict[str, Callable[[WaymoEnv, Path], Case]] = {}
+
+
+def waymo_case(fn: Callable[[WaymoEnv, Path], Case]) -> Callable[[WaymoEnv, Path], Case]:
+    WAYMO_CASES[fn.__name__] = fn
+    return fn
+
+
+def _waymo_config(path: Path) -> Path:
+    """synth_tiny with Waymo's dataset, class, grid and anchor: a cheap model over a Waymo gtdb."""
+    text = TINY.read_text().replace('classes = ["Car"]', 'dataset = "waymo"\nclasses = ["Vehicle"]\nfov_only = false')
+    text = text.replace('[["Car", 4]]', '[["Vehicle", 2]]').replace('grid = "kitti_coarse"', 'grid = "waymo"')
+    text = re.sub(r"(?m)^point_cloud_range = .*$", "point_cloud_range = [-25.6, -25.6, -4.2, 25.6, 25.6, 1.8]", text)
+    text = re.sub(r"(?m)^voxel_size = .*$", "voxel_size = [0.16, 0.16, 0.15]", text)
+    text += ('\n[[model.rpn.anchors]]\nname = "Vehicle"\nsize = [4.7, 2.1, 1.7]\nbottom_height = -2.2\n'
+             'matched_threshold = 0.55\nunmatched_threshold = 0.4\n')
+    path.write_text(text)
+    return path
+
+
+def _prep_ok(args: list[str]) -> None:
+    result = CliRunner().invoke(prep_cli, args)
+    assert result.exit_code == 0, result.output
+
+
+def _waymo_gtdb_args(v2: Path, out: Path, split: str = "training", *extra: str) -> list[str]:
+    return ["build-gtdb", "--dataset", "waymo", "--data-root", str(v2), "--split", split, "--out", str(out), *extra]
+
+
+@pytest.fixture(scope="module")
+def wenv(tmp_path_factory) -> WaymoEnv:
+    root = tmp_path_factory.mktemp("waymo_catalogue")
+    v2 = root / "v2"
+    write_waymo_root(v2, WaymoSynthConfig(seed=11, training_segments=2, validation_segments=1, frames=2))
+    gtdb, sharded, other = root / "gtdb", root / "sharded", root / "other"
+    for split in ("training", "validation"):
+        _prep_ok(_waymo_gtdb_args(v2, gtdb, split))
+    for k in (1, 2):
+        _prep_ok(_waymo_gtdb_args(v2, sharded, "training", "--shard", f"{k}/2"))
+    _prep_ok(_waymo_gtdb_args(v2, other, "training", "--shard", "2/2", "--first-return-only"))
+    _prep_ok(["assemble-shapes", "--gtdb", str(gtdb), "--out", str(root / "shapes"), "--topk", "20", "--quiet"])
+    _prep_ok(["bake-labels", "--gtdb", str(gtdb), "--shapes", str(root / "shapes"), "--split", "validation",
+              "--out", str(root / "labels"), "--grid", "waymo", "--quiet"])
+    config_path = _waymo_config(root / "waymo_tiny.toml")
+    config = load_config(config_path)
+    model = BtcDet(config)
+    optimizer, scheduler = build_optimizer(model, config, 1)
+    save_checkpoint(root / "run" / "latest.pt", model, optimizer, scheduler, TrainState(), config)
+    (root / "run" / "log.jsonl").write_text("")
+    return WaymoEnv(v2, gtdb, sharded, other, root / "shapes", root / "labels", root / "run", config_path)
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+# build-gtdb --dataset waymo
+def _segment_file(v2: Path, component: str) -> Path:
+    """The first training segment's file of a component."""
+    return min((v2 / "training" / component).glob("*.parquet"))
+
+
+def _waymo_build_case(env: WaymoEnv, tmp: Path, damage: Callable[[Path], Path], says: str) -> Case:
+    """build-gtdb of a copy of the v2 root that damage(root) breaks (returning the path the error must name),
+    into a copy of the gtdb: the earlier tables and stores of both splits must survive."""
+    v2 = _copy(env.v2, tmp / "v2")
+    names = damage(v2)
+    out = _copy(env.gtdb, tmp / "gtdb")
+    return Case(prep_cli, _waymo_gtdb_args(v2, out), names, None, [out, v2], says=says)
+
+
+def _edit_top_image(path: Path, edit: Callable[[pa.Table, str, int], pa.Array], column: str) -> Path:
+    """Replace `column` of a lidar component file by edit(table, column, row of frame 0's TOP image)."""
+    table = pq.read_table(path)
+    row = int(np.flatnonzero(table.column(waymo_v2.LASER).to_numpy() == 1)[0])
+    index = table.schema.get_field_index(column)
+    pq.write_table(table.set_column(index, table.schema.field(index), edit(table, column, row)), path)
+    return path
+
+
+def _drop_last_value(table: pa.Table, column: str, row: int) -> pa.Array:
+    col = table.column(column).combine_chunks()
+    offsets = col.offsets.to_numpy().copy()
+    values = np.delete(col.values.to_numpy(), offsets[row + 1] - 1)
+    offsets[row + 1:] -= 1
+    return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), pa.array(values, pa.float32()))
+
+
+def _halve_rows(table: pa.Table, column: str, row: int) -> pa.Array:
+    """[64, 2650, 4] -> [32, 5300, 4]: the same number of values, but not one row per beam."""
+    shapes = table.column(column).combine_chunks().values.to_numpy().copy().reshape(-1, 3)
+    shapes[row, :2] = shapes[row, 0] // 2, shapes[row, 1] * 2
+    return pa.FixedSizeListArray.from_arrays(pa.array(shapes.ravel(), pa.int32()), 3)
+
+
+@waymo_case
+def waymo_missing_component_folder(env, tmp):
+    def damage(v2):
+        shutil.rmtree(v2 / "training" / "lidar_pose")
+        return v2 / "training" / "lidar_pose"
+    return _waymo_build_case(env, tmp, damage, "missing component folder")
+
+
+@waymo_case
+def waymo_segment_missing_from_one_component(env, tmp):
+    def damage(v2):
+        path = _segment_file(v2, "lidar_box")
+        path.unlink()
+        return path
+    return _waymo_build_case(env, tmp, damage, "has no lidar_box file")
+
+
+@waymo_case
+def waymo_range_image_values_differ_from_shape(env, tmp):
+    def damage(v2):
+        return _edit_top_image(_segment_file(v2, "lidar"), _drop_last_value, waymo_v2.RANGE_IMAGE[1][0])
+    return _waymo_build_case(env, tmp, damage, "has 678399 values, but its shape [64, 2650, 4] needs 678400")
+
+
+@waymo_case
+def waymo_range_image_rows_differ_from_beams(env, tmp):
+    def damage(v2):
+        return _edit_top_image(_segment_file(v2, "lidar"), _halve_rows, waymo_v2.RANGE_IMAGE[1][1])
+    return _waymo_build_case(env, tmp, damage, "has 32 rows, but laser 1 has 64 beam inclinations")
+
+
+@waymo_case
+def waymo_truncated_component_file(env, tmp):
+    def damage(v2):
+        path = _segment_file(v2, "lidar")
+        _damage_parquet(path, lambda d: d[: len(d) // 2])
+        return path
+    return _waymo_build_case(env, tmp, damage, "not a readable Parquet file")
+
+
+@waymo_case
+def waymo_missing_column(env, tmp):
+    def damage(v2):
+        path = _segment_file(v2, "lidar_box")
+        pq.write_table(pq.read_table(path).drop_columns([waymo_v2.BOX_HEADING]), path)
+        return path
+    return _waymo_build_case(env, tmp, damage, f"missing column '{waymo_v2.BOX_HEADING}'")
+
+
+@waymo_case
+def waymo_root_given_to_kitti_build(env, tmp):
+    out = _copy(env.gtdb, tmp / "gtdb")
+    return Case(prep_cli, ["build-gtdb", "--data-root", str(env.v2), "--out", str(out)],
+                env.v2 / "ImageSets" / "train.txt", None, [out, env.v2], says="build it with --dataset waymo")
+
+
+@waymo_case
+def kitti_root_given_to_waymo_build(env, tmp):
+    kitti = tmp / "kitti"
+    for sub in ("ImageSets", "training/velodyne", "training/label_2", "training/calib"):
+        (kitti / sub).mkdir(parents=True)
+    (kitti / "ImageSets" / "train.txt").write_text("000000\n")
+    out = _copy(env.gtdb, tmp / "gtdb")
+    return Case(prep_cli, _waymo_gtdb_args(kitti, out), kitti / "training" / "lidar", None, [out, kitti],
+                says="as a KITTI root: build it without --dataset waymo")
+
+
+# sharded splits
+def _bake_waymo(gtdb: Path, out: Path, *extra: str, split: str = "training") -> list[str]:
+    return ["bake-labels", "--gtdb", str(gtdb), "--split", split, "--out", str(out), "--grid", "waymo", "--quiet",
+            *extra]
+
+
+def _shard(gtdb: Path, table: str, k: int, n: int = 2) -> Path:
+    return gtdb / f"{table}_training.shard-{k}-of-{n}.parquet"
+
+
+@waymo_case
+def waymo_shard_missing(env, tmp):
+    gtdb = _copy(env.sharded, tmp / "gtdb")
+    _shard(gtdb, "frames", 2).unlink()
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), _shard(gtdb, "frames", 2), None, [out, gtdb],
+                says="missing: shard 2 of 2 of split 'training' (run build-gtdb --shard 2/2)")
+
+
+@waymo_case
+def waymo_shard_missing_at_assemble_shapes(env, tmp):
+    gtdb = _copy(env.sharded, tmp / "gtdb")
+    _shard(gtdb, "objects", 1).unlink()
+    out = _copy(env.shapes, tmp / "shapes")
+    return Case(prep_cli, ["assemble-shapes", "--gtdb", str(gtdb), "--out", str(out), "--topk", "20", "--quiet"],
+                _shard(gtdb, "objects", 1), None, [out, gtdb], says="missing: shard 1 of 2")
+
+
+@waymo_case
+def waymo_shard_from_other_settings(env, tmp):
+    gtdb = _copy(env.sharded, tmp / "gtdb")
+    for table in ("frames", "objects"):
+        shutil.copy(_shard(env.other, table, 2), _shard(gtdb, table, 2))
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), _shard(gtdb, "frames", 2), None, [out, gtdb],
+                says="was built with other settings than")
+
+
+@waymo_case
+def waymo_shards_of_two_counts(env, tmp):
+    gtdb = _copy(env.sharded, tmp / "gtdb")
+    for table in ("frames", "objects"):
+        shutil.copy(_shard(gtdb, table, 1), _shard(gtdb, table, 1, 3))
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), _shard(gtdb, "frames", 1, 3), None, [out, gtdb],
+                says="with different counts (2, 3)")
+
+
+# the points store
+def _store(gtdb: Path, folder: str = "scans_training") -> Path:
+    return min((gtdb / folder).glob("*.parquet"))
+
+
+def _flip_store(gtdb: Path) -> Path:
+    path = _store(gtdb)
+    _damage_parquet(path, _flip_data_page)
+    return path
+
+
+def _truncate_store(gtdb: Path) -> Path:
+    path = _store(gtdb)
+    _damage_parquet(path, lambda d: d[:-100])
+    return path
+
+
+def _rewrite_store(gtdb: Path) -> Path:
+    """Frame 0's points moved, written with valid page checksums and the old footer (frame ids and hashes):
+    only the hash of the frame read can tell."""
+    path = _store(gtdb)
+    store = pq.ParquetFile(path)
+    schema = store.schema_arrow
+    groups = [store.read_row_group(i) for i in range(store.num_row_groups)]
+    points = groups[0].column("points")[0].values.to_numpy().reshape(-1, 4).copy()
+    points[0, 0] += 0.25
+    groups[0] = pa.Table.from_arrays([groups[0].column("frame_id"), list_column([points])], schema=schema)
+    with table_writer(path, schema) as writer:
+        for group in groups:
+            writer.write_table(group.replace_schema_metadata(schema.metadata))
+    return path
+
+
+@waymo_case
+def waymo_v2_root_as_data_root_at_bake_labels(env, tmp):
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(env.gtdb, out, "--data-root", str(env.v2)), env.v2, None, [out],
+                says="a Waymo gtdb reads its scans from its own folder")
+
+
+@waymo_case
+def waymo_store_bit_flip_at_bake_labels(env, tmp):
+    gtdb = _copy(env.gtdb, tmp / "gtdb")
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), _flip_store(gtdb), None, [out, gtdb],
+                says="CRC checksum verification failed")
+
+
+@waymo_case
+def waymo_store_truncated_at_bake_labels(env, tmp):
+    gtdb = _copy(env.gtdb, tmp / "gtdb")
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), _truncate_store(gtdb), None, [out, gtdb],
+                says="not a readable Parquet file")
+
+
+@waymo_case
+def waymo_store_rewritten_at_bake_labels(env, tmp):
+    gtdb = _copy(env.gtdb, tmp / "gtdb")
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), _rewrite_store(gtdb), None, [out, gtdb],
+                says="differs in content from what")
+
+
+@waymo_case
+def waymo_store_of_other_build_at_bake_labels(env, tmp):
+    gtdb = _copy(env.sharded, tmp / "gtdb")
+    path = _store(gtdb, "scans_training.shard-2-of-2")
+    shutil.copy(_store(env.other, "scans_training.shard-2-of-2"), path)
+    out = _copy(env.labels, tmp / "labels")
+    return Case(prep_cli, _bake_waymo(gtdb, out), path, None, [out, gtdb],
+                says="(a points store of another build-gtdb run)")
+
+
+# btc-train: --resume of an earlier run, which must survive
+def _train_waymo(env: WaymoEnv, gtdb: Path, out: Path, *extra: str, config: Path | None = None) -> list[str]:
+    return ["--config", str(config or env.config), "--gtdb", str(gtdb), "--split", "training", "--out", str(out),
+            "--resume", "--max-steps", "1", *extra]
+
+
+# A store damaged inside a frame shows when the first step reads it (the start checks footers only), while the
+# epoch's progress bar is open: the error must still be a line of its own.
+
+
+@waymo_case
+def waymo_v2_root_as_data_root_at_train(env, tmp):
+    run = _copy(env.run, tmp / "run")
+    return Case(train_cli, _train_waymo(env, env.gtdb, run, "--data-root", str(env.v2)), env.v2, None, [run],
+                says="a Waymo gtdb reads its scans from its own folder")
+
+
+@waymo_case
+def waymo_store_bit_flip_at_train(env, tmp):
+    gtdb = _copy(env.gtdb, tmp / "gtdb")
+    run = _copy(env.run, tmp / "run")
+    return Case(train_cli, _train_waymo(env, gtdb, run), _flip_store(gtdb), None, [run, gtdb],
+                says="CRC checksum verification failed")
+
+
+@waymo_case
+def waymo_store_rewritten_at_train(env, tmp):
+    gtdb = _copy(env.gtdb, tmp / "gtdb")
+    run = _copy(env.run, tmp / "run")
+    return Case(train_cli, _train_waymo(env, gtdb, run), _rewrite_store(gtdb), None, [run, gtdb],
+                says="differs in content from what")
+
+
+@waymo_case
+def waymo_store_truncated_at_train(env, tmp):
+    gtdb = _copy(env.gtdb, tmp / "gtdb")
+    run = _copy(env.run, tmp / "run")
+    return Case(train_cli, _train_waymo(env, gtdb, run), _truncate_store(gtdb), None, [run, gtdb],
+                says="not a readable Parquet file")
+
+
+@waymo_case
+def waymo_kitti_config_at_train(env, tmp):
+    run = _copy(env.run, tmp / "run")
+    return Case(train_cli, _train_waymo(env, env.gtdb, run, config=TINY), env.gtdb / "frames_training.parquet", None,
+                [run], says="holds waymo frames, but the config is for kitti")
+
+
+# btc-eval --dataset waymo
+@waymo_case
+def waymo_eval_prediction_outside_split(env, tmp):
+    ids = read_table(env.gtdb / "frames_validation.parquet").column("frame_id").to_pylist()
+    stranger = read_table(env.gtdb / "frames_training.parquet").column("frame_id")[0].as_py()
+    pred = tmp / "detections.parquet"
+    box = dict(zip(("x", "y", "z", "l", "w", "h", "yaw"), ([v] for v in (10.0, 0.0, 1.0, 4.5, 2.0, 1.6, 0.0))))
+    table = pa.table({"frame_id": [stranger], "class": ["Vehicle"], "score": [0.9], **box})
+    write_table(with_metadata(table, {"schema": "btcdet.detections/1", "frame_ids": [*ids, stranger]}), pred)
+    report = tmp / "report.json"
+    report.write_text('{"frames": 2}\n')  # an earlier evaluation's report
+    args = ["--dataset", "waymo", "--gtdb", str(env.gtdb), "--pred", str(pred), "--out-json", str(report)]
+    return Case(eval_cli, args, pred, None, [report, pred], says=f"frame {stranger} is not in split 'validation'")
+
+
 # ------------------------------------------------------------------------------------------------ runner
 def _snapshot(path: Path) -> dict | None:
     if not path.exists():
@@ -695,13 +1065,10 @@ def _snapshot(path: Path) -> dict | None:
 
 
 def test_catalogue_is_large_enough():
-    assert len(CASES) >= 45
+    assert len(CASES) >= 45 and len(WAYMO_CASES) >= 20
 
 
-@pytest.mark.usefixtures("torch_one_thread")
-@pytest.mark.parametrize("name", sorted(CASES))
-def test_bad_input(name, env, tmp_path):
-    c = CASES[name](env, tmp_path)
+def _check(c: Case) -> None:
     before = {w: _snapshot(w) for w in c.watch}
     holder = OutputStage(c.hold_lock) if c.hold_lock else None
     if holder:
@@ -718,8 +1085,21 @@ def test_bad_input(name, env, tmp_path):
     last = result.stderr.strip().splitlines()[-1]
     where = f"{c.names}:{c.line}:" if c.line is not None else f"{c.names}"
     assert last.startswith("error: ") and where in last, last
+    assert c.says is None or c.says in last, last
     for w in c.watch:
         assert _snapshot(w) == before[w], f"{w} changed"
+
+
+@pytest.mark.usefixtures("torch_one_thread")
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_bad_input(name, env, tmp_path):
+    _check(CASES[name](env, tmp_path))
+
+
+@pytest.mark.usefixtures("torch_one_thread")
+@pytest.mark.parametrize("name", sorted(WAYMO_CASES))
+def test_waymo_bad_input(name, wenv, tmp_path):
+    _check(WAYMO_CASES[name](wenv, tmp_path))
 
 
 def test_debug_flag_shows_the_traceback(env, tmp_path):

@@ -15,8 +15,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from btc_prep.gtdb import build_gtdb
+from btc_prep.gtdb import Shard, build_gtdb
 from btc_prep.runtime import LOCK_NAME
+from btc_prep.waymo.gtdb import build_waymo_gtdb
+from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 from cli.prep import main as prep_cli
 
 REPO = Path(__file__).resolve().parents[1]
@@ -140,3 +142,33 @@ def test_sigkill_during_build_then_rerun_gives_the_same_bytes(kitti_root, tmp_pa
     for name in ("frames_train.parquet", "objects_train.parquet"):
         assert (killed / name).read_bytes() == (whole / name).read_bytes()
     assert sorted(p.name for p in killed.iterdir()) == ["frames_train.parquet", "objects_train.parquet"]
+
+
+def test_sigkill_during_a_waymo_shard_then_rerun_gives_the_same_bytes(tmp_path):
+    """kill -9 while shard 1/2 of a Waymo build has written part of its points stores (its tables not yet),
+    beside a finished shard 2/2: shard 2's files are untouched, and a rerun of shard 1 alone leaves the folder
+    byte-identical to an uninterrupted sharded build, with nothing of the killed run left."""
+    v2 = tmp_path / "v2"
+    write_waymo_root(v2, WaymoSynthConfig(seed=5, training_segments=3, validation_segments=0, frames=2))
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    for k in (1, 2):
+        build_waymo_gtdb(v2, "training", whole, shard=Shard(k, 2))
+    build_waymo_gtdb(v2, "training", killed, shard=Shard(2, 2))
+    shard_2 = _snapshot(killed)
+    cmd = [sys.executable, "-m", "cli.prep", "build-gtdb", "--dataset", "waymo", "--data-root", str(v2), "--split",
+           "training", "--out", str(killed), "--shard", "1/2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stores = ".btcdet-stage.shard-1-of-2.tmp*/scans_training.shard-1-of-2/*.parquet"
+    deadline = time.monotonic() + 60
+    while not any(killed.glob(stores)) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, "the build ended before it could be killed"
+    left = _snapshot(killed)
+    assert {name: h for name, h in left.items() if name in shard_2} == shard_2  # shard 2 as it was
+    assert any(name.startswith(".btcdet-stage.shard-1-of-2.tmp") for name in left)  # the dead run's partial stage
+    assert not any(name.endswith(".shard-1-of-2.parquet") for name in left)  # but no shard 1 table
+    result = CliRunner().invoke(prep_cli, cmd[3:])
+    assert result.exit_code == 0, result.output
+    assert _snapshot(killed) == _snapshot(whole)  # same bytes; no temp, no lock file

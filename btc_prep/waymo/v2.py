@@ -82,8 +82,11 @@ class WaymoLayout:
             raise InputError(self.root / split, f"no split folder {split!r} in the Waymo v2 root")
         for component in components:
             if not self.component_dir(split, component).is_dir():
+                kitti = (self.root / "ImageSets").is_dir()  # a KITTI root has a `training` folder too
                 raise InputError(self.component_dir(split, component),
-                                 f"missing component folder (a v2 root needs {', '.join(components)})")
+                                 f"missing component folder (a v2 root needs {', '.join(components)})"
+                                 + ("; the data root has ImageSets/, as a KITTI root: build it without "
+                                    "--dataset waymo" if kitti else ""))
         names = sorted(p.stem for p in self.component_dir(split, components[0]).glob("*.parquet"))
         if not names:
             raise InputError(self.component_dir(split, components[0]), "holds no segment (no .parquet file)")
@@ -96,6 +99,12 @@ class WaymoLayout:
             path = self.path(split, component, segment)
             if not path.is_file():
                 raise InputError(path, f"missing: segment {segment} has no {component} file")
+
+
+def is_v2_root(root: str | Path) -> bool:
+    """Whether `root` has a split folder with a lidar component: what the KITTI reader checks to tell that it
+    was given a v2 root."""
+    return any(p.is_dir() for p in Path(root).glob(f"*/{LIDAR}"))
 
 
 def read_component(path: Path, columns: list[str], filters: list | None = None) -> pa.Table:
