@@ -21,30 +21,20 @@ import numpy as np
 from .errors import InputError
 from .geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
 from .kitti import Calib, KittiLayout, Labels, write_calib, write_label, write_velodyne
+from .kitti_calib_pool import KITTI_CALIB_POOL, KITTI_GROUND_LINE, KITTI_RING_ELEVATIONS_DEG, LEVEL_RIG_ENTRY
 from .runtime import OutputStage, map_frames
 from .synth_scene import (
     F_COS, F_DROP, F_REFL, F_SIDE_DROP, F_SIN, F_SX, F_SY, F_SZ, F_TYPE, F_X, F_Y, F_Z, PRIM_BOX,
-    SceneObject, SynthConfig, sample_scene,
+    GroundPlane, SceneObject, SynthConfig, sample_scene,
 )
 
 # Owner codes of a ray, besides object indices (labelled objects first, then occluders).
 OWNER_NONE = -1  # no return: nothing within range, or the return was dropped
 OWNER_GROUND = -2
 
-# Fixed KITTI calibration (the 2011_09_26 drives), so every synthetic frame shares one sensor rig.
-KITTI_P2 = np.array([[721.5377, 0.0, 609.5593, 44.85728],
-                     [0.0, 721.5377, 172.854, 0.2163791],
-                     [0.0, 0.0, 1.0, 0.002745884]])
-KITTI_R0_RECT = np.array([[0.9999239, 0.00983776, -0.007445048],
-                          [-0.009869795, 0.9999421, -0.004278459],
-                          [0.007402527, 0.004351614, 0.9999631]])
-KITTI_TR_VELO_TO_CAM = np.array([[7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
-                                 [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
-                                 [9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01]])
-
-
 def kitti_calib() -> Calib:
-    return Calib(KITTI_P2.copy(), KITTI_R0_RECT.copy(), KITTI_TR_VELO_TO_CAM.copy())
+    """The one calibration of LevelRig frames: KITTI's 2011_09_26 drives."""
+    return KITTI_CALIB_POOL[LEVEL_RIG_ENTRY].calib()
 
 
 def beam_elevations(config: SynthConfig) -> np.ndarray:
@@ -67,6 +57,77 @@ def azimuth_grid(config: SynthConfig) -> tuple[float, float, np.ndarray]:
     step = fov / n
     start = -fov / 2
     return start, step, start + (np.arange(n) + 0.5) * step
+
+
+# ----------------------------------------------------------------------------------------------
+# sensor rigs: where a frame's calibration, ground plane and beams come from
+def rect_ground_plane(calib: Calib, a: float, b: float) -> GroundPlane:
+    """The LiDAR-frame plane of the rectified-camera ground y = a + b z (camera y points down).
+
+    A LiDAR point p maps to q = M p + t (calib.velo_to_rect); m . q = a with m = (0, 1, -b) is the plane, so in
+    the LiDAR frame (M^T m) . p = a - m . t, scaled here to a unit normal pointing up (+z).
+    """
+    m = np.array([0.0, 1.0, -b])
+    rt = calib.velo_to_rect
+    normal = rt[:3, :3].T @ m
+    offset = a - m @ rt[:3, 3]
+    scale = -1.0 / np.linalg.norm(normal)  # camera-down -> LiDAR-up
+    nx, ny, nz = (float(v) for v in normal * scale)
+    return GroundPlane((nx, ny, nz), float(offset * scale))
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """What one frame is cast and labelled with: calibration, ground plane (LiDAR frame), beam elevations."""
+
+    calib: Calib
+    ground: GroundPlane
+    elevations: np.ndarray  # radians, top beam first
+
+
+class Rig:
+    """A sensor rig of `btc-prep synth` frames: gives each frame its FrameGeometry."""
+
+    name = ""
+
+    def frame_geometry(self, config: SynthConfig, frame_index: int) -> FrameGeometry:
+        raise NotImplementedError
+
+
+class LevelRig(Rig):
+    """The scene before issue 17: KITTI's 2011_09_26 calibration for every frame, the ground level in the LiDAR
+    frame at z = -sensor_height, the beams of config.beam_layout. Explicit scenes (cast_scene,
+    frame_from_scene without a geometry) use it, and bench_sim2real measures it as the baseline."""
+
+    name = "level"
+
+    def frame_geometry(self, config: SynthConfig, frame_index: int) -> FrameGeometry:
+        return FrameGeometry(kitti_calib(), GroundPlane.level(config.sensor_height), beam_elevations(config))
+
+
+class KittiRig(Rig):
+    """KITTI's own geometry, from the real sample (btc_prep.kitti_calib_pool): each frame draws one of the
+    sample's 13 calib files (a hash of seed and frame, so the three distinct calibrations appear as often as
+    in the sample), its ground is level in the rectified camera frame where KITTI's labels put it
+    (KITTI_GROUND_LINE; slightly tilted in the LiDAR frame), and it has the 64 rings measured on the scans.
+    config.sensor_height and the beam fields are not used."""
+
+    name = "kitti"
+
+    def frame_geometry(self, config: SynthConfig, frame_index: int) -> FrameGeometry:
+        calib = pool_calib(config.seed, frame_index)
+        return FrameGeometry(calib, rect_ground_plane(calib, *KITTI_GROUND_LINE),
+                             np.radians(np.array(KITTI_RING_ELEVATIONS_DEG)))
+
+
+RIGS: dict[str, Rig] = {rig.name: rig for rig in (KittiRig(), LevelRig())}
+
+
+def pool_calib(seed: int, frame_index: int) -> Calib:
+    """The calibration of frame `frame_index`: the calib file of one of the pool's sample frames."""
+    files = [entry for entry in KITTI_CALIB_POOL for _ in entry.frames]
+    # Its own hash stream: the ray randomness keys on frame_key(seed, frame) directly.
+    return files[_mix64_py(frame_key(seed, frame_index) ^ 0xC2B2AE3D27D4EB4F) % len(files)].calib()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -231,10 +292,17 @@ def _keep_probability(cos_inc, side, drop, side_drop, random_drop, graze_start, 
 
 @numba.njit(cache=True, parallel=True)
 def _cast_kernel(elev, az, prims, owner, n_labelled, col_ptr, col_idx, params, key,
-                 out_points, out_owner, alone):
-    ground_z, max_range, noise_std, noise_clip = params[0], params[1], params[2], params[3]
+                 out_points, out_owner, alone, ground_normal=None):
+    """The ground is the plane ground_normal . p = params[0] (unit normal pointing up, the sensor above it);
+    without ground_normal it is level, z = params[0], and the arithmetic is exactly the level-only kernel's
+    (0 * dx + 0 * dy + 1 * dz == dz in IEEE arithmetic), so level scenes keep their bytes."""
+    ground_d, max_range, noise_std, noise_clip = params[0], params[1], params[2], params[3]
     random_drop, graze_start, graze_max = params[4], params[5], params[6]
     ground_refl, intensity_noise = params[7], params[8]
+    if ground_normal is None:
+        gnx, gny, gnz = 0.0, 0.0, 1.0
+    else:
+        gnx, gny, gnz = ground_normal[0], ground_normal[1], ground_normal[2]
     cos_graze_start = math.cos(graze_start)
     n_cols = az.shape[0]
     cos_az, sin_az = np.cos(az), np.sin(az)
@@ -245,8 +313,9 @@ def _cast_kernel(elev, az, prims, owner, n_labelled, col_ptr, col_idx, params, k
             ray = b * n_cols + c
             u = _uniform(key, ray, 0)
             best_t, best_owner, best_prim, best_cos, best_side = max_range, OWNER_NONE, -1, 0.0, False
-            if dz < 0.0 and ground_z / dz < best_t:
-                best_t, best_owner, best_cos = ground_z / dz, OWNER_GROUND, -dz
+            dn = gnx * dx + gny * dy + gnz * dz
+            if dn < 0.0 and ground_d / dn < best_t:
+                best_t, best_owner, best_cos = ground_d / dn, OWNER_GROUND, -dn
             # An object alone (with the ground) is seen when it is nearer than the ground and max range.
             limit = best_t
             # Primitives of one object are contiguous in the column list: track each object's nearest hit.
@@ -354,17 +423,20 @@ class CastResult:
 
 
 def cast_scene(objects: list[SceneObject], occluders: list[SceneObject], config: SynthConfig, seed: int,
-               frame_index: int = 0) -> CastResult:
-    """Cast every ray of one scan at an explicit scene (labelled objects and unlabelled occluders)."""
+               frame_index: int = 0, geometry: FrameGeometry | None = None) -> CastResult:
+    """Cast every ray of one scan at an explicit scene (labelled objects and unlabelled occluders).
+
+    geometry gives the ground plane and beams (None: LevelRig's, the ground the make_* builders default to)."""
+    geometry = geometry or LevelRig().frame_geometry(config, frame_index)
     entities = list(objects) + list(occluders)
     tables = [e.primitives for e in entities]
     prims = np.ascontiguousarray(np.concatenate(tables) if tables else np.zeros((0, 13)))
     owner = np.repeat(np.arange(len(entities), dtype=np.int32), [len(t) for t in tables]).astype(np.int32)
     ptr, idx = _column_lists(prims, config)
-    elev = beam_elevations(config)
+    elev = np.ascontiguousarray(geometry.elevations, dtype=np.float64)
     _, _, az = azimuth_grid(config)
     params = np.array([
-        -config.sensor_height, config.max_range, config.range_noise_std, config.range_noise_clip,
+        geometry.ground.offset, config.max_range, config.range_noise_std, config.range_noise_clip,
         config.random_dropout, math.radians(config.grazing_start_deg), config.grazing_dropout_max,
         config.ground_reflectance, config.intensity_noise_std,
     ])
@@ -372,7 +444,7 @@ def cast_scene(objects: list[SceneObject], occluders: list[SceneObject], config:
     out_owner = np.empty((len(elev), len(az)), dtype=np.int32)
     alone = np.zeros((len(elev), max(len(objects), 1)), dtype=np.int64)
     _cast_kernel(elev, az, prims, owner, len(objects), ptr, idx, params, np.uint64(frame_key(seed, frame_index)),
-                 out_points, out_owner, alone)
+                 out_points, out_owner, alone, np.array(geometry.ground.normal))
     hit = out_owner != OWNER_NONE
     points = out_points[hit]
     point_owner = out_owner[hit]
@@ -437,10 +509,11 @@ class SynthFrame:
 
 
 def frame_from_scene(objects: list[SceneObject], occluders: list[SceneObject], config: SynthConfig, seed: int,
-                     frame_index: int = 0) -> SynthFrame:
-    """Cast an explicit scene and derive its KITTI labels."""
-    calib = kitti_calib()
-    cast = cast_scene(objects, occluders, config, seed, frame_index)
+                     frame_index: int = 0, geometry: FrameGeometry | None = None) -> SynthFrame:
+    """Cast an explicit scene and derive its KITTI labels (geometry None: LevelRig's, as in cast_scene)."""
+    geometry = geometry or LevelRig().frame_geometry(config, frame_index)
+    calib = geometry.calib
+    cast = cast_scene(objects, occluders, config, seed, frame_index, geometry)
     boxes = np.array([o.box for o in objects]).reshape(-1, 7)
     bbox, trunc = box_truncation(boxes, calib, config.image_size)
     keep = np.flatnonzero(trunc < 1.0)
@@ -471,10 +544,11 @@ def scene_rng(config: SynthConfig, frame_index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([config.seed, frame_index]))
 
 
-def generate_frame(config: SynthConfig, frame_index: int) -> SynthFrame:
-    """Frame `frame_index` of the dataset defined by config (a pure function of both)."""
-    objects, occluders = sample_scene(config, scene_rng(config, frame_index))
-    return frame_from_scene(objects, occluders, config, config.seed, frame_index)
+def generate_frame(config: SynthConfig, frame_index: int, rig: Rig = RIGS["kitti"]) -> SynthFrame:
+    """Frame `frame_index` of the dataset defined by config and rig (a pure function of the three)."""
+    geometry = rig.frame_geometry(config, frame_index)
+    objects, occluders = sample_scene(config, scene_rng(config, frame_index), geometry.ground)
+    return frame_from_scene(objects, occluders, config, config.seed, frame_index, geometry)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -516,21 +590,22 @@ class SynthSummary:
                 f"{self.seconds:.1f} s, {self.frames_per_second:.1f} frames/s")
 
 
-def _make_and_write(root: Path, config: SynthConfig, frame_index: int) -> FrameStats:
-    frame = generate_frame(config, frame_index)
+def _make_and_write(root: Path, config: SynthConfig, rig: Rig, frame_index: int) -> FrameStats:
+    frame = generate_frame(config, frame_index, rig)
     write_frame(KittiLayout(root), frame)
     return FrameStats(len(frame.points), list(frame.labels.names), [int(v) for v in frame.labels.occluded])
 
 
-def _worker_task(args: tuple[Path, SynthConfig, int]) -> FrameStats:
+def _worker_task(args: tuple[Path, SynthConfig, Rig, int]) -> FrameStats:
     return _make_and_write(*args)
 
 
 SYNTH_MARKER = "synth.json"
 
 
-def write_dataset(root: str | Path, config: SynthConfig, progress: bool = True, workers: int = 1) -> SynthSummary:
-    """Generate config.frames frames into ROOT/training/{velodyne,label_2,calib} and ROOT/ImageSets.
+def write_dataset(root: str | Path, config: SynthConfig, progress: bool = True, workers: int = 1,
+                  rig: Rig = RIGS["kitti"]) -> SynthSummary:
+    """Generate config.frames frames of `rig` into ROOT/training/{velodyne,label_2,calib} and ROOT/ImageSets.
 
     Each file depends only on (config, frame index), so a re-run with the same config gives identical bytes
     whatever `workers` is. The frames are staged and appear together; files of frames beyond config.frames
@@ -544,7 +619,7 @@ def write_dataset(root: str | Path, config: SynthConfig, progress: bool = True, 
     t0 = time.perf_counter()
     final = KittiLayout(root)
     with OutputStage(root) as stage:
-        tasks = [(stage.stage_dir, config, i) for i in range(config.frames)]
+        tasks = [(stage.stage_dir, config, rig, i) for i in range(config.frames)]
         stats = list(map_frames(_worker_task, tasks, workers, desc="synth", progress=progress))
         ids = [f"{i:06d}" for i in range(config.frames)]
         for fid in ids:
@@ -553,7 +628,8 @@ def write_dataset(root: str | Path, config: SynthConfig, progress: bool = True, 
         n_train = math.floor(config.frames * config.train_fraction + 0.5)
         for split, part in (("train", ids[:n_train]), ("val", ids[n_train:])):
             stage.file(final.image_set(split)).write_text("".join(f"{i}\n" for i in part))
-        stage.file(root / SYNTH_MARKER).write_text(json.dumps(asdict(config), sort_keys=True) + "\n")
+        stage.file(root / SYNTH_MARKER).write_text(json.dumps({**asdict(config), "rig": rig.name}, sort_keys=True)
+                                                   + "\n")
     summary = SynthSummary(root, config.frames, n_train, config.frames - n_train, sum(s.points for s in stats),
                            seconds=time.perf_counter() - t0)
     for s in stats:

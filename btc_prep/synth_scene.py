@@ -1,7 +1,8 @@
 """Scene sampling for `btc-prep synth`: the configuration, object builders and random placement.
 
 Every object is a label box (LiDAR frame, resting on the ground plane) plus a few primitives (oriented
-boxes, vertical cylinders) that lie inside it. The ray caster in btc_prep.synth only sees primitives.
+boxes, vertical cylinders) that lie inside it. The ground is a plane n . p = d (GroundPlane); without one, it
+is level at z = -sensor_height, the scene the Waymo writer uses. The ray caster in btc_prep.synth only sees primitives.
 See docs/synth.md for the model and its parameters.
 """
 
@@ -28,8 +29,9 @@ class SynthConfig:
     frames: int = 20  # frames written by write_dataset
     seed: int = 0  # same seed => identical bytes; scene and ray noise derive from (seed, frame)
     train_fraction: float = 0.5  # first frames * train_fraction ids (half up) -> train.txt, the rest val.txt
-    # sensor (HDL-64E-like)
-    sensor_height: float = 1.73  # LiDAR origin above the ground plane z = -sensor_height
+    # sensor (HDL-64E-like). KittiRig (btc_prep.synth) takes its ground plane and its 64 rings from the real
+    # KITTI sample instead of sensor_height and the beam fields; LevelRig and the Waymo writer use them.
+    sensor_height: float = 1.73  # LiDAR origin above the level ground plane z = -sensor_height
     n_beams: int = 64
     elevation_max_deg: float = 2.0
     elevation_min_deg: float = -24.8
@@ -79,6 +81,23 @@ class SynthConfig:
     def label_margin(self) -> float:
         """Gap between an object's surfaces and its label box: noisy returns still fall inside the box."""
         return self.range_noise_clip + 0.005
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    """The ground n . p = offset in the sensor frame; normal is a unit vector with a positive z component."""
+
+    normal: tuple[float, float, float]
+    offset: float
+
+    @classmethod
+    def level(cls, height: float) -> GroundPlane:
+        """z = -height. z_at gives exactly -height, and the caster's intersection is exactly the old z = -h one."""
+        return cls((0.0, 0.0, 1.0), -height)
+
+    def z_at(self, x: float, y: float) -> float:
+        nx, ny, nz = self.normal
+        return (self.offset - nx * x - ny * y) / nz
 
 
 @dataclass
@@ -145,25 +164,32 @@ def _label_box(x: float, y: float, yaw: float, l: float, w: float, h: float, gro
     return np.array([x, y, ground_z + h / 2, l, w, h, (yaw + math.pi) % (2 * math.pi) - math.pi])
 
 
+def _ground_z(x: float, y: float, config: SynthConfig, ground: GroundPlane | None) -> float:
+    """Height of the ground below (x, y): an object stands upright (about the sensor's z) on the plane there."""
+    return (ground or GroundPlane.level(config.sensor_height)).z_at(x, y)
+
+
 def _object_parts(x: float, y: float, yaw: float, l: float, w: float, h: float, config: SynthConfig,
-                  rng: np.random.Generator | None):
+                  rng: np.random.Generator | None, ground_z: float):
     """What every object builder starts from: a proportion sampler u(lo, hi) (mid value when rng is None),
     the part extent inside the label box's margin, and the object's frame on the ground."""
     def u(lo: float, hi: float) -> float:
         return (lo + hi) / 2 if rng is None else float(rng.uniform(lo, hi))
 
     m = config.label_margin
-    return u, (l - 2 * m, w - 2 * m, h - 2 * m), _Frame(x, y, yaw, -config.sensor_height + m)
+    return u, (l - 2 * m, w - 2 * m, h - 2 * m), _Frame(x, y, yaw, ground_z + m)
 
 
 def make_car(x: float, y: float, yaw: float, l: float = 3.9, w: float = 1.6, h: float = 1.56,
-             config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None) -> SceneObject:
+             config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None,
+             ground: GroundPlane | None = None) -> SceneObject:
     """A car: body box on four wheel boxes, a cabin box on top whose side faces are glass.
 
     The label box (l, w, h) encloses every part with config.label_margin to spare on each side.
     Shape proportions are drawn from rng (fixed mid values when rng is None).
     """
-    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng)
+    gz = _ground_z(x, y, config, ground)
+    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng, gz)
     paint = u(0.1, 0.5)
     wheel_r = min(u(0.28, 0.34), 0.25 * H)
     clearance = u(0.15, 0.22) * H / 1.5
@@ -176,13 +202,15 @@ def make_car(x: float, y: float, yaw: float, l: float = 3.9, w: float = 1.6, h: 
     cabin_l = L * u(0.45, 0.6)
     cabin_x = min(L * u(-0.12, 0.02), L / 2 - cabin_l / 2)
     f.box(cabin_x, 0.0, belt, H, cabin_l, W * u(0.84, 0.92), paint, side_drop=config.glass_dropout)
-    return SceneObject("Car", _label_box(x, y, yaw, l, w, h, -config.sensor_height), f.table())
+    return SceneObject("Car", _label_box(x, y, yaw, l, w, h, gz), f.table())
 
 
 def make_pedestrian(x: float, y: float, yaw: float, l: float = 0.8, w: float = 0.6, h: float = 1.75,
-                    config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None) -> SceneObject:
+                    config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None,
+                    ground: GroundPlane | None = None) -> SceneObject:
     """A pedestrian: two leg cylinders (in stride along the heading), a torso box and a head cylinder."""
-    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng)
+    gz = _ground_z(x, y, config, ground)
+    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng, gz)
     cloth = u(0.1, 0.5)
     leg_r = min(0.085, L / 4, W / 4)
     hip, shoulder = 0.47 * H, 0.82 * H
@@ -191,13 +219,15 @@ def make_pedestrian(x: float, y: float, yaw: float, l: float = 0.8, w: float = 0
         f.cylinder(sx * stride, sy * (W / 2 - leg_r) * 0.45, 0.0, hip, leg_r, cloth)
     f.box(0.0, 0.0, hip, shoulder, min(L, u(0.22, 0.3)), W * u(0.75, 0.95), cloth)
     f.cylinder(0.0, 0.0, shoulder, H, min(0.1, W / 2, L / 2), 0.3)
-    return SceneObject("Pedestrian", _label_box(x, y, yaw, l, w, h, -config.sensor_height), f.table())
+    return SceneObject("Pedestrian", _label_box(x, y, yaw, l, w, h, gz), f.table())
 
 
 def make_cyclist(x: float, y: float, yaw: float, l: float = 1.76, w: float = 0.6, h: float = 1.73,
-                 config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None) -> SceneObject:
+                 config: SynthConfig = SynthConfig(), rng: np.random.Generator | None = None,
+                 ground: GroundPlane | None = None) -> SceneObject:
     """A cyclist: two thin wheel boxes, a frame bar and handlebar, and a rider (legs, torso, head)."""
-    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng)
+    gz = _ground_z(x, y, config, ground)
+    u, (L, W, H), f = _object_parts(x, y, yaw, l, w, h, config, rng, gz)
     metal, cloth = u(0.3, 0.6), u(0.1, 0.5)
     wheel = min(0.68, 0.4 * H, L / 2.2)
     for sx in (-1.0, 1.0):
@@ -208,31 +238,37 @@ def make_cyclist(x: float, y: float, yaw: float, l: float = 1.76, w: float = 0.6
     f.box(-0.08 * L, 0.0, 0.3 * H, 0.55 * H, 0.3, min(0.3, W), cloth)
     f.box(-0.04 * L, 0.0, 0.55 * H, 0.87 * H, 0.4, rider_w, cloth)
     f.cylinder(0.02 * L, 0.0, 0.87 * H, H, 0.1, 0.3)
-    return SceneObject("Cyclist", _label_box(x, y, yaw, l, w, h, -config.sensor_height), f.table())
+    return SceneObject("Cyclist", _label_box(x, y, yaw, l, w, h, gz), f.table())
 
 
 def make_wall(x: float, y: float, yaw: float, length: float, thickness: float = 0.3, height: float = 2.0,
-              config: SynthConfig = SynthConfig(), reflectance: float = 0.4) -> SceneObject:
-    f = _Frame(x, y, yaw, -config.sensor_height)
+              config: SynthConfig = SynthConfig(), reflectance: float = 0.4,
+              ground: GroundPlane | None = None) -> SceneObject:
+    gz = _ground_z(x, y, config, ground)
+    f = _Frame(x, y, yaw, gz)
     f.box(0.0, 0.0, 0.0, height, length, thickness, reflectance)
-    return SceneObject("wall", _label_box(x, y, yaw, length, thickness, height, -config.sensor_height), f.table())
+    return SceneObject("wall", _label_box(x, y, yaw, length, thickness, height, gz), f.table())
 
 
 def make_pole(x: float, y: float, radius: float = 0.1, height: float = 5.0,
-              config: SynthConfig = SynthConfig(), reflectance: float = 0.5) -> SceneObject:
-    f = _Frame(x, y, 0.0, -config.sensor_height)
+              config: SynthConfig = SynthConfig(), reflectance: float = 0.5,
+              ground: GroundPlane | None = None) -> SceneObject:
+    gz = _ground_z(x, y, config, ground)
+    f = _Frame(x, y, 0.0, gz)
     f.cylinder(0.0, 0.0, 0.0, height, radius, reflectance)
     d = 2 * radius
-    return SceneObject("pole", _label_box(x, y, 0.0, d, d, height, -config.sensor_height), f.table())
+    return SceneObject("pole", _label_box(x, y, 0.0, d, d, height, gz), f.table())
 
 
 def make_bush(x: float, y: float, radius: float = 0.8, height: float = 1.0,
-              config: SynthConfig = SynthConfig(), reflectance: float = 0.15, porosity: float = 0.35) -> SceneObject:
+              config: SynthConfig = SynthConfig(), reflectance: float = 0.15, porosity: float = 0.35,
+              ground: GroundPlane | None = None) -> SceneObject:
     """A bush: a vertical cylinder whose returns drop with `porosity` (gaps in the foliage)."""
-    f = _Frame(x, y, 0.0, -config.sensor_height)
+    gz = _ground_z(x, y, config, ground)
+    f = _Frame(x, y, 0.0, gz)
     f.cylinder(0.0, 0.0, 0.0, height, radius, reflectance, drop=porosity)
     d = 2 * radius
-    return SceneObject("bush", _label_box(x, y, 0.0, d, d, height, -config.sensor_height), f.table())
+    return SceneObject("bush", _label_box(x, y, 0.0, d, d, height, gz), f.table())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -323,8 +359,11 @@ PEDESTRIAN_SIZE = ((0.8, 0.6, 1.75), (0.15, 0.08, 0.1))
 CYCLIST_SIZE = ((1.76, 0.6, 1.73), (0.15, 0.08, 0.09))
 
 
-def sample_scene(config: SynthConfig, rng: np.random.Generator) -> tuple[list[SceneObject], list[SceneObject]]:
-    """Random scene: (labelled objects, occluders). Objects that find no free spot are skipped."""
+def sample_scene(config: SynthConfig, rng: np.random.Generator, ground: GroundPlane | None = None
+                 ) -> tuple[list[SceneObject], list[SceneObject]]:
+    """Random scene: (labelled objects, occluders) standing on `ground` (None: level at -sensor_height).
+    Objects that find no free spot are skipped. The ground moves objects up or down only: the random draws,
+    and so the BEV layout, do not depend on it."""
     placer = _Placer(config, rng)
     objects: list[SceneObject] = []
     occluders: list[SceneObject] = []
@@ -351,7 +390,7 @@ def sample_scene(config: SynthConfig, rng: np.random.Generator) -> tuple[list[Sc
             l, w, h = _truncated_normal(rng, *CAR_SIZE)
             along += l / 2
             car = make_car(along, lateral + rng.normal(0, 0.15), heading + rng.normal(0, math.radians(2)),
-                           l, w, h, config, rng)
+                           l, w, h, config, rng, ground=ground)
             along += l / 2 + rng.uniform(0.6, 2.5)
             if along > hi:
                 break
@@ -359,11 +398,13 @@ def sample_scene(config: SynthConfig, rng: np.random.Generator) -> tuple[list[Sc
                 objects.append(placer.add(car))
     builders = (
         (config.cars, lambda x, y: make_car(x, y, placer.road_yaw(0.75), *_truncated_normal(rng, *CAR_SIZE),
-                                            config, rng)),
+                                            config, rng, ground=ground)),
         (config.pedestrians, lambda x, y: make_pedestrian(
-            x, y, float(rng.uniform(-math.pi, math.pi)), *_truncated_normal(rng, *PEDESTRIAN_SIZE), config, rng)),
+            x, y, float(rng.uniform(-math.pi, math.pi)), *_truncated_normal(rng, *PEDESTRIAN_SIZE), config, rng,
+            ground=ground)),
         (config.cyclists, lambda x, y: make_cyclist(x, y, placer.road_yaw(0.8),
-                                                    *_truncated_normal(rng, *CYCLIST_SIZE), config, rng)),
+                                                    *_truncated_normal(rng, *CYCLIST_SIZE), config, rng,
+                                                    ground=ground)),
     )
     for counts, build in builders:
         for _ in range(count(counts)):
@@ -373,11 +414,11 @@ def sample_scene(config: SynthConfig, rng: np.random.Generator) -> tuple[list[Sc
     occluder_builders = (
         (config.walls, lambda x, y: make_wall(x, y, placer.road_yaw(0.6), float(rng.uniform(3.0, 15.0)),
                                               float(rng.uniform(0.15, 0.4)), float(rng.uniform(1.0, 3.0)),
-                                              config, float(rng.uniform(0.2, 0.6)))),
+                                              config, float(rng.uniform(0.2, 0.6)), ground=ground)),
         (config.poles, lambda x, y: make_pole(x, y, float(rng.uniform(0.05, 0.15)), float(rng.uniform(3.0, 8.0)),
-                                              config, float(rng.uniform(0.3, 0.7)))),
+                                              config, float(rng.uniform(0.3, 0.7)), ground=ground)),
         (config.bushes, lambda x, y: make_bush(x, y, float(rng.uniform(0.4, 1.2)), float(rng.uniform(0.5, 1.5)),
-                                               config, float(rng.uniform(0.1, 0.25)))),
+                                               config, float(rng.uniform(0.1, 0.25)), ground=ground)),
     )
     for (counts, build), near in zip(occluder_builders, (8.0, 4.0, 4.0)):
         for _ in range(count(counts)):

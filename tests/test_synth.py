@@ -13,12 +13,14 @@ from click.testing import CliRunner
 
 from btc_prep.geometry import camera_to_lidar_boxes, points_in_boxes, wrap_angle
 from btc_prep.kitti import KittiLayout, fov_mask, read_calib, read_image_set, read_label, read_velodyne
+from btc_prep.kitti_calib_pool import KITTI_CALIB_POOL, KITTI_GROUND_LINE, KITTI_RING_ELEVATIONS_DEG
 from btc_prep.synth import (
-    OWNER_GROUND, azimuth_grid, beam_elevations, cast_scene, frame_from_scene, generate_frame, kitti_calib,
-    occlusion_level, ray_primitive_hits, write_dataset,
+    OWNER_GROUND, OWNER_NONE, RIGS, FrameGeometry, _cast_kernel, _column_lists, azimuth_grid, beam_elevations,
+    cast_scene, frame_from_scene, frame_key, generate_frame, kitti_calib, occlusion_level, pool_calib,
+    ray_primitive_hits, rect_ground_plane, write_dataset,
 )
 from btc_prep.synth_scene import (
-    F_DROP, F_SIDE_DROP, F_SZ, F_Z, PRIM_BOX, PRIM_CYLINDER, SynthConfig, _prim, make_car, make_wall,
+    F_DROP, F_SIDE_DROP, F_SZ, F_Z, PRIM_BOX, PRIM_CYLINDER, GroundPlane, SynthConfig, _prim, make_car, make_wall,
     sample_scene,
 )
 from cli.prep import main
@@ -121,15 +123,17 @@ def test_ray_cylinder_matches_ray_marching():
     assert 60 < n_hit < 6 * 40 - 30 and n_cap > 3
 
 
-def _exhaustive_first_hit(prims: np.ndarray, owner: np.ndarray, config: SynthConfig) -> tuple[np.ndarray, np.ndarray]:
+def _exhaustive_first_hit(prims: np.ndarray, owner: np.ndarray, config: SynthConfig, geometry: FrameGeometry
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Per ray (beam-major): first-hit owner and distance over ALL primitives and the ground, no culling."""
-    elev = beam_elevations(config)
     _, _, az = azimuth_grid(config)
-    e, a = np.meshgrid(elev, az, indexing="ij")
+    e, a = np.meshgrid(geometry.elevations, az, indexing="ij")
     dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)
     hits = ray_primitive_hits(np.zeros_like(dirs), dirs, prims)
+    # Ray t u meets n . p = d at t = d / (n . u), in front of the sensor when n . u < 0 (d < 0: sensor above).
+    dn = dirs @ np.array(geometry.ground.normal)
     with np.errstate(divide="ignore"):
-        t_ground = np.where(dirs[:, 2] < 0, -config.sensor_height / dirs[:, 2], np.inf)
+        t_ground = np.where(dn < 0, geometry.ground.offset / dn, np.inf)
     t_all = np.concatenate([hits.t, t_ground[:, None]], axis=1)
     first = np.argmin(t_all, axis=1)
     t = t_all[np.arange(len(dirs)), first]
@@ -138,23 +142,172 @@ def _exhaustive_first_hit(prims: np.ndarray, owner: np.ndarray, config: SynthCon
     return who, t
 
 
-@pytest.mark.parametrize("fov, step", [(90.0, 0.08), (360.0, 0.4)])
-def test_culled_caster_equals_exhaustive_first_hit(fov, step):
+@pytest.mark.parametrize("fov, step, rig", [(90.0, 0.08, "level"), (360.0, 0.4, "level"), (90.0, 0.16, "kitti")])
+def test_culled_caster_equals_exhaustive_first_hit(fov, step, rig):
     config = dataclasses.replace(EXACT, fov_deg=fov, azimuth_step_deg=step, walls=(2, 3), poles=(3, 6))
-    objects, occluders = sample_scene(config, np.random.default_rng(11))
+    geometry = RIGS[rig].frame_geometry(config, 3)
+    objects, occluders = sample_scene(config, np.random.default_rng(11), geometry.ground)
     for o in occluders:
         o.primitives[:, F_DROP] = 0.0  # bushes' porosity
     entities = objects + occluders
     prims = np.concatenate([e.primitives for e in entities])
     owner = np.repeat(np.arange(len(entities)), [len(e.primitives) for e in entities])
-    cast = cast_scene(objects, occluders, config, seed=0)
-    who, t = _exhaustive_first_hit(prims, owner, config)
+    cast = cast_scene(objects, occluders, config, seed=0, geometry=geometry)
+    who, t = _exhaustive_first_hit(prims, owner, config, geometry)
     returned = who != -1
     np.testing.assert_array_equal(cast.owner, who[returned])
     np.testing.assert_allclose(np.linalg.norm(cast.points[:, :3], axis=1), t[returned], rtol=1e-6, atol=1e-5)
     assert (cast.owner >= 0).sum() > 1000
     np.testing.assert_array_equal(cast.visible_hits, np.bincount(cast.owner[cast.owner >= 0],
                                                                  minlength=len(entities))[:len(objects)])
+
+
+# ----------------------------------------------------------------------------------------------
+# the ground plane
+def _tilted(deg: float, azimuth_deg: float, height: float) -> GroundPlane:
+    t, a = math.radians(deg), math.radians(azimuth_deg)
+    return GroundPlane((math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)), -height)
+
+
+@pytest.mark.parametrize("plane", [_tilted(0.0, 0.0, 1.73), _tilted(3.0, 20.0, 1.6), _tilted(8.0, 200.0, 1.9)])
+def test_ground_returns_lie_on_the_plane_at_the_closed_form_range(plane):
+    config = dataclasses.replace(EXACT, azimuth_step_deg=0.5, fov_deg=360.0)
+    elev = beam_elevations(config)
+    cast = cast_scene([], [], config, seed=2, geometry=FrameGeometry(kitti_calib(), plane, elev))
+    _, _, az = azimuth_grid(config)
+    e, a = np.meshgrid(elev, az, indexing="ij")
+    u = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)
+    # The point of ray t u on the plane (n . (t u) = d) by hand: dot products over the components.
+    nx, ny, nz = plane.normal
+    dn = nx * u[:, 0] + ny * u[:, 1] + nz * u[:, 2]
+    with np.errstate(divide="ignore"):
+        t = np.where(dn < 0, plane.offset / dn, np.inf)
+    expect = t < config.max_range
+    assert 0.2 * len(u) < expect.sum() < len(u)
+    assert (cast.owner == OWNER_GROUND).all() and len(cast.points) == expect.sum()
+    np.testing.assert_allclose(cast.points[:, :3], (t[expect, None] * u[expect]).astype(np.float32), atol=2e-5)
+    np.testing.assert_allclose(cast.points[:, :3].astype(np.float64) @ np.array(plane.normal), plane.offset, atol=3e-5)
+    # Lambertian term: intensity = reflectance * (0.3 + 0.7 |cos incidence|) with |cos| = -n . u.
+    np.testing.assert_allclose(cast.points[:, 3], config.ground_reflectance * (0.3 - 0.7 * dn[expect]), atol=0.1)
+
+
+def test_level_kernel_without_a_normal_is_bit_identical():
+    """The Waymo writer calls the kernel without ground_normal: it must give what (0, 0, 1) gives, bit for bit."""
+    config = dataclasses.replace(SynthConfig(), azimuth_step_deg=0.3)
+    objects, occluders = sample_scene(config, np.random.default_rng(4))
+    entities = objects + occluders
+    prims = np.ascontiguousarray(np.concatenate([e.primitives for e in entities]))
+    owner = np.repeat(np.arange(len(entities), dtype=np.int32), [len(e.primitives) for e in entities])
+    ptr, idx = _column_lists(prims, config)
+    elev, (_, _, az) = beam_elevations(config), azimuth_grid(config)
+    params = np.array([-config.sensor_height, config.max_range, config.range_noise_std, config.range_noise_clip,
+                       config.random_dropout, math.radians(config.grazing_start_deg), config.grazing_dropout_max,
+                       config.ground_reflectance, config.intensity_noise_std])
+    outs = []
+    for normal in (None, np.array([0.0, 0.0, 1.0])):
+        points = np.zeros((len(elev), len(az), 4), dtype=np.float32)
+        who = np.empty((len(elev), len(az)), dtype=np.int32)
+        alone = np.zeros((len(elev), len(objects)), dtype=np.int64)
+        args = (elev, az, prims, owner, len(objects), ptr, idx, params, np.uint64(frame_key(0, 1)), points, who, alone)
+        _cast_kernel(*args) if normal is None else _cast_kernel(*args, normal)
+        outs.append((points.tobytes(), who.tobytes(), alone.tobytes()))
+    assert outs[0] == outs[1]
+    assert (np.frombuffer(outs[0][1], dtype=np.int32) != OWNER_NONE).sum() > 5000
+
+
+def test_rect_ground_plane_is_the_camera_frame_line():
+    rng = np.random.default_rng(0)
+    for entry in KITTI_CALIB_POOL:
+        calib = entry.calib()
+        a, b = 1.5, 0.02
+        plane = rect_ground_plane(calib, a, b)
+        assert np.linalg.norm(plane.normal) == pytest.approx(1.0) and plane.normal[2] > 0.99 and plane.offset < 0
+        xy = rng.uniform(-30, 60, (50, 2))
+        lidar = np.c_[xy, [plane.z_at(x, y) for x, y in xy]]
+        rect = calib.lidar_to_rect(lidar)
+        np.testing.assert_allclose(rect[:, 1], a + b * rect[:, 2], atol=1e-9)
+    level = rect_ground_plane(kitti_calib(), *KITTI_GROUND_LINE)
+    # The camera-level ground is tilted in the LiDAR frame, by well under a degree.
+    assert 0.1 < math.degrees(math.acos(level.normal[2])) < 1.5
+
+
+# ----------------------------------------------------------------------------------------------
+# KittiRig: calibrations, ground and rings of the real sample
+def test_pool_calib_is_deterministic_and_draws_like_the_sample():
+    counts = {id(e): 0 for e in KITTI_CALIB_POOL}
+    n = 600
+    for f in range(n):
+        calib = pool_calib(3, f)
+        assert np.array_equal(calib.velo_to_rect, pool_calib(3, f).velo_to_rect)
+        for e in KITTI_CALIB_POOL:
+            if np.array_equal(calib.P2, np.array(e.P2)):
+                counts[id(e)] += 1
+    total = sum(len(e.frames) for e in KITTI_CALIB_POOL)
+    for e in KITTI_CALIB_POOL:
+        p = len(e.frames) / total
+        assert abs(counts[id(e)] / n - p) < 4 * math.sqrt(p * (1 - p) / n)
+    assert any(not np.array_equal(pool_calib(3, f).P2, pool_calib(4, f).P2) for f in range(10))
+
+
+def test_pool_is_the_sample_calib_files_and_the_ground_line_its_label_fit(kitti_root):
+    layout = KittiLayout(kitti_root)
+    files = sorted(p.stem for p in (kitti_root / "training" / "calib").glob("*.txt"))
+    assert sorted(f for e in KITTI_CALIB_POOL for f in e.frames) == files
+    for entry in KITTI_CALIB_POOL:
+        for fid in entry.frames:
+            calib = read_calib(layout.calib(fid))
+            for name in ("P2", "R0_rect", "Tr_velo_to_cam"):
+                np.testing.assert_array_equal(getattr(calib, name), getattr(entry.calib(), name))
+    y, z = [], []
+    for fid in files:
+        labels = read_label(layout.label(fid))
+        keep = [k for k, n in enumerate(labels.names) if n != "DontCare"]
+        y += list(labels.location[keep, 1])
+        z += list(labels.location[keep, 2])
+    b, a = np.polyfit(z, y, 1)
+    assert (a, b) == pytest.approx(KITTI_GROUND_LINE, abs=1e-4)
+
+
+def test_kitti_rig_labels_are_level_where_kitti_labels_are(frames):
+    """Label bottoms of generated frames follow y = a + b z of the real labels (the level rig's do not)."""
+    y = np.concatenate([f.labels.location[:, 1] for f in frames])
+    z = np.concatenate([f.labels.location[:, 2] for f in frames])
+    a, b = KITTI_GROUND_LINE
+    # An upright box's bottom centre sits on the plane; KITTI's label moves the camera-frame centre by h/2 along
+    # camera y, which differs from the LiDAR's z by the calib's ~1 deg: a few tenths of a millimetre.
+    assert len(y) > 20 and np.abs(y - (a + b * z)).max() < 1e-3
+    config = SynthConfig()
+    level = [generate_frame(config, i, RIGS["level"]) for i in range(2)]
+    y_old = np.concatenate([f.labels.location[:, 1] for f in level])
+    z_old = np.concatenate([f.labels.location[:, 2] for f in level])
+    # LevelRig: bottoms on z = -1.73 in the LiDAR frame, far off KITTI's line at range.
+    assert all(np.allclose(f.boxes_lidar[:, 2] - f.boxes_lidar[:, 5] / 2, -config.sensor_height) for f in level)
+    off = y_old - (a + b * z_old)
+    assert off.min() > 0.05 and np.median(off) > 0.2
+
+
+def test_objects_rest_on_the_tilted_ground(frames):
+    config = SynthConfig()
+    for i, frame in enumerate(frames):
+        geometry = RIGS["kitti"].frame_geometry(config, i)
+        assert np.array_equal(frame.calib.velo_to_rect, geometry.calib.velo_to_rect)
+        bottoms = frame.boxes_lidar[:, 2] - frame.boxes_lidar[:, 5] / 2
+        np.testing.assert_allclose(bottoms, [geometry.ground.z_at(x, y) for x, y in frame.boxes_lidar[:, :2]],
+                                   atol=1e-9)
+        assert np.ptp(bottoms) > 0.05  # the tilt is there: bottoms differ by place
+    objects, _ = sample_scene(config, np.random.default_rng(1), geometry.ground)
+    for obj in objects:
+        lowest = (obj.primitives[:, F_Z] - obj.primitives[:, F_SZ] / 2).min()
+        assert lowest == pytest.approx(geometry.ground.z_at(*obj.box[:2]) + config.label_margin, abs=1e-9)
+
+
+def test_kitti_rig_casts_the_measured_rings(frames):
+    elev = np.radians(np.array(KITTI_RING_ELEVATIONS_DEG))
+    assert len(elev) == 64 and np.all(np.diff(elev) < 0)
+    points = frames[0].points
+    got = np.arcsin(points[:, 2] / np.linalg.norm(points[:, :3], axis=1))
+    # Every return lies on one of the 64 ring cones (range noise moves a point along its ray only).
+    assert np.abs(got[:, None] - elev[None]).min(axis=1).max() < 1e-5
 
 
 # ----------------------------------------------------------------------------------------------
