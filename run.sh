@@ -41,7 +41,7 @@ case "$cmd" in
         exec "$VENV/bin/python" benchmarks/gpu_check.py "$@"
         ;;
     *)
-        echo "usage: ./run.sh demo [--out DIR] | ./run.sh test [pytest args] | ./run.sh gpu-check" >&2
+        echo "usage: ./run.sh demo [--dataset kitti|waymo] [--out DIR] | ./run.sh test [pytest args] | ./run.sh gpu-check" >&2
         exit 2
         ;;
 esac

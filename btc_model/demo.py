@@ -1,27 +1,43 @@
 """The end-to-end job on generated data: synth -> build-gtdb -> assemble-shapes -> bake-labels -> train ->
-evaluate -> figures. `./run.sh demo` runs it; every stage is the same library call the CLI commands make."""
+evaluate -> figures. `./run.sh demo [--dataset kitti|waymo]` runs it; every stage is the same library call the
+CLI commands make.
+
+A dataset is a class (`KittiDemo`, `WaymoDemo`, both `DemoDataset`s): it generates its data, builds its GT
+database, evaluates and draws; `run_demo` owns what they share: stage timing, shapes, labels, training (and
+its resume) and the result's text."""
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
 
 from btc_prep.gtdb import build_gtdb
 from btc_prep.labels import LabelConfig, bake_labels
+from btc_prep.runtime import OutputStage
 from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
 from btc_prep.spherical import SphericalGrid
-from btc_prep.synth import write_dataset
+from btc_prep.synth import RIGS, write_dataset
 from btc_prep.synth_scene import SynthConfig
+from btc_prep.waymo.gtdb import build_waymo_gtdb
+from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 
 from .config import BtcDetConfig, load_config
+from .data.collate import collate
 from .data.dataset import DataSources
 from .detect import kitti_frames, visualize_frames
-from .evaluation import EvalResult, format_table
+from .evaluation import format_table
 from .evaluation.pr_plot import curves_from_result
-from .infer import evaluate_model
-from .train import dataset_from_config, train
+from .infer import evaluate_model, evaluate_waymo_checkpoint
+from .precision import float_outputs
+from .train import TrainResult, dataset_from_config, train
+from .viz import bev_figure, save_png
 
 DEFAULT_CONFIG = "synth_tiny"  # packaged: btc_model/configs/synth_tiny.toml
 # 64 train frames x 8 epochs = 256 steps: about 5.5 minutes of training on 2 cores, enough for the tiny
@@ -30,26 +46,174 @@ DEMO_FRAMES = 128
 DEMO_EPOCHS = 8
 DEMO_FIGURES = 3  # val frames drawn by btc-viz at the end
 
+WAYMO_CONFIG = "waymo_tiny"  # packaged: btc_model/configs/waymo_tiny.toml
+# A Waymo frame carries ~275k points all around, so a step costs several times a synth_tiny one (Omega on a
+# 360 deg grid dominates); fewer steps than the KITTI demo. A segment is one static scene, so segments of 2
+# frames give 20 distinct training scenes for the synthesis time of 40 frames.
+WAYMO_SEGMENTS = (20, 4)  # training, validation
+WAYMO_SEGMENT_FRAMES = 2
+WAYMO_EPOCHS = 5  # 40 training frames x 5 epochs = 100 steps at batch 2
+WAYMO_FIGURES = 2
+
+
+Stage = Callable[[str, Callable[[], Any]], Any]  # run_demo's timer: stage(name, fn) logs, times and returns fn()
+
+
+class DemoDataset(Protocol):
+    """What differs between the demos: the data, its GT database, the evaluation and the figures."""
+
+    config_name: str  # the packaged config trained when none is given
+    train_split: str
+    eval_split: str
+    shape_config: ShapeConfig  # assemble-shapes' heuristic settings
+    shape_workers: int
+
+    def generate(self, data: Path, config: BtcDetConfig, seed: int, progress: bool) -> Any:
+        """Write the synthetic dataset under `data`; returns its summary (with .format())."""
+
+    def build(self, data: Path, gtdb: Path, stage: Stage, log: Callable[[str], Any], progress: bool) -> None:
+        """build-gtdb of the train and eval splits, each as its own stage."""
+
+    def sources(self, data: Path, gtdb: Path, shapes: Path) -> DataSources:
+        """Where the train split's files are."""
+
+    def evaluate(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, out_dir: Path,
+                 progress: bool) -> Any:
+        """The eval split's metric (an object with .format() or format_table's input)."""
+
+    def format_result(self, result: Any) -> str:
+        """The metric's table."""
+
+    def figures(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, result: Any, out_dir: Path,
+                progress: bool) -> list[Path]:
+        """The figures written under out_dir."""
+
+
+@dataclass(frozen=True)
+class KittiDemo:
+    """`frames` ray-cast frames in the KITTI layout (half train, half val), objects within the config's range."""
+
+    frames: int = DEMO_FRAMES
+    config_name: str = DEFAULT_CONFIG
+    train_split: str = "train"
+    eval_split: str = "val"
+    shape_config: ShapeConfig = field(default_factory=ShapeConfig)
+    shape_workers: int = 1
+    rig: str = "kitti"  # btc_prep.synth.RIGS: "kitti" (real calibs, KITTI's ground) or "level" (the old scene)
+
+    def generate(self, data: Path, config: BtcDetConfig, seed: int, progress: bool):
+        x_max = config.data.point_cloud_range[3]
+        synth = dataclasses.replace(SynthConfig(), frames=self.frames, seed=seed, distance_range=(5.0, 0.95 * x_max))
+        return write_dataset(data, synth, progress=progress, workers=2, rig=RIGS[self.rig])
+
+    def build(self, data: Path, gtdb: Path, stage: Stage, log: Callable[[str], Any], progress: bool) -> None:
+        for split in (self.train_split, self.eval_split):
+            log(stage(f"build-gtdb {split}", lambda split=split: build_gtdb(data, split, gtdb,
+                                                                             progress=progress)).format())
+
+    def sources(self, data: Path, gtdb: Path, shapes: Path) -> DataSources:
+        return DataSources(data, gtdb, self.train_split, shapes)
+
+    def evaluate(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, out_dir: Path, progress: bool):
+        val = dataset_from_config(config, dataclasses.replace(sources, split=self.eval_split), training=False)
+        result, _ = evaluate_model(run.model.eval(), val, out_dir=out_dir / f"predictions_{self.eval_split}",
+                                   progress=progress)
+        return result
+
+    def format_result(self, result) -> str:
+        return format_table(result)
+
+    def figures(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, result, out_dir: Path,
+                progress: bool) -> list[Path]:
+        assert sources.data_root is not None
+        frames = kitti_frames(sources.data_root, self.eval_split, "training")[:DEMO_FIGURES]
+        return visualize_frames(run.model.eval(), frames, out_dir / "figures", curves_from_result(result),
+                                progress=progress)
+
+
+@dataclass(frozen=True)
+class WaymoDemo:
+    """A synthetic Waymo v2 root (`segments` training and validation segments of `segment_frames` frames), its
+    objects within the config's 360 deg range; evaluated with the Waymo metric on the validation split."""
+
+    segments: tuple[int, int] = WAYMO_SEGMENTS
+    segment_frames: int = WAYMO_SEGMENT_FRAMES
+    config_name: str = WAYMO_CONFIG
+    train_split: str = "training"
+    eval_split: str = "validation"
+    # A Waymo object holds many more points than a KITTI one (five lidars, two returns), so each candidate's
+    # Chamfer term costs more: 32 candidates by size IoU instead of 256 and two workers keep assemble-shapes
+    # under half a minute on the demo's few hundred vehicles (about 5 minutes with the defaults).
+    shape_config: ShapeConfig = field(default_factory=lambda: ShapeConfig(topk=32))
+    shape_workers: int = 2
+
+    def generate(self, data: Path, config: BtcDetConfig, seed: int, progress: bool):
+        x_min, y_min, _, x_max, y_max, _ = config.data.point_cloud_range
+        # Boxes beyond the detection range would be misses the model cannot avoid; the vehicle also moves 0.8 m
+        # per frame, so a margin keeps the objects inside it for a whole segment.
+        reach = 0.9 * min(-x_min, -y_min, x_max, y_max)
+        scene = dataclasses.replace(WaymoSynthConfig().scene, distance_range=(5.0, reach))
+        synth = WaymoSynthConfig(seed=seed, training_segments=self.segments[0], validation_segments=self.segments[1],
+                                 frames=self.segment_frames, scene=scene)
+        return write_waymo_root(data, synth, workers=2, progress=progress)
+
+    def build(self, data: Path, gtdb: Path, stage: Stage, log: Callable[[str], Any], progress: bool) -> None:
+        for split in (self.train_split, self.eval_split):
+            log(stage(f"build-gtdb {split}", lambda split=split: build_waymo_gtdb(
+                data, split, gtdb, workers=2, progress=progress)).format())
+
+    def sources(self, data: Path, gtdb: Path, shapes: Path) -> DataSources:
+        return DataSources(None, gtdb, self.train_split, shapes)  # a Waymo gtdb holds its scans
+
+    def evaluate(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, out_dir: Path, progress: bool):
+        report, _ = evaluate_waymo_checkpoint(run.checkpoint, sources.gtdb_dir, self.eval_split, out_dir=out_dir,
+                                              classes=tuple(config.data.classes), progress=progress)
+        return report
+
+    def format_result(self, result) -> str:
+        return result.format()
+
+    def figures(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, result, out_dir: Path,
+                progress: bool) -> list[Path]:
+        """Bird's-eye views of the first validation frames (sensor frame; no camera to draw)."""
+        model = run.model.eval()
+        val = dataset_from_config(config, dataclasses.replace(sources, split=self.eval_split), training=False)
+        figures, written = out_dir / "figures", []
+        with OutputStage(figures) as stage, torch.no_grad():
+            for i in range(min(WAYMO_FIGURES, len(val))):
+                sample = val[i]
+                det = model.detect(float_outputs(model(collate([sample]))))[0]
+                written.append(figures / f"{sample.frame_id}_bev.png")
+                fig, _ = bev_figure(written[-1], sample.points, config.data.point_cloud_range,
+                                    det.boxes.double().numpy(), det.scores.double().numpy(), np.asarray(sample.boxes),
+                                    title=f"frame {sample.frame_id}: bird's-eye view")
+                save_png(fig, stage.file(written[-1]))
+        return written
+
 
 @dataclass
 class DemoResult:
     out_dir: Path
-    result: EvalResult
+    result: Any  # the dataset's metric: an EvalResult (KITTI) or a WaymoReport
     seconds: dict[str, float]
     figures: list[Path]
+    table: str  # the metric as the dataset formats it
 
     def format(self) -> str:
         stages = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
-        return (f"{format_table(self.result)}\nstage times: {stages}\noutputs under {self.out_dir}\n"
+        return (f"{self.table}\nstage times: {stages}\noutputs under {self.out_dir}\n"
                 f"{len(self.figures)} figures (btc-viz) under {self.out_dir / 'figures'}\n")
 
 
 def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epochs: int | None = DEMO_EPOCHS,
-             config: BtcDetConfig | None = None, progress: bool = True, log=print) -> DemoResult:
-    """Generate `frames` synthetic frames (half train, half val; objects within the tiny config's range),
-    prepare them, train the tiny config for `epochs` (None: the config's own) and evaluate on the val half."""
+             config: BtcDetConfig | None = None, progress: bool = True, log=print,
+             dataset: DemoDataset | None = None) -> DemoResult:
+    """Generate the dataset's synthetic data (default: KittiDemo(frames), half train, half val), prepare it, train
+    the config (default: the dataset's tiny one) for `epochs` (None: the config's own) and evaluate on the
+    dataset's eval split."""
     out_dir = Path(out_dir)
-    config = config or load_config(DEFAULT_CONFIG)
+    dataset = dataset or KittiDemo(frames)
+    config = config or load_config(dataset.config_name)
     if epochs is not None:
         config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=epochs))
     data, gtdb, shapes, labels = out_dir / "data", out_dir / "gtdb", out_dir / "shapes", out_dir / "labels"
@@ -62,27 +226,21 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
         seconds[name] = time.perf_counter() - t0
         return value
 
-    x_max = config.data.point_cloud_range[3]
-    synth = dataclasses.replace(SynthConfig(), frames=frames, seed=seed, distance_range=(5.0, 0.95 * x_max))
-    log(stage("synth", lambda: write_dataset(data, synth, progress=progress, workers=2)).format())
-    for split in ("train", "val"):
-        log(stage(f"build-gtdb {split}", lambda split=split: build_gtdb(data, split, gtdb, progress=progress)).format())
+    log(stage("synth", lambda: dataset.generate(data, config, seed, progress)).format())
+    dataset.build(data, gtdb, stage, log, progress)
     classes = tuple(config.data.classes)
-    stage("assemble-shapes", lambda: assemble_shapes(gtdb, shapes, PaperHeuristic(ShapeConfig()), classes=classes,
+    stage("assemble-shapes", lambda: assemble_shapes(gtdb, shapes, PaperHeuristic(dataset.shape_config),
+                                                     classes=classes, workers=dataset.shape_workers,
                                                      progress=progress))
+    sources = dataset.sources(data, gtdb, shapes)
     grid = SphericalGrid.named(config.model.occupancy.grid)
-    baked = stage("bake-labels", lambda: bake_labels(data, gtdb, "train", labels, shapes, grid,
-                                                     LabelConfig(delta=config.model.occupancy.delta), classes,
+    baked = stage("bake-labels", lambda: bake_labels(sources.data_root, gtdb, dataset.train_split, labels, shapes,
+                                                     grid, LabelConfig(delta=config.model.occupancy.delta), classes,
                                                      progress=progress))
     log(baked.format())
-    sources = DataSources(data, gtdb, "train", shapes)
     # A rerun on the same --out continues (or, when finished, reuses) the earlier run instead of refusing it.
     resume = (out_dir / "run" / "latest.pt").is_file()
     run = stage("train", lambda: train(config, sources, out_dir / "run", resume=resume, progress=progress))
-    val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
-    result, _ = stage("evaluate", lambda: evaluate_model(run.model.eval(), val, out_dir=out_dir / "predictions_val",
-                                                         progress=progress))
-    figures = stage("figures", lambda: visualize_frames(
-        run.model.eval(), kitti_frames(data, "val", "training")[:DEMO_FIGURES], out_dir / "figures",
-        curves_from_result(result), progress=progress))
-    return DemoResult(out_dir, result, seconds, figures)
+    result = stage("evaluate", lambda: dataset.evaluate(run, config, sources, out_dir, progress))
+    figures = stage("figures", lambda: dataset.figures(run, config, sources, result, out_dir, progress))
+    return DemoResult(out_dir, result, seconds, figures, dataset.format_result(result))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numba
 import numpy as np
@@ -52,9 +52,14 @@ class SphericalGrid:
         return SphericalGrid(voxel_size=(0.64, 1.04, 0.84), name="kitti_coarse")
 
     @staticmethod
+    def waymo_coarse() -> SphericalGrid:
+        """The Waymo extent at twice the bin size on every axis (1/8 of the voxels): for CPU smoke runs."""
+        return replace(SphericalGrid.waymo(), voxel_size=(0.64, 1.62, 0.62), name="waymo_coarse")
+
+    @staticmethod
     def named(name: str) -> SphericalGrid:
         presets = {"kitti": SphericalGrid.kitti, "waymo": SphericalGrid.waymo,
-                   "kitti_coarse": SphericalGrid.kitti_coarse}
+                   "kitti_coarse": SphericalGrid.kitti_coarse, "waymo_coarse": SphericalGrid.waymo_coarse}
         if name not in presets:
             raise ValueError(f"unknown grid {name!r}; expected one of {sorted(presets)}")
         return presets[name]()

@@ -271,13 +271,13 @@ def test_variant_conflicts_are_rejected(tmp_path):
 def test_configs_load_by_name_or_path(tmp_path):
     from btc_model.config import PACKAGED_CONFIGS, packaged_configs
 
-    assert packaged_configs() == ["kitti_3class", "kitti_car", "synth_tiny", "waymo_vehicle"]
+    assert packaged_configs() == ["kitti_3class", "kitti_car", "synth_tiny", "waymo_tiny", "waymo_vehicle"]
     by_name = load_config("kitti_car")
     assert by_name == load_config("kitti_car.toml") == load_config(PACKAGED_CONFIGS / "kitti_car.toml")
     mine = tmp_path / "kitti_car.toml"  # a file of that name in the working directory wins over the packaged one
     mine.write_text("seed = 7\n")
     assert load_config(mine).seed == 7
     with pytest.raises(InputError, match=r"kitti_cars: no such config file, nor a packaged config of that name "
-                                         r"\(kitti_3class, kitti_car, synth_tiny, waymo_vehicle\)"):
+                                         r"\(kitti_3class, kitti_car, synth_tiny, waymo_tiny, waymo_vehicle\)"):
         load_config("kitti_cars")
 

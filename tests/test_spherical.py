@@ -55,6 +55,22 @@ def test_grid_presets():
         SphericalGrid.named("nuscenes")
 
 
+def test_waymo_coarse_preset():
+    """Twice the paper's Waymo bins over the same extent: 222/2 x 444/2 x 128/2 bins, a full circle in phi."""
+    coarse = SphericalGrid.named("waymo_coarse")
+    assert coarse.shape == (111, 222, 64) and coarse.num_voxels * 8 == WAYMO.num_voxels
+    assert (coarse.r_range, coarse.phi_range, coarse.theta_range) == (WAYMO.r_range, WAYMO.phi_range,
+                                                                      WAYMO.theta_range)
+    assert coarse.phi_wraps
+    # Just below +180 deg is the last phi bin, just above -180 deg the first; exactly +180 deg (atan2(+0, -x)),
+    # one bin past the end, wraps to the first instead of falling outside the grid.
+    pts = np.array([[-10.0, 1e-6, 0.0], [-10.0, -1e-6, 0.0], [-10.0, 0.0, 0.0]])
+    idx = voxel_indices(pts, coarse)
+    assert idx[:, 1].tolist() == [coarse.shape[1] - 1, 0, 0]
+    assert len(set(idx[:, 0].tolist())) == 1 and len(set(idx[:, 2].tolist())) == 1
+    assert SphericalGrid.from_json(coarse.to_json()) == coarse
+
+
 def test_eq5_hand_values_and_round_trip():
     pts = np.array([[1.0, 0, 0], [0, 2.0, 0], [1.0, 1.0, math.sqrt(2)], [-3.0, 0, -3.0]])
     sph = cartesian_to_spherical(pts)
