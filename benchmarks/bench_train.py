@@ -1,18 +1,28 @@
 """Seconds per stage of one training iteration and one inference of a config (default: the paper's KITTI Car
 config) on a full-size real KITTI frame and on a synthetic one.
 
-    python benchmarks/bench_train.py [--config kitti_car] [--threads 2] [--repeats 3]
+    python benchmarks/bench_train.py [--config kitti_car] [--threads 2] [--repeats 3] [--against DIR]
 
 Stages: data (load, GT sampling, augmentation, labels, voxels, collate), omega, fusion, psi, bev, rpn,
 proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, refinement), loss, backward
 (training) and detect (final score threshold + per-class NMS, inference). Best of --repeats after one warm-up.
-Issue 7's target for the finished detector's inference: <= 1.5 s per frame on 2 cores.
+Issue 7's target for the finished detector's inference: <= 1.5 s per frame on 2 cores; issue 17's for a
+training step: <= 3 s.
+
+--against DIR also times a baseline checkout DIR (say, a copy of the tree before a change) in subprocesses
+that run this script with DIR's btc_model first on the path, alternating with this tree's runs --rounds
+times, and prints each stage's best seconds of both and the ratio new / baseline: on a shared machine only
+such same-run ratios mean much.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -66,14 +76,8 @@ def best(fn, repeats: int) -> dict[str, float]:
     return total
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
-    parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
-    parser.add_argument("--frame", default="000008", help="real frame (from the sample's train or val split)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args()
+def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    """{column: {stage: best seconds}} for the KITTI frame (when the sample is there) and a synthetic one."""
     torch.set_num_threads(args.threads)
     config = load_config(args.config)
     torch.manual_seed(0)
@@ -93,25 +97,77 @@ def main() -> None:
             index = train_ds.frame_ids().index(args.frame)
             columns[f"KITTI {args.frame} train"] = best(lambda: train_step(model, train_ds, index), args.repeats)
             columns[f"KITTI {args.frame} infer"] = best(lambda: infer_step(model, test_ds, index), args.repeats)
-        synth = dataclasses.replace(SynthConfig(), frames=4, train_fraction=1.0)
-        write_dataset(tmp / "synth", synth, progress=False)
-        build_gtdb(tmp / "synth", "train", tmp / "synth_gtdb")
-        sources = DataSources(tmp / "synth", tmp / "synth_gtdb", "train")
-        train_ds = dataset_from_config(config, sources, training=True)
-        test_ds = dataset_from_config(config, sources, training=False)
-        columns["synth train"] = best(lambda: train_step(model, train_ds, 0), args.repeats)
-        columns["synth infer"] = best(lambda: infer_step(model, test_ds, 0), args.repeats)
+        if not args.no_synth:
+            synth = dataclasses.replace(SynthConfig(), frames=4, train_fraction=1.0)
+            write_dataset(tmp / "synth", synth, progress=False)
+            build_gtdb(tmp / "synth", "train", tmp / "synth_gtdb")
+            sources = DataSources(tmp / "synth", tmp / "synth_gtdb", "train")
+            train_ds = dataset_from_config(config, sources, training=True)
+            test_ds = dataset_from_config(config, sources, training=False)
+            columns["synth train"] = best(lambda: train_step(model, train_ds, 0), args.repeats)
+            columns["synth infer"] = best(lambda: infer_step(model, test_ds, 0), args.repeats)
+    return columns
+
+
+def _baseline_run(args: argparse.Namespace, out: Path) -> dict[str, dict[str, float]]:
+    """measure() in a subprocess whose btc_model is the baseline checkout's."""
+    argv = [sys.executable, __file__, "--config", args.config, "--kitti", args.kitti, "--frame", args.frame,
+            "--threads", str(args.threads), "--repeats", str(args.repeats), "--json", str(out)]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(args.against).resolve()),
+                                                       os.environ.get("PYTHONPATH", "")])}
+    subprocess.run(argv + (["--no-synth"] if args.no_synth else []), env=env, check=True)
+    return json.loads(out.read_text())
+
+
+def _best_of(runs: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    return {name: min((r[name] for r in runs), key=lambda stages: sum(stages.values())) for name in runs[0]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
+    parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
+    parser.add_argument("--frame", default="000008", help="real frame (from the sample's train or val split)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-synth", action="store_true", help="time the KITTI frame only")
+    parser.add_argument("--against", help="a baseline checkout to time in the same run (see above)")
+    parser.add_argument("--rounds", type=int, default=2, help="with --against: alternations of the two trees")
+    parser.add_argument("--json", help=argparse.SUPPRESS)  # the baseline subprocess's answer
+    args = parser.parse_args()
+    if args.no_synth and not (Path(args.kitti) / "ImageSets" / "train.txt").is_file():
+        parser.error(f"--no-synth, and no KITTI sample at {args.kitti} (give --kitti)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(measure(args)))
+        return
+    baseline_runs, runs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds if args.against else 1):
+            if args.against:
+                baseline_runs.append(_baseline_run(args, Path(tmp) / f"baseline{r}.json"))
+            runs.append(measure(args))
+    columns = _best_of(runs)
+    baseline = _best_of(baseline_runs) if baseline_runs else None
 
     names = list(columns)
-    print(f"config {args.config}, torch threads {args.threads}, best of {args.repeats}; seconds")
-    print(f"{'stage':<12}" + "".join(f"{n:>20}" for n in names))
-    for stage in dict.fromkeys(TRAIN_STAGES + INFER_STAGES):
-        print(f"{stage:<12}" + "".join(f"{columns[n].get(stage, float('nan')):>20.3f}" for n in names))
-    print(f"{'total':<12}" + "".join(f"{sum(columns[n].values()):>20.3f}" for n in names))
+    print(f"config {args.config}, torch threads {args.threads}, best of {args.repeats}"
+          + (f" x {args.rounds} rounds, baseline {args.against}" if baseline else "") + "; seconds")
+    header = "".join(f"{n:>20}" + (f"{'baseline':>10}{'ratio':>7}" if baseline else "") for n in names)
+    print(f"{'stage':<12}" + header)
+    stages = list(dict.fromkeys(TRAIN_STAGES + INFER_STAGES)) + ["total"]
+    for stage in stages:
+        row = f"{stage:<12}"
+        for n in names:
+            value = sum(columns[n].values()) if stage == "total" else columns[n].get(stage, float("nan"))
+            row += f"{value:>20.3f}"
+            if baseline:
+                ref = sum(baseline[n].values()) if stage == "total" else baseline[n].get(stage, float("nan"))
+                row += f"{ref:>10.3f}{value / ref if ref else float('nan'):>7.2f}"
+        print(row)
     for n in names:
-        if n.endswith("infer"):
-            total = sum(columns[n].values())
-            print(f"{n}: {total:.2f} s per frame = {total / 1.5:.2f}x the 1.5 s target")
+        total = sum(columns[n].values())
+        target = 1.5 if n.endswith("infer") else 3.0
+        print(f"{n}: {total:.2f} s = {total / target:.2f}x the {target} s target")
 
 
 if __name__ == "__main__":

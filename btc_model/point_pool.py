@@ -9,9 +9,11 @@ shared MLP and max-pool.
   with 16, 16, 32 samples; input (dx, dy, dz, P); 3 x 16 channels.
 
 Ball query as pointnet2's: the first `nsample` points within the radius in point order, the free slots
-repeating the first; a ball with no point gives all-zero inputs. Pure torch: the points are first cut to the
-ones within reach of each proposal (its grid centres plus the largest radius), so the distance work follows
-the points near proposals, not (queries x points).
+repeating the first; a ball with no point gives all-zero inputs. The points are first cut to the ones within
+reach of each proposal (its grid centres plus the largest radius), so the distance work follows the points
+near proposals, not (queries x points). Then, on CPU, a numba kernel scans each centre's candidates in
+point order and stops when every radius is full; elsewhere torch ops rank the in-ball candidates. Both use
+the same float32 squared distances, so they choose the same points.
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from .boxes import rotate_xy, unrotate_xy
-from .roi_pool import GRID_SHIFTS
+from .roi_pool import GRID_SHIFTS, _numba_kernels
 
 # Candidate (proposal, point) distances computed at once: bounds the (R, 27, M) temporaries.
 _DISTANCES_PER_CHUNK = 1 << 23
@@ -91,6 +95,15 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
     width = int(counts.max()) if counts.numel() else 0
     if width == 0:
         return results
+    if _numba_kernels(points):
+        offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+        kmax = max(nsamples)
+        idx = torch.empty(len(nsamples), num_groups, per_group, kmax, dtype=torch.long)
+        found = torch.empty(len(nsamples), num_groups, per_group, dtype=torch.long)
+        radii2 = torch.tensor([r * r for r in radii], dtype=points.dtype)
+        _ball_query_kernel(points.contiguous().numpy(), cand.numpy(), offsets.numpy(), centres.contiguous().numpy(),
+                           radii2.numpy(), torch.tensor(nsamples).numpy(), idx.numpy(), found.numpy())
+        return [(idx[r, :, :, :k], found[r]) for r, k in enumerate(nsamples)]
     slot = torch.arange(group.numel(), device=dev) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
     table = torch.full((num_groups, width), -1, dtype=torch.long, device=dev)
     table[group, slot] = cand
@@ -113,6 +126,39 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
             idx[lo:hi] = chosen
             found[lo:hi] = n
     return results
+
+
+@numba.njit(nogil=True, cache=True)
+def _ball_query_kernel(points, cand, offsets, centres, radii2, nsamples, idx, found):
+    """pointnet2's scan per centre: group g's candidates cand[offsets[g]:offsets[g + 1]] in point order, each
+    radius r taking the first nsamples[r] with squared distance < radii2[r] into idx[r, g, s], until every
+    radius is full; then the free slots repeat the first hit (0 for an empty ball), found[r, g, s] = hits.
+    The squared distance is summed x, y, z in the points' dtype, as the torch path does."""
+    num_radii = radii2.shape[0]
+    count = np.zeros(num_radii, np.int64)
+    for g in range(centres.shape[0]):
+        for s in range(centres.shape[1]):
+            count[:] = 0
+            full = 0
+            for t in range(offsets[g], offsets[g + 1]):
+                p = cand[t]
+                dx = centres[g, s, 0] - points[p, 0]
+                dy = centres[g, s, 1] - points[p, 1]
+                dz = centres[g, s, 2] - points[p, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                for r in range(num_radii):
+                    if count[r] < nsamples[r] and d2 < radii2[r]:
+                        idx[r, g, s, count[r]] = p
+                        count[r] += 1
+                        if count[r] == nsamples[r]:
+                            full += 1
+                if full == num_radii:
+                    break
+            for r in range(num_radii):
+                first = idx[r, g, s, 0] if count[r] else 0
+                for j in range(count[r], nsamples[r]):
+                    idx[r, g, s, j] = first
+                found[r, g, s] = count[r]
 
 
 def _mlp(widths: Sequence[int]) -> nn.Sequential:

@@ -29,9 +29,10 @@ from .data.voxelize import VoxelGrid
 from .fusion import gather_at, max_pool_occupancy, voxel_centres
 from .grid import STAGE_LAYERS, STAGE_PADDING, conv_output_size
 from .point_pool import PointBranch, PointSet, grid_centres
-from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
+from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample, trilinear_sample_nonzero
 from .rpn import smooth_l1, wrap_angle
-from .sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d, bn_relu
+from .sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d, bn_relu, flat_keys
+from .sparse.rulebook import _decode
 
 # Paddings of the three stride-2 windows between Psi's input grid and its stage-4 (released f_geo) grid.
 FGEO_PADDINGS = [STAGE_PADDING[i] for i in (2, 3, 4)]
@@ -123,7 +124,9 @@ class LocalGeometry(nn.Module):
                 raise ValueError("this f_geo fuses P(O_S)_perp (fuse_fgeo): pass the occupancy map")
             pooled = max_pool_occupancy(occupancy, self.occupancy_windows())
             parts.append(pooled)
-            sites = torch.unique(torch.cat([sites.long(), pooled.indices.long()]), dim=0)  # canonical order
+            # Unique flat keys: the canonical (b, z, y, x) order of a row-wise unique, at a 1-D sort's cost.
+            keys = torch.unique(flat_keys(torch.cat([sites, pooled.indices]), base.spatial_shape))
+            sites = _decode(keys, base.spatial_shape)
         for part in parts:
             if part.spatial_shape != base.spatial_shape:
                 raise ValueError(f"f_geo parts on different grids: {part.spatial_shape} vs the base stage's "
@@ -268,14 +271,19 @@ class SparseGridAggregation(nn.Module):
     def forward(self, cells: Tensor) -> Tensor:
         """(G, C, gz, gy, gx) cell features -> (G, C)."""
         grids, c = cells.shape[:2]
-        gz, gy, gx = self.grid_zyx
         flat = cells.permute(0, 2, 3, 4, 1).reshape(-1, c)
         active = torch.nonzero((flat != 0).any(dim=1), as_tuple=True)[0]  # canonical (grid, z, y, x) order
+        return self.from_active(flat[active], active, grids)
+
+    def from_active(self, features: Tensor, active: Tensor, grids: int) -> Tensor:
+        """The same from the non-zero cells only: their features (A, C) and flat (grid, z, y, x) indices
+        active (A,), ascending (trilinear_sample_nonzero's output) -> (grids, C)."""
+        gz, gy, gx = self.grid_zyx
         per_grid = gz * gy * gx
         indices = torch.stack([active // per_grid, active % per_grid // (gy * gx), active % (gy * gx) // gx,
                                active % gx], dim=1).to(torch.int32)
-        out = self.layers(SparseTensor(flat[active], indices, (gz, gy, gx), grids))
-        result = cells.new_zeros(grids, c)
+        out = self.layers(SparseTensor(features, indices, (gz, gy, gx), grids))
+        result = features.new_zeros(grids, features.shape[1])
         return result.index_put((out.indices[:, 0].long(),), out.features)
 
 
@@ -360,15 +368,27 @@ class RoiHead(nn.Module):
         return cls(config.data.voxel_grid(), stage_channels, config.model.occupancy.fuse_fgeo, config.model.roi)
 
     # ------------------------------------------------------------------------------------- forward
-    def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
-        """f_geo at the cells of the 27 local grids: (N, 7) -> (N * 27, C, gz, gy, gx)."""
-        gx, gy, gz = self.settings.grid_size
+    def _cell_points(self, rois: Tensor, batch_index: Tensor) -> tuple[Tensor, Tensor]:
+        """Centres of the local grids' cells (N * 27 * gz * gy * gx, 3), in (RoI, grid, z, y, x) order, and
+        their samples."""
         s = self.settings
         points = local_grid_points(rois, s.grid_size, s.shift_lambda, s.size_factor)
         per_roi = points[0].numel() // 3
-        batch = batch_index[:, None].expand(-1, per_roi).reshape(-1)
-        feats = trilinear_sample(fgeo, self.frame, points.reshape(-1, 3), batch)
+        return points.reshape(-1, 3), batch_index[:, None].expand(-1, per_roi).reshape(-1)
+
+    def pool(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
+        """f_geo at the cells of the 27 local grids: (N, 7) -> (N * 27, C, gz, gy, gx)."""
+        gx, gy, gz = self.settings.grid_size
+        feats = trilinear_sample(fgeo, self.frame, *self._cell_points(rois, batch_index))
         return feats.view(-1, gz, gy, gx, feats.shape[1]).permute(0, 4, 1, 2, 3)
+
+    def pool_and_aggregate(self, fgeo: SparseTensor, rois: Tensor, batch_index: Tensor) -> Tensor:
+        """The aggregated local grids (N * 27, C): the sparse aggregation reads only the non-zero cells
+        (trilinear_sample_nonzero), never the (N * 27, C, gz, gy, gx) volume; the dense one the volume."""
+        if isinstance(self.aggregate, SparseGridAggregation):
+            feats, active = trilinear_sample_nonzero(fgeo, self.frame, *self._cell_points(rois, batch_index))
+            return self.aggregate.from_active(feats, active, rois.shape[0] * len(GRID_SHIFTS))
+        return self.aggregate(self.pool(fgeo, rois, batch_index))
 
     def occupancy_point_set(self, occupancy: SparseTensor) -> PointSet:
         """The fused P(O_S)_perp voxels as points: their centres and probabilities (feature channel 0)."""
@@ -393,7 +413,7 @@ class RoiHead(nn.Module):
             return RoiOutput(rois, labels, scores, batch_index, empty, empty.view(0, 7), batch_size)
         fgeo = self.geometry(backbone.stages, occupancy)
         rois_f = rois.to(fgeo.features.dtype)
-        x = self.aggregate(self.pool(fgeo, rois_f, batch_index)).view(n, len(GRID_SHIFTS), -1)
+        x = self.pool_and_aggregate(fgeo, rois_f, batch_index).view(n, len(GRID_SHIFTS), -1)
         if self.raw_points is not None:
             if points is None or len(points) != batch_size:
                 raise ValueError("the ROI head's point branches need the batch's raw points, one tensor per sample")

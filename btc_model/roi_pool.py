@@ -12,12 +12,15 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 from torch import Tensor
 
 from .boxes import rotate_xy
 from .data.voxelize import VoxelGrid
 from .sparse import SparseTensor, flat_keys
+from .sparse.threads import run_two
 
 # The 27 grid shifts (i, j, k) along local (x, y, z) in units of lambda x (l, w, h); z varies slowest.
 GRID_SHIFTS = tuple((i, j, k) for k, j, i in itertools.product((-1, 0, 1), repeat=3))
@@ -82,58 +85,198 @@ def local_grid_points(rois: Tensor, grid_size: tuple[int, int, int], shift_lambd
     return world + rois[:, None, None, None, None, :3]
 
 
+@numba.njit(nogil=True, cache=True)
+def _gather_kernel(table, rows, weights, out, lo, hi):
+    """out[p, lo:hi] = sum over the corners k with rows[p, k] >= 0, in corner order, of
+    table[rows[p, k], lo:hi] * weights[p, k]: the torch loop's sums, bit for bit (no FMA contraction)."""
+    for p in range(rows.shape[0]):
+        for c in range(lo, hi):
+            out[p, c] = 0
+        for k in range(rows.shape[1]):
+            row = rows[p, k]
+            if row >= 0:
+                w = weights[p, k]
+                for c in range(lo, hi):
+                    out[p, c] += table[row, c] * w
+
+
+@numba.njit(nogil=True, cache=True)
+def _scatter_kernel(grad, rows, weights, grad_table, lo, hi):
+    """grad_table[rows[p, k], lo:hi] += grad[p, lo:hi] * weights[p, k]: corner by corner and, within a corner,
+    point by point, the order in which the torch loop's index_add_ calls sum."""
+    for k in range(rows.shape[1]):
+        for p in range(rows.shape[0]):
+            row = rows[p, k]
+            if row >= 0:
+                w = weights[p, k]
+                for c in range(lo, hi):
+                    grad_table[row, c] += grad[p, c] * w
+
+
+def _numba_kernels(tensor: Tensor) -> bool:
+    """Whether the CPU kernels (numba: float32 / float64 arrays) take `tensor`'s work; else torch ops."""
+    return tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64)
+
+
+def _by_channel_halves(kernel, a: Tensor, rows: Tensor, weights: Tensor, out: Tensor) -> None:
+    """kernel over all channels, on two threads (one channel half each) when torch has two or more: each
+    output number is summed in the same order either way."""
+    args = (a.numpy(), rows.numpy(), weights.numpy(), out.numpy())
+    channels = out.shape[1]
+    if torch.get_num_threads() < 2 or channels < 2:
+        kernel(*args, 0, channels)
+        return
+    half = channels // 2
+    run_two(lambda: kernel(*args, 0, half), lambda: kernel(*args, half, channels))
+
+
 class _WeightedGather(torch.autograd.Function):
     """out[p] = sum_k weights[p, k] * table[rows[p, k]] over the corners k with rows >= 0 (-1 = absent).
 
-    Corner by corner, only the hits are gathered and scattered: the work follows the occupied cells, a
-    temporary is at most (P, C), and the backward keeps only the hit lists (no (P, 8, C) gathered copy).
+    On CPU one numba pass over the points writes each output row once (no (P, C) temporaries); elsewhere
+    corner by corner, only the hits are gathered and scattered. The two give the same bits: the same products,
+    summed in the same order. The backward keeps only rows and weights (no (P, 8, C) gathered copy).
     """
 
     @staticmethod
     def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> Tensor:
+        ctx.save_for_backward(rows, weights)
+        ctx.table_rows = table.shape[0]
+        if _numba_kernels(table):
+            out = table.new_empty(rows.shape[0], table.shape[1])
+            _by_channel_halves(_gather_kernel, table.detach().contiguous(), rows, weights, out)
+            return out
         out = table.new_zeros(rows.shape[0], table.shape[1])
-        saved = []
         for k in range(rows.shape[1]):
             point = torch.nonzero(rows[:, k] >= 0, as_tuple=True)[0]
             row, w = rows[point, k], weights[point, k:k + 1]
             out.index_add_(0, point, table.index_select(0, row) * w)  # each point once per corner: no clash
-            saved += [point, row, w]
-        ctx.save_for_backward(*saved)
-        ctx.table_rows = table.shape[0]
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        saved = ctx.saved_tensors
+        rows, weights = ctx.saved_tensors
         grad_table = grad.new_zeros(ctx.table_rows, grad.shape[1])
-        for k in range(0, len(saved), 3):
-            point, row, w = saved[k:k + 3]
-            grad_table.index_add_(0, row, grad.index_select(0, point) * w)
+        if _numba_kernels(grad):
+            _by_channel_halves(_scatter_kernel, grad.contiguous(), rows, weights, grad_table)
+            return grad_table, None, None
+        for k in range(rows.shape[1]):
+            point = torch.nonzero(rows[:, k] >= 0, as_tuple=True)[0]
+            grad_table.index_add_(0, rows[point, k], grad.index_select(0, point) * weights[point, k:k + 1])
         return grad_table, None, None
 
 
-def trilinear_sample(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index: Tensor) -> Tensor:
-    """Trilinear interpolation of a sparse map at points (P, 3) of samples batch_index (P,) -> (P, C).
+@numba.njit(nogil=True, cache=True)
+def _gather_nonzero_kernel(table, rows, weights, out, keep, start, stop):
+    """_gather_kernel for points start..stop - 1, keeping only the rows that are not all zero: written to out
+    from row 0 on, their points to keep; returns how many."""
+    n = 0
+    for p in range(start, stop):
+        for c in range(table.shape[1]):
+            out[n, c] = 0
+        for k in range(rows.shape[1]):
+            row = rows[p, k]
+            if row >= 0:
+                w = weights[p, k]
+                for c in range(table.shape[1]):
+                    out[n, c] += table[row, c] * w
+        for c in range(table.shape[1]):
+            if out[n, c] != 0:
+                keep[n] = p
+                n += 1
+                break
+    return n
 
-    The map is read as its densified grid: the 8 cells around a point are looked up by key (binary search
-    in the sorted site keys), absent or out-of-grid cells contribute 0. A point at a cell centre gets that
-    cell's features exactly. Differentiable in the features. Memory: the lookup runs in chunks; what is
-    kept for the backward is the list of hit corners, not (P, 8, C) gathered features.
-    """
-    c = source.features.shape[1]
+
+class _WeightedGatherNonzero(torch.autograd.Function):
+    """(the rows of _WeightedGather's output that are not all zero, their indices): CPU only. Each thread
+    takes half of the points and writes its non-zero rows compactly, so the (P, C) output is never written
+    in full nor searched for its zero rows afterwards; the numbers are _WeightedGather's."""
+
+    @staticmethod
+    def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+        t, r, w = table.detach().contiguous().numpy(), rows.numpy(), weights.numpy()
+        n_points = rows.shape[0]
+        halves = [(0, n_points)] if torch.get_num_threads() < 2 else [(0, n_points // 2), (n_points // 2, n_points)]
+        outs = [table.new_empty(hi - lo, table.shape[1]) for lo, hi in halves]
+        keeps = [torch.empty(hi - lo, dtype=torch.long) for lo, hi in halves]
+
+        def work(j: int) -> int:
+            return _gather_nonzero_kernel(t, r, w, outs[j].numpy(), keeps[j].numpy(), *halves[j])
+
+        counts = [work(0)] if len(halves) == 1 else list(run_two(lambda: work(0), lambda: work(1)))
+        out = torch.cat([o[:n] for o, n in zip(outs, counts)])
+        keep = torch.cat([k[:n] for k, n in zip(keeps, counts)])
+        if ctx.needs_input_grad[0]:
+            ctx.save_for_backward(rows[keep], weights[keep])
+        ctx.table_rows = table.shape[0]
+        ctx.mark_non_differentiable(keep)
+        return out, keep
+
+    @staticmethod
+    def backward(ctx, grad: Tensor, _keep_grad: Tensor | None):
+        rows, weights = ctx.saved_tensors
+        grad_table = grad.new_zeros(ctx.table_rows, grad.shape[1])
+        _by_channel_halves(_scatter_kernel, grad.contiguous(), rows, weights, grad_table)
+        return grad_table, None, None
+
+
+@numba.njit(nogil=True, cache=True)
+def _corner_kernel(points, batch, origin, step, lut, one, rows, weights, start, stop):
+    """The torch lookup of _corners for points start..stop - 1, with a dense site table lut (B, z, y, x)
+    (-1 = no site) instead of the binary search; the same floats in the same order."""
+    frac = np.empty(3, weights.dtype)
+    cell = np.empty(3, np.int64)
+    size = (lut.shape[3], lut.shape[2], lut.shape[1])
+    for p in range(start, stop):
+        for a in range(3):
+            u = (points[p, a] - origin[a]) / step[a]
+            base = np.floor(u)
+            frac[a] = u - base
+            cell[a] = int(base)
+        b = batch[p]
+        for k in range(8):
+            d = (k >> 2, (k >> 1) & 1, k & 1)  # itertools.product((0, 1), repeat=3) as (dx, dy, dz)
+            x, y, z = cell[0] + d[0], cell[1] + d[1], cell[2] + d[2]
+            inside = 0 <= x < size[0] and 0 <= y < size[1] and 0 <= z < size[2]
+            rows[p, k] = lut[b, z, y, x] if inside else -1
+            wx = frac[0] if d[0] else one[0] - frac[0]
+            wy = frac[1] if d[1] else one[0] - frac[1]
+            wz = frac[2] if d[2] else one[0] - frac[2]
+            weights[p, k] = wx * wy * wz
+
+
+def _corners(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index: Tensor) -> tuple[Tensor, Tensor]:
+    """(rows (P, 8) of the sites at the 8 cells around each point, -1 where the cell has no site or lies
+    outside the grid; their trilinear weights (P, 8) in the features' dtype), corners in
+    itertools.product((0, 1), repeat=3) order of (dx, dy, dz)."""
     n_points = points.shape[0]
-    if n_points == 0 or source.num_sites == 0:
-        return source.features.new_zeros(n_points, c)
     dev = points.device
+    origin = torch.tensor(frame.origin, dtype=points.dtype, device=dev)
+    step = torch.tensor(frame.step, dtype=points.dtype, device=dev)
+    zs, ys, xs = source.spatial_shape
+    if _numba_kernels(points) and _numba_kernels(source.features):
+        # A dense table of site rows: 4 bytes per cell of the map (5.6 MB per sample for the paper's
+        # 5 x 400 x 352 f_geo), for an O(1) lookup per corner.
+        lut = torch.full((source.batch_size, zs, ys, xs), -1, dtype=torch.int32)
+        lut.view(-1)[flat_keys(source.indices, source.spatial_shape)] = torch.arange(source.num_sites,
+                                                                                     dtype=torch.int32)
+        rows = torch.empty(n_points, 8, dtype=torch.long)
+        weights = torch.empty(n_points, 8, dtype=source.features.dtype)
+        args = (points.contiguous().numpy(), batch_index.long().contiguous().numpy(), origin.numpy(), step.numpy(),
+                lut.numpy(), torch.ones(1, dtype=weights.dtype).numpy(), rows.numpy(), weights.numpy())
+        if torch.get_num_threads() < 2:
+            _corner_kernel(*args, 0, n_points)
+        else:
+            run_two(lambda: _corner_kernel(*args, 0, n_points // 2), lambda: _corner_kernel(*args, n_points // 2,
+                                                                                              n_points))
+        return rows, weights
     # Keys in the grid padded by one cell: the 8 corners of a cell in [-1, size - 1] then have keys
     # base + constant offsets that never wrap into another row.
     pad = (1, 1, 1)
     keys = flat_keys(source.indices, source.spatial_shape, pad)
     order = torch.argsort(keys)
     sorted_keys = keys[order]
-    origin = torch.tensor(frame.origin, dtype=points.dtype, device=dev)
-    step = torch.tensor(frame.step, dtype=points.dtype, device=dev)
-    zs, ys, xs = source.spatial_shape
     size = torch.tensor([xs, ys, zs], device=dev)
     corners = torch.tensor(list(itertools.product((0, 1), repeat=3)), device=dev)  # (8, 3) as (dx, dy, dz)
     yp, xp = ys + 2, xs + 2
@@ -155,4 +298,34 @@ def trilinear_sample(source: SparseTensor, frame: MapFrame, points: Tensor, batc
         hit = (sorted_keys[pos] == query) & inside
         all_rows.append(torch.where(hit, order[pos], torch.full_like(pos, -1)))
         all_weights.append(torch.where(corners[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(dim=-1))
-    return _WeightedGather.apply(source.features, torch.cat(all_rows), torch.cat(all_weights))
+    return torch.cat(all_rows), torch.cat(all_weights)
+
+
+def trilinear_sample(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index: Tensor) -> Tensor:
+    """Trilinear interpolation of a sparse map at points (P, 3) of samples batch_index (P,) -> (P, C).
+
+    The map is read as its densified grid: the 8 cells around a point are looked up (on CPU in a dense table
+    of site rows, elsewhere by binary search in the sorted site keys), absent or out-of-grid cells contribute
+    0. A point at a cell centre gets that cell's features exactly. Differentiable in the features. Memory:
+    what is kept for the backward is the corners' rows and weights, not (P, 8, C) gathered features.
+    """
+    n_points = points.shape[0]
+    if n_points == 0 or source.num_sites == 0:
+        return source.features.new_zeros(n_points, source.features.shape[1])
+    return _WeightedGather.apply(source.features, *_corners(source, frame, points, batch_index))
+
+
+def trilinear_sample_nonzero(source: SparseTensor, frame: MapFrame, points: Tensor,
+                             batch_index: Tensor) -> tuple[Tensor, Tensor]:
+    """(the rows of trilinear_sample(source, frame, points, batch_index) that are not all zero (A, C), their
+    point indices (A,), ascending): what a sparse aggregation of the samples reads, without the zero rows
+    ever being stored on CPU."""
+    c = source.features.shape[1]
+    if points.shape[0] == 0 or source.num_sites == 0:
+        return source.features.new_zeros(0, c), torch.zeros(0, dtype=torch.long, device=points.device)
+    rows, weights = _corners(source, frame, points, batch_index)
+    if _numba_kernels(source.features):
+        return _WeightedGatherNonzero.apply(source.features, rows, weights)
+    out = _WeightedGather.apply(source.features, rows, weights)
+    keep = torch.nonzero((out != 0).any(dim=1), as_tuple=True)[0]
+    return out[keep], keep

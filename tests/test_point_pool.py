@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from btc_model import point_pool
 from btc_model.point_pool import PointBranch, PointSet, ball_query, grid_centres
 from btc_model.roi_pool import GRID_SHIFTS, local_grid_points
 
@@ -28,8 +29,11 @@ def brute_ball_query(points, point_batch, centres, centre_batch, radius, k):
     return idx, found
 
 
+@pytest.mark.parametrize("kernel", [True, False], ids=["cpu-kernel", "torch-ops"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_ball_query_matches_brute_force(seed):
+def test_ball_query_matches_brute_force(monkeypatch, seed, kernel):
+    """Both paths (the CPU kernel and the torch ops other devices run) against brute force."""
+    monkeypatch.setattr(point_pool, "_numba_kernels", lambda tensor: kernel)
     g = torch.Generator().manual_seed(seed)
     points = torch.rand(300, 3, generator=g, dtype=torch.float64) * torch.tensor([6.0, 4.0, 2.0], dtype=torch.float64)
     point_batch = (torch.rand(300, generator=g) < 0.4).long()
@@ -47,6 +51,27 @@ def test_ball_query_matches_brute_force(seed):
     assert int(got[2][1][:2].min()) > 0 and int(got[2][1][2].max()) == 0  # balls hit; far RoI's are empty
     assert int((got[2][1] == 20).sum()) > 0  # some 1.2 m balls are full: the k cap is exercised
 
+
+
+def test_ball_query_paths_agree_in_float32(monkeypatch):
+    """float32 at KITTI scale (tens of metres), a ball radius that straddles many points: the kernel's squared
+    distances are the torch path's, so the two choose the same points; two samples, one without points."""
+    g = torch.Generator().manual_seed(4)
+    points = torch.rand(3000, 3, generator=g) * torch.tensor([8.0, 6.0, 2.0]) + torch.tensor([30.0, -12.0, -1.5])
+    point_batch = (torch.rand(3000, generator=g) < 0.5).long()
+    rois = torch.tensor([[33.0, -9.0, -0.5, 3.9, 1.6, 1.5, 0.4], [35.0, -8.0, -0.7, 4.2, 1.7, 1.4, -2.0],
+                         [34.0, -10.0, -0.5, 3.9, 1.6, 1.5, 1.0]])
+    roi_batch = torch.tensor([0, 1, 2])
+    centres = grid_centres(rois, 0.25)
+    radii, ks = (0.4, 0.8, 2.4), (16, 16, 64)
+    reach = (centres - rois[:, None, :3]).norm(dim=-1).amax(1) + max(radii)
+    got = {}
+    for kernel in (True, False):
+        monkeypatch.setattr(point_pool, "_numba_kernels", lambda tensor: kernel)
+        got[kernel] = ball_query(points, point_batch, centres, roi_batch, rois[:, :3], reach, radii, ks)
+    for (idx, found), (ref_idx, ref_found) in zip(got[True], got[False]):
+        assert torch.equal(found, ref_found) and torch.equal(idx, ref_idx)
+    assert int((got[True][2][1] == 64).sum()) > 0 and int(got[True][0][1][2].max()) == 0
 
 def test_grid_centres_are_the_local_grid_means():
     rois = torch.tensor([[10.0, 5.0, -1.0, 4.0, 2.0, 1.5, 0.6]], dtype=torch.float64)

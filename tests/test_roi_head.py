@@ -17,6 +17,7 @@ from btc_model.data.voxelize import VoxelGrid, voxelize
 from btc_model.fusion import max_pool_occupancy
 from btc_model.roi_head import (FGEO_PADDINGS, LocalGeometry, RoiHead, RoiOutput, RoiTargets, SparseGridAggregation,
                                 confidence_target, decode_residuals, encode_residuals, match_rois, subsample_rois)
+from btc_model import roi_pool
 from btc_model.roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
 from btc_model.rpn import smooth_l1, wrap_angle
 from btc_model.sparse import SparseConv3d, SparseTensor
@@ -135,6 +136,79 @@ def test_trilinear_matches_dense_grid_sample():
     # Gradient in the features equals that of the dense reference.
     torch.autograd.gradcheck(lambda f: trilinear_sample(SparseTensor(f, idx, shape, 2), frame, points[:40],
                                                         batch[:40]), (feats.clone().requires_grad_(),))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_weighted_gather_kernels_give_the_torch_loops_bits(monkeypatch, dtype, threads):
+    """The CPU kernels of trilinear pooling against the corner-by-corner torch loop (what other devices run):
+    the same output and table gradient bit for bit, with absent corners (-1), repeated rows and all-absent
+    points, on one thread and split by channel halves on two."""
+    g = torch.Generator().manual_seed(8)
+    table = torch.randn(50, 7, generator=g, dtype=dtype)
+    rows = torch.randint(-1, 50, (300, 8), generator=g)
+    rows[rows % 3 == 0] = -1
+    rows[:5] = -1
+    weights = torch.rand(300, 8, generator=g, dtype=dtype)
+    grad = torch.randn(300, 7, generator=g, dtype=dtype)
+
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        t = table.clone().requires_grad_()
+        out = roi_pool._WeightedGather.apply(t, rows, weights)
+        out.backward(grad)
+        return out.detach(), t.grad
+
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    fast = run()
+    monkeypatch.setattr(roi_pool, "_numba_kernels", lambda tensor: False)
+    slow = run()
+    assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
+    assert torch.all(fast[0][:5] == 0) and fast[1].abs().sum() > 0
+
+
+def _random_map(g: torch.Generator, dtype: torch.dtype) -> tuple[SparseTensor, MapFrame, torch.Tensor, torch.Tensor]:
+    """A 2-sample sparse map with some all-zero sites, and points in and around its grid (KITTI-like coordinates)."""
+    shape = (5, 40, 36)
+    idx = torch.nonzero(torch.rand(2, *shape, generator=g) < 0.3).to(torch.int32)
+    feats = torch.relu(torch.randn(len(idx), 6, generator=g, dtype=dtype))
+    feats[::7] = 0
+    frame = MapFrame((0.025, -39.975, -2.55), (0.2, 0.2, 0.8))
+    extent = torch.tensor([36 * 0.2, 40 * 0.2, 5 * 0.8], dtype=dtype)
+    points = torch.rand(5000, 3, generator=g, dtype=dtype) * (extent + 1.0) + torch.tensor(frame.origin, dtype=dtype) - 0.5
+    return SparseTensor(feats, idx, shape, 2), frame, points, torch.randint(0, 2, (5000,), generator=g)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_corner_lookup_kernel_gives_the_torch_lookups_bits(monkeypatch, dtype):
+    """The CPU corner kernel (dense site table) against the binary search in torch: same rows, same weights."""
+    source, frame, points, batch = _random_map(torch.Generator().manual_seed(9), dtype)
+    for threads in (1, 2):
+        monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+        fast = roi_pool._corners(source, frame, points, batch)
+        with monkeypatch.context() as m:
+            m.setattr(roi_pool, "_numba_kernels", lambda tensor: False)
+            slow = roi_pool._corners(source, frame, points, batch)
+        assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
+        assert 0 < int((fast[0] >= 0).sum()) < fast[0].numel()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_trilinear_nonzero_rows_are_the_nonzero_rows_of_trilinear(monkeypatch, threads):
+    """trilinear_sample_nonzero = trilinear_sample's rows that are not all zero, and their indices, with the
+    same bits and the same feature gradient (CPU kernel and torch ops)."""
+    source, frame, points, batch = _random_map(torch.Generator().manual_seed(10), torch.float32)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    feats = source.features.clone().requires_grad_()
+    full = trilinear_sample(source.replace_feature(feats), frame, points, batch)
+    keep = torch.nonzero((full != 0).any(dim=1), as_tuple=True)[0]
+    grad = torch.randn(len(keep), full.shape[1], generator=torch.Generator().manual_seed(11))
+    (want,) = torch.autograd.grad(full[keep], feats, grad)
+    assert 0 < len(keep) < len(points)
+    for kernel in (True, False):
+        monkeypatch.setattr(roi_pool, "_numba_kernels", lambda tensor: kernel)
+        rows, got_keep = roi_pool.trilinear_sample_nonzero(source.replace_feature(feats), frame, points, batch)
+        (got,) = torch.autograd.grad(rows, feats, grad)
+        assert torch.equal(got_keep, keep) and torch.equal(rows, full[keep].detach()) and torch.equal(got, want)
 
 
 # --------------------------------------------------------------------------------------------- f_geo
@@ -361,6 +435,29 @@ def test_gradients_reach_backbone_stages():
         assert all(gr is not None and gr.abs().sum() > 0 for gr in grads), name
     for part in (head.geometry, head.aggregate, head.raw_points, head.occupancy_points):
         assert all(p.grad is not None for p in part.parameters())
+
+
+def test_sparse_pooling_reads_only_nonzero_cells_with_the_same_bits():
+    """RoiHead.pool_and_aggregate (sparse: trilinear_sample_nonzero -> from_active) equals aggregating the
+    pooled (N * 27, C, gz, gy, gx) volume, in value and in the f_geo gradient, bit for bit."""
+    g = torch.Generator().manual_seed(4)
+    torch.manual_seed(4)
+    points = box_points(GT, 600, g)
+    occupancy = occupancy_map(points[::3], g)
+    features = SparseBackbone(GRID, 4, STAGES, 16, (1,))(scene_voxels(points), occupancy)
+    head = RoiHead(GRID, STAGES, True, RoiConfig(channels=8))
+    fgeo = head.geometry(features.stages, occupancy)
+    leaf = fgeo.features.detach().requires_grad_()
+    fgeo = fgeo.replace_feature(leaf)
+    rois = torch.cat([GT + torch.randn(2, 7, generator=g) * 0.3, GT + torch.tensor([8.0, 0, 0, 0, 0, 0, 0])])
+    batch = torch.zeros(4, dtype=torch.long)
+    grad = torch.randn(4 * 27, 8, generator=g)
+    got = head.pool_and_aggregate(fgeo, rois, batch)
+    (got_grad,) = torch.autograd.grad(got, leaf, grad)
+    want = head.aggregate(head.pool(fgeo, rois, batch))
+    (want_grad,) = torch.autograd.grad(want, leaf, grad)
+    assert torch.equal(got, want) and torch.equal(got_grad, want_grad)
+    assert got[:54].abs().sum() > 0 and torch.all(got[54:] == 0)  # the far RoIs' grids see no site
 
 
 @pytest.mark.parametrize("layout, point_branches, aggregation",
