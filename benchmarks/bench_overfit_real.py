@@ -1,0 +1,87 @@
+"""Real-geometry learning check: the paper-size Car config (kitti_car) trained on the real sample's train frames
+and evaluated on those same frames. A model that cannot overfit six frames has a broken path somewhere between
+calib, FOV crop, anchors, targets and the ROI head; synthetic scenes, whose calib is fixed, cannot show that.
+
+    python benchmarks/bench_overfit_real.py [--epochs 100] [--batch-size 2] [--threads 2]
+
+Augmentation is off (the point is memorising these frames, not generalising). The baseline measured in the same
+run is the untrained model (step 0) on the same frames. Issue 17's target: 3D AP >= 90 (Car moderate, R40).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from btc_model.config import load_config
+from btc_model.data.dataset import DataSources
+from btc_model.detector import BtcDet
+from btc_model.infer import evaluate_model
+from btc_model.train import dataset_from_config, train
+from btc_prep.gtdb import build_gtdb
+from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def scores(result) -> dict[str, float]:
+    out = {}
+    for difficulty in ("easy", "moderate", "hard"):
+        out[f"3D R40 {difficulty}"] = result.ap("Car", "3d", difficulty, recall_points=40) or 0.0
+    out["BEV R40 moderate"] = result.ap("Car", "bev", "moderate", recall_points=40) or 0.0
+    out["3D R11 moderate"] = result.ap("Car", "3d", "moderate", recall_points=11) or 0.0
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="kitti_car")
+    parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
+    parser.add_argument("--epochs", type=int, default=100)
+    parser.add_argument("--batch-size", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    kitti = Path(args.kitti)
+    if not (kitti / "ImageSets" / "train.txt").is_file():
+        raise SystemExit(f"{kitti}: no KITTI sample (ImageSets/train.txt); pass --kitti")
+
+    base = load_config(args.config)
+    augment = dataclasses.replace(base.data.augment, gt_sampling=False, flip_probability=0.0,
+                                  rotation_range=(0.0, 0.0), scale_range=(1.0, 1.0))
+    config = dataclasses.replace(base, data=dataclasses.replace(base.data, augment=augment),
+                                 optim=dataclasses.replace(base.optim, epochs=args.epochs,
+                                                           batch_size=args.batch_size))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        build_gtdb(kitti, "train", tmp / "gtdb")
+        assemble_shapes(tmp / "gtdb", tmp / "shapes", PaperHeuristic(ShapeConfig()), targets=("train",),
+                        classes=("Car",))
+        sources = DataSources(kitti, tmp / "gtdb", "train", tmp / "shapes")
+        frames = dataset_from_config(config, sources, training=False)
+        torch.manual_seed(config.seed)
+        before, _ = evaluate_model(BtcDet(config).eval(), frames)
+        t0 = time.perf_counter()
+        run = train(config, sources, tmp / "run", progress=True)
+        seconds = time.perf_counter() - t0
+        after, inference = evaluate_model(run.model.eval(), frames)
+
+    rows = {"untrained (baseline)": scores(before), f"after {run.state.step} steps": scores(after)}
+    names = list(next(iter(rows.values())))
+    print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames; "
+          f"batch {args.batch_size}, {args.epochs} epochs, no augmentation, {args.threads} threads, "
+          f"{seconds:.0f} s training ({seconds / max(run.state.step, 1):.2f} s per step)")
+    print(f"{'model':<24}" + "".join(f"{n:>18}" for n in names))
+    for label, values in rows.items():
+        print(f"{label:<24}" + "".join(f"{values[n]:>18.2f}" for n in names))
+    print(f"proposal recall at 3D IoU 0.7: {inference.recall[0.7]:.3f}; target 3D R40 moderate >= 90: "
+          f"{'met' if rows[f'after {run.state.step} steps']['3D R40 moderate'] >= 90 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()
