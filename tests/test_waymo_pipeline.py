@@ -223,3 +223,32 @@ def test_copied_gtdb_keeps_its_scans(v2_root, tmp_path):
     g = open_split(tmp_path / "b", "validation")
     source = scan_source(g, tmp_path / "b")
     assert all(len(source.read(r)) > 0 for r in source.records(g))
+
+
+@pytest.mark.parametrize("args, code, says", [
+    (["--shard", "3/2"], 1, "error: shard: shard 3/2: need 1 <= K <= N"),
+    (["--shard", "0/4"], 1, "error: shard: shard 0/4: need 1 <= K <= N"),
+    (["--shard", "two"], 1, "error: shard: 'two' is not K/N"),
+    (["--every", "0"], 2, "--every"),
+    (["--lasers", "TOP,ROOF"], 2, "unknown lidar 'ROOF'"),
+])
+def test_bad_waymo_build_options(v2_root, tmp_path, args, code, says):
+    """A bad --shard / --every / --lasers value: one line naming it, and nothing written."""
+    from cli.prep import main as prep
+
+    out = tmp_path / "gtdb"
+    result = CliRunner().invoke(prep, ["build-gtdb", "--dataset", "waymo", "--data-root", str(v2_root), "--split",
+                                       "training", "--out", str(out), *args])
+    assert result.exit_code == code, result.output
+    assert says in result.output and "Traceback" not in result.output
+    assert not out.exists()
+
+
+def test_waymo_only_options_are_refused_for_kitti(tmp_path):
+    from cli.prep import main as prep
+
+    out = tmp_path / "gtdb"
+    result = CliRunner().invoke(prep, ["build-gtdb", "--data-root", str(tmp_path), "--out", str(out),
+                                       "--shard", "1/2"])
+    assert result.exit_code == 2 and "--shard apply to" in result.output
+    assert not out.exists()
