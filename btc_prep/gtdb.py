@@ -48,13 +48,19 @@ class GtdbConfig:
     velodyne_dir: str = "velodyne"
 
     def __post_init__(self):
-        # Named after the settings, as `btc-prep build-gtdb --classes/--mirror-classes` spells them.
-        require_object_classes(self.classes, "classes")
-        require_object_classes(self.mirror_classes, "mirror-classes")
-        if not self.classes:
-            raise InputError("classes", "no classes to keep")
-        if not 0 <= self.mirror_tolerance < 1:
-            raise InputError("mirror-tolerance", f"must be in [0, 1) m, got {self.mirror_tolerance}")
+        check_object_settings(self.classes, self.mirror_classes, self.mirror_tolerance, "kitti")
+
+
+def check_object_settings(classes: tuple[str, ...], mirror_classes: tuple[str, ...], mirror_tolerance: float,
+                          dataset: str) -> None:
+    """The objects-table settings every dataset's build-gtdb shares. Errors are named after the settings, as
+    `btc-prep build-gtdb --classes/--mirror-classes/--mirror-tolerance` spells them."""
+    require_object_classes(classes, "classes", dataset)
+    require_object_classes(mirror_classes, "mirror-classes", dataset)
+    if not classes:
+        raise InputError("classes", "no classes to keep")
+    if not 0 <= mirror_tolerance < 1:
+        raise InputError("mirror-tolerance", f"must be in [0, 1) m, got {mirror_tolerance}")
 
 
 @dataclass

@@ -21,8 +21,8 @@ import pyarrow as pa
 
 from .. import __version__
 from ..errors import InputError
-from ..gtdb import GTDB_SCHEMA, GtdbSummary, Shard, cut_objects, gtdb_summary, objects_table, table_path
-from ..kitti import require_object_classes
+from ..gtdb import GTDB_SCHEMA, GtdbSummary, Shard, check_object_settings, cut_objects, gtdb_summary, objects_table, \
+    table_path
 from ..parquet_io import with_metadata, write_table
 from ..provenance import file_sha256
 from ..runtime import OutputStage, map_frames
@@ -48,12 +48,7 @@ class WaymoGtdbConfig:
     mirror_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
-        require_object_classes(self.classes, "classes", "waymo")
-        require_object_classes(self.mirror_classes, "mirror-classes", "waymo")
-        if not self.classes:
-            raise InputError("classes", "no classes to keep")
-        if not 0 <= self.mirror_tolerance < 1:
-            raise InputError("mirror-tolerance", f"must be in [0, 1) m, got {self.mirror_tolerance}")
+        check_object_settings(self.classes, self.mirror_classes, self.mirror_tolerance, "waymo")
 
 
 @dataclass
