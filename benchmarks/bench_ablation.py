@@ -1,21 +1,34 @@
-"""BtcDet against its base detector BtcDet_1 (no Omega, nothing fused) on heavily occluded synthetic scenes,
-trained with the same seed and budget and evaluated on held-out frames; plus the full model's inference time
-on a real KITTI frame.
+"""BtcDet against its base detector BtcDet_1 (no Omega, nothing fused), and optionally BtcDet_2 (the binary
+R_OC u R_SM map fused instead of P(O_S)), over several seeds on heavily occluded synthetic scenes; plus the full
+model's inference time on a real KITTI frame.
 
-    python benchmarks/bench_ablation.py [--frames 160] [--epochs 8] [--config synth_tiny]
+    python benchmarks/bench_ablation.py [--seeds 0 1 2] [--variants BtcDet BtcDet_1] [--frames 192]
+                                        [--epochs 32] [--jobs 2] [--threads 1] [--out DIR]
 
-Both variants use the same config apart from the variant's occupancy fields. The split is made heavier in
-occlusion than the default synthetic scenes (more parked cars, walls, bushes). Paper Table 4: BtcDet
-86.57 vs BtcDet_1 83.71 (3D AP R11, Car moderate, KITTI val), +2.86.
+A seed fixes both the scenes (the synthetic writer's seed) and the run (the config's seed: initialisation, data
+order, augmentation), so seed S of every variant trains on the same frames in the same order. Each variant uses
+the same config apart from its occupancy fields. Runs go to --jobs spawned processes at --threads torch threads
+each. With --out every finished run is kept as DIR/runs/VARIANT-seedS.json and a rerun skips it (a record made
+with other settings is refused), so an interrupted sweep resumes where it stopped.
+
+The report gives each run, mean +- sample std per variant, and the paired difference BtcDet - other per seed:
+a claim holds only as far as every seed's difference supports it. Paper Table 4: BtcDet 86.57, BtcDet_1
+83.71, BtcDet_2 84.01 (3D AP R11, Car moderate, KITTI val).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import json
+import os
+import statistics
 import tempfile
 import time
 import tomllib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
 from pathlib import Path
 
 import torch
@@ -27,10 +40,13 @@ from btc_model.detector import BtcDet
 from btc_model.infer import evaluate_model
 from btc_model.train import dataset_from_config, train
 from btc_prep.gtdb import build_gtdb
+from btc_prep.runtime import write_bytes_atomic
 from btc_prep.synth import write_dataset
 from btc_prep.synth_scene import SynthConfig
 
 REPO = Path(__file__).resolve().parents[1]
+PAPER_R11 = {"BtcDet": 86.57, "BtcDet_1": 83.71, "BtcDet_2": 84.01}
+METRICS = (("3D R40", "ap3d_r40"), ("3D R11", "ap3d_r11"), ("BEV R40", "apbev_r40"), ("recall@0.7", "recall07"))
 
 
 def heavy_occlusion(frames: int, seed: int, x_max: float) -> SynthConfig:
@@ -39,11 +55,47 @@ def heavy_occlusion(frames: int, seed: int, x_max: float) -> SynthConfig:
                                walls=(1, 4), bushes=(2, 6), poles=(2, 8))
 
 
-def variant_config(path: Path, variant: str, epochs: int):
+def variant_config(path: Path, variant: str, epochs: int, seed: int):
     raw = tomllib.loads(path.read_text())
     raw["variant"] = variant
+    raw["seed"] = seed
     raw.setdefault("optim", {})["epochs"] = epochs
     return config_from_dict(raw)
+
+
+def prepare_scenes(root: Path, frames: int, seed: int, x_max: float, workers: int) -> DataSources:
+    write_dataset(root / "data", heavy_occlusion(frames, seed, x_max), progress=False, workers=workers)
+    for split in ("train", "val"):
+        build_gtdb(root / "data", split, root / "gtdb")
+    return DataSources(root / "data", root / "gtdb", "train")
+
+
+def run_variant(task: tuple) -> dict:
+    """Train one (variant, seed) and evaluate it on the held-out frames; the record the report is made of."""
+    settings, variant, seed, sources, work, threads = task
+    torch.set_num_threads(threads)
+    config = variant_config(Path(settings["config"]), variant, settings["epochs"], seed)
+    t0 = time.perf_counter()
+    run = train(config, sources, work / f"{variant}-seed{seed}", progress=False)
+    seconds = time.perf_counter() - t0
+    val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
+    result, inference = evaluate_model(run.model.eval(), val)
+    f1 = next((m.f1 for m in inference.occupancy if abs(m.threshold - 0.5) < 1e-9), None)
+    return {"settings": settings, "variant": variant, "seed": seed, "steps": run.state.step,
+            "ap3d_r40": result.ap("Car", "3d", "moderate", recall_points=40) or 0.0,
+            "ap3d_r11": result.ap("Car", "3d", "moderate", recall_points=11) or 0.0,
+            "apbev_r40": result.ap("Car", "bev", "moderate", recall_points=40) or 0.0,
+            "recall07": inference.recall[0.7], "occ_f1": f1, "train_seconds": round(seconds, 1),
+            "threads": threads}
+
+
+def load_record(path: Path, settings: dict) -> dict | None:
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    if record["settings"] != settings:
+        raise SystemExit(f"error: {path}: made with {record['settings']}, not {settings}; use another --out")
+    return record
 
 
 @torch.no_grad()
@@ -71,57 +123,92 @@ def inference_seconds(config_path: Path, kitti: Path, frame: str, seed: int, rep
     return min(times[1:]), fused
 
 
+def mean_std(values: list[float]) -> str:
+    std = statistics.stdev(values) if len(values) > 1 else float("nan")
+    return f"{statistics.fmean(values):6.2f} +- {std:5.2f}"
+
+
+def report(records: list[dict], seeds: list[int], variants: list[str]) -> None:
+    by = {(r["variant"], r["seed"]): r for r in records}
+    print(f"{'variant':<10}{'seed':>5}{'steps':>7}" + "".join(f"{name:>12}" for name, _ in METRICS)
+          + f"{'occ F1@0.5':>12}{'train s':>9}")
+    for variant in variants:
+        for seed in seeds:
+            r = by[(variant, seed)]
+            f1 = "-" if r["occ_f1"] is None else f"{r['occ_f1']:.2f}"
+            print(f"{variant:<10}{seed:>5}{r['steps']:>7}" + "".join(f"{r[key]:>12.2f}" for _, key in METRICS)
+                  + f"{f1:>12}{r['train_seconds']:>9.0f}")
+    print(f"\nmean +- sample std over seeds {seeds}")
+    print(f"{'variant':<10}" + "".join(f"{name:>18}" for name, _ in METRICS) + f"{'paper R11':>11}")
+    for variant in variants:
+        print(f"{variant:<10}" + "".join(f"{mean_std([by[(variant, s)][key] for s in seeds]):>18}"
+                                         for _, key in METRICS) + f"{PAPER_R11.get(variant, float('nan')):>11.2f}")
+    if "BtcDet" not in variants:
+        return
+    for other in (v for v in variants if v != "BtcDet"):
+        print(f"\npaired difference BtcDet - {other} (paper R11: "
+              f"{PAPER_R11['BtcDet'] - PAPER_R11.get(other, float('nan')):+.2f})")
+        print(f"{'metric':<12}" + "".join(f"{'seed ' + str(s):>10}" for s in seeds) + f"{'mean +- std':>18}"
+              + f"{'seeds > 0':>11}")
+        for name, key in METRICS[:3]:
+            diffs = [by[("BtcDet", s)][key] - by[(other, s)][key] for s in seeds]
+            print(f"{name:<12}" + "".join(f"{d:>+10.2f}" for d in diffs) + f"{mean_std(diffs):>18}"
+                  + f"{sum(d > 0 for d in diffs):>8d}/{len(diffs)}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "synth_tiny.toml"))
-    parser.add_argument("--frames", type=int, default=160, help="half train, half held-out")
-    parser.add_argument("--epochs", type=int, default=8)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=192, help="half train, half held-out")
+    parser.add_argument("--epochs", type=int, default=32)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--variants", nargs="+", default=["BtcDet", "BtcDet_1"])
+    parser.add_argument("--jobs", type=int, default=2, help="runs side by side, each in its own process")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--out", help="keep each finished run's record here and skip it on a rerun")
     parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
     parser.add_argument("--kitti-config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
     parser.add_argument("--frame", default="000008")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    config_path = Path(args.config)
+    config_path = Path(args.config).resolve()
+    settings = {"config": str(config_path), "frames": args.frames, "epochs": args.epochs}
+    seeds, variants = list(dict.fromkeys(args.seeds)), list(dict.fromkeys(args.variants))
+    for variant in variants:
+        variant_config(config_path, variant, args.epochs, seeds[0])  # an unknown variant fails before any work
 
-    rows = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with contextlib.ExitStack() as stack:
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        out = Path(args.out) if args.out else tmp
+        records, todo = [], []
+        for seed in seeds:
+            for variant in variants:
+                record = load_record(out / "runs" / f"{variant}-seed{seed}.json", settings)
+                (records.append(record) if record else todo.append((variant, seed)))
         x_max = load_config(config_path).data.point_cloud_range[3]
-        write_dataset(tmp / "data", heavy_occlusion(args.frames, args.seed, x_max), progress=False, workers=2)
-        for split in ("train", "val"):
-            build_gtdb(tmp / "data", split, tmp / "gtdb")
-        sources = DataSources(tmp / "data", tmp / "gtdb", "train")
-        for variant in ("BtcDet", "BtcDet_1"):
-            config = variant_config(config_path, variant, args.epochs)
-            t0 = time.perf_counter()
-            run = train(config, sources, tmp / variant, progress=False)
-            seconds = time.perf_counter() - t0
-            val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
-            result, inference = evaluate_model(run.model.eval(), val)
-            rows[variant] = (result, inference, seconds)
+        sources = {seed: prepare_scenes(tmp / f"scenes-seed{seed}", args.frames, seed, x_max, max(args.jobs, 1))
+                   for seed in sorted({s for _, s in todo})}
+        tasks = [(settings, v, s, sources[s], tmp / "train", args.threads) for v, s in todo]
+        os.environ["OMP_NUM_THREADS"] = str(args.threads)
+        t0 = time.perf_counter()
+        with ProcessPoolExecutor(max(1, min(args.jobs, len(tasks) or 1)), mp_context=get_context("spawn")) as pool:
+            for future in as_completed([pool.submit(run_variant, task) for task in tasks]):
+                record = future.result()
+                write_bytes_atomic(out / "runs" / f"{record['variant']}-seed{record['seed']}.json",
+                                   (json.dumps(record, indent=1) + "\n").encode())
+                records.append(record)
+                print(f"done: {record['variant']} seed {record['seed']}: 3D R40 {record['ap3d_r40']:.2f} "
+                      f"({record['train_seconds']:.0f} s)", flush=True)
+        wall = time.perf_counter() - t0
 
-    print(f"synthetic heavy-occlusion split: {args.frames // 2} train / {args.frames - args.frames // 2} held-out "
-          f"frames, {args.epochs} epochs, seed {args.seed}, config {config_path.name}")
-    print(f"{'variant':<10}{'3D R40 mod':>12}{'3D R11 mod':>12}{'BEV R40 mod':>13}{'recall@0.7':>12}{'train s':>10}"
-          f"{'occ F1@0.5':>12}")
-    for variant, (result, inference, seconds) in rows.items():
-        r40, r11 = result.ap("Car", "3d", "moderate", recall_points=40), result.ap("Car", "3d", "moderate",
-                                                                                   recall_points=11)
-        bev = result.ap("Car", "bev", "moderate", recall_points=40)
-        f1 = next((f"{m.f1:.2f}" for m in inference.occupancy if abs(m.threshold - 0.5) < 1e-9), "-")
-        print(f"{variant:<10}{r40 or 0:>12.2f}{r11 or 0:>12.2f}{bev or 0:>13.2f}{inference.recall[0.7]:>12.3f}"
-              f"{seconds:>10.0f}{f1:>12}")
-    a, b = rows["BtcDet"][0], rows["BtcDet_1"][0]
-    for points in (40, 11):
-        diff = (a.ap("Car", "3d", "moderate", recall_points=points) or 0) - \
-               (b.ap("Car", "3d", "moderate", recall_points=points) or 0)
-        print(f"BtcDet - BtcDet_1, 3D R{points} moderate: {diff:+.2f} AP (paper, KITTI val R11: +2.86)")
-    timing = inference_seconds(Path(args.kitti_config), Path(args.kitti), args.frame, args.seed)
+    print(f"\nsynthetic heavy-occlusion split: {args.frames // 2} train / {args.frames - args.frames // 2} held-out "
+          f"frames, {args.epochs} epochs, config {config_path.name}, Car moderate, AP at IoU 0.7; {len(tasks)} runs "
+          f"this call in {wall:.0f} s wall ({args.jobs} jobs x {args.threads} threads)")
+    report(records, seeds, variants)
+    timing = inference_seconds(Path(args.kitti_config), Path(args.kitti), args.frame, seeds[0])
     if timing is not None:
-        print(f"full model ({Path(args.kitti_config).name}, untrained, seed {args.seed}) inference on KITTI "
-              f"{args.frame}, {args.threads} threads: {timing[0]:.2f} s per frame (target <= 1.5 s), "
+        print(f"\nfull model ({Path(args.kitti_config).name}, untrained, seed {seeds[0]}) inference on KITTI "
+              f"{args.frame}, {torch.get_num_threads()} threads: {timing[0]:.2f} s per frame (target <= 1.5 s), "
               f"{timing[1]} occupancy voxels fused into Psi")
 
 
