@@ -2,10 +2,12 @@
 and evaluated on those same frames. A model that cannot overfit six frames has a broken path somewhere between
 calib, FOV crop, anchors, targets and the ROI head; synthetic scenes, whose calib is fixed, cannot show that.
 
-    python benchmarks/bench_overfit_real.py [--epochs 100] [--batch-size 2] [--threads 2]
+    python benchmarks/bench_overfit_real.py [--epochs 100] [--batch-size 2] [--threads 2] [--eval-every 30]
 
 Augmentation is off (the point is memorising these frames, not generalising). The baseline measured in the same
-run is the untrained model (step 0) on the same frames. Issue 17's target: 3D AP >= 90 (Car moderate, R40).
+run is the untrained model (step 0) on the same frames. Training runs in pieces of --eval-every steps, each
+resumed from the last one's checkpoint (which equals an uninterrupted run, schedule included), with an evaluation
+between pieces; it stops early once the target is met. Issue 17's target: 3D AP >= 90 (Car moderate, R40).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from btc_prep.gtdb import build_gtdb
 from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
 
 REPO = Path(__file__).resolve().parents[1]
+TARGET = ("3D R40 moderate", 90.0)
 
 
 def scores(result) -> dict[str, float]:
@@ -45,6 +48,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=100)
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--eval-every", type=int, default=30, help="optimizer steps between evaluations")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     kitti = Path(args.kitti)
@@ -66,21 +70,30 @@ def main() -> None:
         frames = dataset_from_config(config, sources, training=False)
         torch.manual_seed(config.seed)
         before, _ = evaluate_model(BtcDet(config).eval(), frames)
-        t0 = time.perf_counter()
-        run = train(config, sources, tmp / "run", progress=True)
-        seconds = time.perf_counter() - t0
-        after, inference = evaluate_model(run.model.eval(), frames)
+        rows, seconds, run = {"untrained (baseline)": (scores(before), None)}, 0.0, None
+        while run is None or (run.state.epoch < config.optim.epochs and not met(rows)):
+            t0 = time.perf_counter()
+            goal = (0 if run is None else run.state.step) + args.eval_every
+            run = train(config, sources, tmp / "run", resume=run is not None, max_steps=goal, progress=True)
+            seconds += time.perf_counter() - t0
+            after, inference = evaluate_model(run.model.eval(), frames)
+            rows[f"after {run.state.step} steps"] = (scores(after), inference.recall[0.7])
+            print(f"step {run.state.step}: 3D R40 moderate {rows[f'after {run.state.step} steps'][0][TARGET[0]]:.2f}",
+                  flush=True)
 
-    rows = {"untrained (baseline)": scores(before), f"after {run.state.step} steps": scores(after)}
-    names = list(next(iter(rows.values())))
+    names = list(scores(before))
     print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames; "
-          f"batch {args.batch_size}, {args.epochs} epochs, no augmentation, {args.threads} threads, "
+          f"batch {args.batch_size}, up to {args.epochs} epochs, no augmentation, {args.threads} threads, "
           f"{seconds:.0f} s training ({seconds / max(run.state.step, 1):.2f} s per step)")
-    print(f"{'model':<24}" + "".join(f"{n:>18}" for n in names))
-    for label, values in rows.items():
-        print(f"{label:<24}" + "".join(f"{values[n]:>18.2f}" for n in names))
-    print(f"proposal recall at 3D IoU 0.7: {inference.recall[0.7]:.3f}; target 3D R40 moderate >= 90: "
-          f"{'met' if rows[f'after {run.state.step} steps']['3D R40 moderate'] >= 90 else 'NOT met'}")
+    print(f"{'model':<24}" + "".join(f"{n:>18}" for n in names) + f"{'recall@0.7':>12}")
+    for label, (values, recall) in rows.items():
+        print(f"{label:<24}" + "".join(f"{values[n]:>18.2f}" for n in names)
+              + (f"{recall:>12.3f}" if recall is not None else f"{'-':>12}"))
+    print(f"target {TARGET[0]} >= {TARGET[1]:g}: {'met' if met(rows) else 'NOT met'} after {run.state.step} steps")
+
+
+def met(rows: dict) -> bool:
+    return list(rows.values())[-1][0][TARGET[0]] >= TARGET[1]
 
 
 if __name__ == "__main__":
