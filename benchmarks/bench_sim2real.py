@@ -85,6 +85,20 @@ def ring_elevations(points: np.ndarray) -> np.ndarray:
     return np.array([np.median(elev[r]) for r in rings])
 
 
+def bottom_line(x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares box-bottom height z = c0 + c1 x (LiDAR frame): (coefficients, their covariance, RMS)."""
+    design = np.c_[np.ones(len(x)), x]
+    coef = np.linalg.lstsq(design, z, rcond=None)[0]
+    res = z - design @ coef
+    var = float(res @ res) / max(len(x) - 2, 1)
+    return coef, var * np.linalg.inv(design.T @ design), float(np.sqrt(var))
+
+
+def _car_bottoms(boxes: np.ndarray, names: list[str]) -> np.ndarray:
+    cars = boxes[[k for k, n in enumerate(names) if n == "Car"]]
+    return np.c_[cars[:, 0], cars[:, 2] - cars[:, 5] / 2]
+
+
 def _quantiles(v: np.ndarray) -> str:
     q = np.percentile(v, [10, 50, 90])
     return f"{v.mean():.3f} ({q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f})"
@@ -96,12 +110,13 @@ def real_statistics(kitti: Path) -> dict:
     layout = KittiLayout(kitti)
     sizes: dict[str, list] = {}
     ground, objects = [], {}
-    rings, scan_planes = [], []
+    rings, scan_planes, bottoms = [], [], []
     for fid in _sample_frames(kitti):
         labels, calib, points = read_label(layout.label(fid)), read_calib(layout.calib(fid)), \
             read_velodyne(layout.velodyne(fid))
         keep = [k for k, n in enumerate(labels.names) if n != "DontCare"]
         boxes = camera_to_lidar_boxes(labels.location[keep], labels.dimensions[keep], labels.rotation_y[keep], calib)
+        bottoms.append(_car_bottoms(boxes, [labels.names[k] for k in keep]))
         for k in keep:
             sizes.setdefault(labels.names[k], []).append(labels.dimensions[k][[2, 1, 0]])
         coef, res = _scan_ground(points)
@@ -119,13 +134,17 @@ def real_statistics(kitti: Path) -> dict:
         rings.append(ring_elevations(points))
     return {"sizes": {k: np.array(v) for k, v in sizes.items()}, "ground_intensity": np.concatenate(ground),
             "object_intensity": {k: np.concatenate(v) for k, v in objects.items()},
-            "rings": np.array([r for r in rings if len(r) == 64]), "scan_planes": np.array(scan_planes)}
+            "rings": np.array([r for r in rings if len(r) == 64]), "scan_planes": np.array(scan_planes),
+            "car_bottoms": np.concatenate(bottoms)}
 
 
 def synthetic_statistics(frames: int) -> dict:
-    """The same quantities on KittiRig frames, from the caster's own point owners."""
+    """The same quantities on KittiRig frames, from the caster's own point owners; car bottoms of both rigs."""
     config = SynthConfig()
     ground, objects = [], {}
+    bottoms = {type(rig).__name__: np.concatenate([_car_bottoms(f.boxes_lidar, f.labels.names) for f in
+                                     (generate_frame(config, i, rig) for i in range(frames))])
+               for rig in RIGS.values()}
     for i in range(frames):
         frame = generate_frame(config, i)
         r = np.hypot(frame.points[:, 0], frame.points[:, 1])
@@ -135,7 +154,7 @@ def synthetic_statistics(frames: int) -> dict:
         for j, name in enumerate(frame.labels.names):
             objects.setdefault(name, []).append(frame.points[frame.point_object == j, 3])
     return {"ground_intensity": np.concatenate(ground),
-            "object_intensity": {k: np.concatenate(v) for k, v in objects.items()}}
+            "object_intensity": {k: np.concatenate(v) for k, v in objects.items()}, "car_bottoms": bottoms}
 
 
 def print_statistics(kitti: Path, synth_frames: int) -> None:
@@ -148,6 +167,16 @@ def print_statistics(kitti: Path, synth_frames: int) -> None:
     planes = real["scan_planes"]
     print(f"scan road fit z = c0 x + c1 y + c2, median over frames: c0 {np.median(planes[:, 0]):.4f}, "
           f"c1 {np.median(planes[:, 1]):.4f}, c2 {np.median(planes[:, 2]):.3f} m")
+    real_bottoms = real["car_bottoms"]
+    at = float(real_bottoms[:, 0].mean())
+    coef, cov, rms = bottom_line(*real_bottoms.T)
+    print(f"car bottoms, LiDAR frame, z = c0 + c1 x at the sample cars' mean x = {at:.1f} m: sample "
+          f"({len(real_bottoms)} cars) {coef[0]:.3f} + {coef[1]:.4f} x = {coef @ (1, at):.3f} m "
+          f"(+- {np.sqrt(np.array((1, at)) @ cov @ (1, at)):.3f} m s.e., RMS {rms:.3f} m)", end="")
+    for name, v in synth["car_bottoms"].items():
+        c, _, r = bottom_line(*v.T)
+        print(f"; {name} ({len(v)} cars) {c[0]:.3f} + {c[1]:.4f} x = {c @ (1, at):.3f} m (RMS {r:.3f} m)", end="")
+    print()
     print("\nsizes (l, w, h) mean / std     sample                                   synthetic default")
     for name, v in sorted(real["sizes"].items(), key=lambda kv: -len(kv[1])):
         mean = ", ".join(f"{x:.2f}" for x in v.mean(axis=0))
