@@ -75,8 +75,6 @@ class BEVBackbone(nn.Module):
             c_in = num_filters[i]
         self.total_stride = down
         self.out_channels = int(sum(num_upsample_filters))
-        # Channels-last weights and activations: oneDNN then convolves without re-laying out every map.
-        self.to(memory_format=torch.channels_last)
 
     @classmethod
     def from_config(cls, in_channels: int, config: BevConfig) -> BEVBackbone:
@@ -90,7 +88,9 @@ class BEVBackbone(nn.Module):
         if h % self.total_stride or w % self.total_stride:
             raise ValueError(f"BEV map {h} x {w} is not divisible by the network's stride {self.total_stride}")
         outs = []
-        x = features.contiguous(memory_format=torch.channels_last)
+        # The default (NCHW) layout, not channels-last: oneDNN's channels-last conv backward took twice as long
+        # on this CPU for a forward that was no faster (benchmarks/bench_train.py, issue 17).
+        x = features.contiguous()
         for block, deblock in zip(self.blocks, self.deblocks):
             x = block(x)
             outs.append(deblock(x))
