@@ -86,18 +86,25 @@ def local_grid_points(rois: Tensor, grid_size: tuple[int, int, int], shift_lambd
 
 
 @numba.njit(nogil=True, cache=True)
+def _weighted_row(table, rows, weights, p, out, n, lo, hi):
+    """out[n, lo:hi] = the sum over point p's corners k with rows[p, k] >= 0, in corner order, of
+    table[rows[p, k], lo:hi] * weights[p, k]."""
+    for c in range(lo, hi):
+        out[n, c] = 0
+    for k in range(rows.shape[1]):
+        row = rows[p, k]
+        if row >= 0:
+            w = weights[p, k]
+            for c in range(lo, hi):
+                out[n, c] += table[row, c] * w
+
+
+@numba.njit(nogil=True, cache=True)
 def _gather_kernel(table, rows, weights, out, lo, hi):
     """out[p, lo:hi] = sum over the corners k with rows[p, k] >= 0, in corner order, of
     table[rows[p, k], lo:hi] * weights[p, k]: the torch loop's sums, bit for bit (no FMA contraction)."""
     for p in range(rows.shape[0]):
-        for c in range(lo, hi):
-            out[p, c] = 0
-        for k in range(rows.shape[1]):
-            row = rows[p, k]
-            if row >= 0:
-                w = weights[p, k]
-                for c in range(lo, hi):
-                    out[p, c] += table[row, c] * w
+        _weighted_row(table, rows, weights, p, out, p, lo, hi)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -118,16 +125,19 @@ def _numba_kernels(tensor: Tensor) -> bool:
     return tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64)
 
 
+def _in_halves(work, n: int) -> list:
+    """[work(0, n)], or [work(0, n // 2), work(n // 2, n)] on two threads when torch has two or more: the
+    kernels compute each output number alone, so the split never changes a bit."""
+    if torch.get_num_threads() < 2 or n < 2:
+        return [work(0, n)]
+    half = n // 2
+    return list(run_two(lambda: work(0, half), lambda: work(half, n)))
+
+
 def _by_channel_halves(kernel, a: Tensor, rows: Tensor, weights: Tensor, out: Tensor) -> None:
-    """kernel over all channels, on two threads (one channel half each) when torch has two or more: each
-    output number is summed in the same order either way."""
+    """kernel over all channels, one channel half per thread (_in_halves)."""
     args = (a.numpy(), rows.numpy(), weights.numpy(), out.numpy())
-    channels = out.shape[1]
-    if torch.get_num_threads() < 2 or channels < 2:
-        kernel(*args, 0, channels)
-        return
-    half = channels // 2
-    run_two(lambda: kernel(*args, 0, half), lambda: kernel(*args, half, channels))
+    _in_halves(lambda lo, hi: kernel(*args, lo, hi), out.shape[1])
 
 
 class _WeightedGather(torch.autograd.Function):
@@ -172,14 +182,7 @@ def _gather_nonzero_kernel(table, rows, weights, out, keep, start, stop):
     from row 0 on, their points to keep; returns how many."""
     n = 0
     for p in range(start, stop):
-        for c in range(table.shape[1]):
-            out[n, c] = 0
-        for k in range(rows.shape[1]):
-            row = rows[p, k]
-            if row >= 0:
-                w = weights[p, k]
-                for c in range(table.shape[1]):
-                    out[n, c] += table[row, c] * w
+        _weighted_row(table, rows, weights, p, out, n, 0, table.shape[1])
         for c in range(table.shape[1]):
             if out[n, c] != 0:
                 keep[n] = p
@@ -196,17 +199,14 @@ class _WeightedGatherNonzero(torch.autograd.Function):
     @staticmethod
     def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
         t, r, w = table.detach().contiguous().numpy(), rows.numpy(), weights.numpy()
-        n_points = rows.shape[0]
-        halves = [(0, n_points)] if torch.get_num_threads() < 2 else [(0, n_points // 2), (n_points // 2, n_points)]
-        outs = [table.new_empty(hi - lo, table.shape[1]) for lo, hi in halves]
-        keeps = [torch.empty(hi - lo, dtype=torch.long) for lo, hi in halves]
 
-        def work(j: int) -> int:
-            return _gather_nonzero_kernel(t, r, w, outs[j].numpy(), keeps[j].numpy(), *halves[j])
+        def work(lo: int, hi: int) -> tuple[Tensor, Tensor]:
+            out, keep = table.new_empty(hi - lo, table.shape[1]), torch.empty(hi - lo, dtype=torch.long)
+            n = _gather_nonzero_kernel(t, r, w, out.numpy(), keep.numpy(), lo, hi)
+            return out[:n], keep[:n]
 
-        counts = [work(0)] if len(halves) == 1 else list(run_two(lambda: work(0), lambda: work(1)))
-        out = torch.cat([o[:n] for o, n in zip(outs, counts)])
-        keep = torch.cat([k[:n] for k, n in zip(keeps, counts)])
+        parts = _in_halves(work, rows.shape[0])
+        out, keep = torch.cat([o for o, _ in parts]), torch.cat([k for _, k in parts])
         if ctx.needs_input_grad[0]:
             ctx.save_for_backward(rows[keep], weights[keep])
         ctx.table_rows = table.shape[0]
@@ -265,11 +265,7 @@ def _corners(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index:
         weights = torch.empty(n_points, 8, dtype=source.features.dtype)
         args = (points.contiguous().numpy(), batch_index.long().contiguous().numpy(), origin.numpy(), step.numpy(),
                 lut.numpy(), torch.ones(1, dtype=weights.dtype).numpy(), rows.numpy(), weights.numpy())
-        if torch.get_num_threads() < 2:
-            _corner_kernel(*args, 0, n_points)
-        else:
-            run_two(lambda: _corner_kernel(*args, 0, n_points // 2), lambda: _corner_kernel(*args, n_points // 2,
-                                                                                              n_points))
+        _in_halves(lambda lo, hi: _corner_kernel(*args, lo, hi), n_points)
         return rows, weights
     # Keys in the grid padded by one cell: the 8 corners of a cell in [-1, size - 1] then have keys
     # base + constant offsets that never wrap into another row.
