@@ -31,8 +31,8 @@ from .grid import STAGE_LAYERS, STAGE_PADDING, conv_output_size
 from .point_pool import PointBranch, PointSet, grid_centres
 from .roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample, trilinear_sample_nonzero
 from .rpn import smooth_l1, wrap_angle
-from .sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d, bn_relu, flat_keys
-from .sparse.rulebook import _decode
+from .sparse import (SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d, bn_relu, decode_keys,
+                     flat_keys)
 
 # Paddings of the three stride-2 windows between Psi's input grid and its stage-4 (released f_geo) grid.
 FGEO_PADDINGS = [STAGE_PADDING[i] for i in (2, 3, 4)]
@@ -126,7 +126,7 @@ class LocalGeometry(nn.Module):
             parts.append(pooled)
             # Unique flat keys: the canonical (b, z, y, x) order of a row-wise unique, at a 1-D sort's cost.
             keys = torch.unique(flat_keys(torch.cat([sites, pooled.indices]), base.spatial_shape))
-            sites = _decode(keys, base.spatial_shape)
+            sites = decode_keys(keys, base.spatial_shape)
         for part in parts:
             if part.spatial_shape != base.spatial_shape:
                 raise ValueError(f"f_geo parts on different grids: {part.spatial_shape} vs the base stage's "
@@ -278,11 +278,7 @@ class SparseGridAggregation(nn.Module):
     def from_active(self, features: Tensor, active: Tensor, grids: int) -> Tensor:
         """The same from the non-zero cells only: their features (A, C) and flat (grid, z, y, x) indices
         active (A,), ascending (trilinear_sample_nonzero's output) -> (grids, C)."""
-        gz, gy, gx = self.grid_zyx
-        per_grid = gz * gy * gx
-        indices = torch.stack([active // per_grid, active % per_grid // (gy * gx), active % (gy * gx) // gx,
-                               active % gx], dim=1).to(torch.int32)
-        out = self.layers(SparseTensor(features, indices, (gz, gy, gx), grids))
+        out = self.layers(SparseTensor(features, decode_keys(active, self.grid_zyx), self.grid_zyx, grids))
         result = features.new_zeros(grids, features.shape[1])
         return result.index_put((out.indices[:, 0].long(),), out.features)
 

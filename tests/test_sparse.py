@@ -18,6 +18,8 @@ from btc_model.sparse import (
     build_conv,
     build_subm,
     build_transpose,
+    decode_keys,
+    flat_keys,
     cat_features,
     convert_spconv_state_dict,
     weight_from_spconv1,
@@ -685,3 +687,12 @@ def test_narrow_output_layers_match_dense(kind):
     layer = init_layer(layer, 51).double()
     assert conv_module._multiply_first(layer.weight.reshape(27, 16, 1))
     check_against_dense(x, layer, op)
+
+
+def test_decode_keys_inverts_flat_keys_in_key_order():
+    shape = (3, 5, 7)
+    indices = torch.tensor([[b, z, y, x] for b in range(2) for z in range(3) for y in range(5) for x in range(7)],
+                           dtype=torch.int32)
+    keys = flat_keys(indices, shape)
+    assert torch.equal(keys, torch.arange(len(indices)))  # (b, z, y, x) order, dense, by hand
+    assert torch.equal(decode_keys(keys, shape), indices)

@@ -20,11 +20,11 @@ from .spconv_compat import (
     weight_to_spconv1,
     weight_to_spconv2,
 )
-from .tensor import SparseTensor, cat_features, flat_keys
+from .tensor import SparseTensor, cat_features, decode_keys, flat_keys
 
 __all__ = [
     "Rulebook", "SparseConv3d", "SparseConvTranspose3d", "SparseInverseConv3d", "SparseMaxPool3d", "SparseModule",
     "SparseSequential", "SparseTensor", "SubMConv3d", "bn_relu", "build_conv", "build_subm", "build_transpose",
-    "cat_features", "conv_output_shape", "convert_spconv_state_dict", "flat_keys", "pair_conv", "spconv_available",
-    "transpose_output_shape", "weight_from_spconv1", "weight_from_spconv2", "weight_to_spconv1", "weight_to_spconv2",
+    "cat_features", "conv_output_shape", "convert_spconv_state_dict", "decode_keys", "flat_keys", "pair_conv",
+    "spconv_available", "transpose_output_shape", "weight_from_spconv1", "weight_from_spconv2", "weight_to_spconv1", "weight_to_spconv2",
 ]

@@ -18,7 +18,7 @@ import torch
 
 from ..grid import layer_output_shape
 from . import rulebook_cpu
-from .tensor import Shape3, flat_keys
+from .tensor import Shape3, decode_keys, flat_keys
 from .threads import single_intra_op_thread
 
 
@@ -70,16 +70,6 @@ def transpose_output_shape(
     if min(out) < 1:
         raise ValueError(f"transposed kernel {kernel_size}, stride {stride}, padding {padding} give empty grid {out}")
     return out
-
-
-def _decode(keys: torch.Tensor, shape: Shape3) -> torch.Tensor:
-    z, y, x = shape
-    xs = keys % x
-    rest = keys // x
-    ys = rest % y
-    rest = rest // y
-    zs = rest % z
-    return torch.stack([rest // z, zs, ys, xs], dim=1).to(torch.int32)
 
 
 def _empty_pairs(device: torch.device) -> torch.Tensor:
@@ -228,7 +218,7 @@ def _build_strided(
     # each pair's output row. The order depends only on the site set, so any two layers producing the same
     # set (a max-pool and a conv of one input, say) line up exactly.
     uniq, pout = torch.unique(torch.cat(keys), sorted=True, return_inverse=True)
-    out_indices = _decode(uniq, out_shape)
+    out_indices = decode_keys(uniq, out_shape)
     return Rulebook(kind, kernel_size, stride, padding, indices, out_indices, in_shape, out_shape,
                     pin, pout, tuple(int(c) for c in counts), None)
 

@@ -101,6 +101,17 @@ def flat_keys(indices: torch.Tensor, spatial_shape: Shape3, pad: Shape3 = (0, 0,
     return ((idx[:, 0] * zp + idx[:, 1] + pad[0]) * yp + idx[:, 2] + pad[1]) * xp + idx[:, 3] + pad[2]
 
 
+def decode_keys(keys: torch.Tensor, spatial_shape: Shape3) -> torch.Tensor:
+    """The (K, 4) int32 (b, z, y, x) indices of flat_keys' keys (unpadded grid)."""
+    z, y, x = spatial_shape
+    xs = keys % x
+    rest = keys // x
+    ys = rest % y
+    rest = rest // y
+    zs = rest % z
+    return torch.stack([rest // z, zs, ys, xs], dim=1).to(torch.int32)
+
+
 def cat_features(*tensors: SparseTensor) -> SparseTensor:
     """Concatenate the channels of tensors that share one index set (same sites in the same order)."""
     if not tensors:
