@@ -170,6 +170,11 @@ def main() -> None:
     parser.add_argument("--kitti-config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
     parser.add_argument("--frame", default="000008")
     args = parser.parse_args()
+    for name in ("epochs", "jobs", "threads"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if args.frames < 2:
+        parser.error("--frames must be at least 2 (half train, half held-out)")
     config_path = Path(args.config).resolve()
     settings = {"config": str(config_path), "frames": args.frames, "epochs": args.epochs}
     seeds, variants = list(dict.fromkeys(args.seeds)), list(dict.fromkeys(args.variants))

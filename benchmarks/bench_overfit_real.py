@@ -50,6 +50,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--eval-every", type=int, default=30, help="optimizer steps between evaluations")
     args = parser.parse_args()
+    for name in ("epochs", "batch_size", "threads", "eval_every"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     kitti = Path(args.kitti)
     if not (kitti / "ImageSets" / "train.txt").is_file():
