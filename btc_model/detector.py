@@ -57,8 +57,9 @@ class BtcDet(nn.Module):
                                        tuple(occ.fusion_layers) if self.occupancy_source.fuses else ())
         depth = data.stage_shapes().out[0]
         if depth < 1:
-            raise ValueError(f"the voxel grid has {self.voxel_grid.spatial_shape[0]} height cells; Psi needs at "
-                             "least 25 (8x down-sampling plus the height-reducing output conv)")
+            raise ValueError(f"the voxel grid has {self.voxel_grid.shape_xyz[2]} height layers (sparse grid "
+                             f"{self.voxel_grid.spatial_shape[0]} cells with its empty top one); Psi needs at least "
+                             "25 cells (8x down-sampling plus the height-reducing output conv)")
         self.height_compression = HeightCompression()
         self.bev = BEVBackbone.from_config(channels[4] * depth, model.bev)
         self.rpn = AnchorHead.from_config(config, self.bev.out_channels)

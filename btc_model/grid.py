@@ -18,6 +18,10 @@ STAGE_PADDING: dict[int, Shape3] = {2: (1, 1, 1), 3: (1, 1, 1), 4: (0, 1, 1)}
 STAGE_LAYERS: dict[int, Layer] = {i: ((3, 3, 3), (2, 2, 2), p) for i, p in STAGE_PADDING.items()}
 # Psi's height-reducing output conv, before the BEV view.
 OUT_LAYER: Layer = ((3, 1, 1), (2, 1, 1), (0, 0, 0))
+# The sparse grid is one cell taller than the voxels, as SECOND's and the released code's (sparse_shape = grid
+# size + [1, 0, 0]): KITTI's 40 voxel layers make 41 cells, so that stage 4 keeps 5 height cells (f_geo's
+# 400 x 352 x 5, App. D) and the BEV map two height slices. With 40 cells stage 4 would have 4 and the BEV map one.
+EMPTY_TOP_CELLS = 1
 # Psi down-samples x and y by this (three stride-2 stages); the RPN runs at that resolution.
 BACKBONE_STRIDE = 8
 

@@ -28,6 +28,11 @@ def test_defaults_are_the_papers():
     assert c.data.point_cloud_range == (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
     assert c.data.voxel_size == (0.05, 0.05, 0.1)
     assert c.data.grid_size == (1408, 1600, 40) and c.data.bev_feature_shape == (200, 176)
+    # The released sparse_shape [41, 1600, 1408]: stage 4 keeps 5 height cells (f_geo's 400 x 352 x 5 comes
+    # from it) and Psi's output 2, so the BEV map has 2 x 128 = 256 channels.
+    shapes = c.data.stage_shapes()
+    assert c.data.voxel_grid().spatial_shape == (41, 1600, 1408)
+    assert shapes.stages[2] == (11, 400, 352) and shapes.stages[3] == (5, 200, 176) and shapes.out == (2, 200, 176)
     assert dict(c.data.augment.gt_sample_counts) == {"Car": 15, "Pedestrian": 10, "Cyclist": 10}
     assert c.data.augment.rotation_range == (-math.pi / 4, math.pi / 4)
     assert c.data.augment.scale_range == (0.95, 1.05)
@@ -105,7 +110,7 @@ def test_unknown_key_names_file_and_dotted_key(tmp_path):
     ("[data]\nvoxel_size = [0.07, 0.05, 0.1]\n", r"not a whole number of 0\.07 m voxels"),
     ("variant = 'BtcDet_9'\n", r"variant: 'BtcDet_9' is not one of"),
     ("[model.roi]\nfgeo_layout = 'stride4'\n", r"model\.roi\.fgeo_layout: 'stride4' is not one of 'paper', 'released'"),
-    ("[data]\npoint_cloud_range = [0, -40, -3, 70.4, 40, -2.2]\n", r"'paper' needs at least 3 z cells"),
+    ("[data]\npoint_cloud_range = [0, -40, -3, 70.4, 40, -2.4]\n", r"'paper' needs at least 3 z cells"),
     ("[model.roi]\naggregation = 'mixed'\n", r"model\.roi\.aggregation: 'mixed' is not one of 'sparse', 'dense'"),
     ("[model.roi]\nraw_point_samples = [16, 16]\n", r"model\.roi\.raw_point_radii: needs one sample count per radius"),
     ("[data]\nmax_voxels_train = 16000\n", r"unknown key data\.max_voxels_train"),

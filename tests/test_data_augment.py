@@ -134,7 +134,9 @@ def test_voxelize_against_dict_reference():
         ix, iy, iz = int(np.floor(p[0] / 0.5)), int(np.floor((p[1] + 4) / 0.5)), int(np.floor((p[2] + 1) / 0.25))
         if 0 <= ix < 16 and 0 <= iy < 16 and 0 <= iz < 8:
             ref.setdefault((iz, iy, ix), []).append(p)
-    assert grid.spatial_shape == (8, 16, 16)
+    # The sparse grid has one empty layer above the voxels' 8 (SECOND's sparse_shape): nothing lands in it.
+    assert grid.shape_xyz == (16, 16, 8) and grid.spatial_shape == (9, 16, 16)
+    assert vox.coords[:, 0].max() == 7
     assert len(vox.coords) == len(ref)
     for c, f, n in zip(vox.coords, vox.features, vox.num_points):
         members = np.array(ref[tuple(c)])

@@ -249,11 +249,12 @@ def test_fgeo_sites_line_up_with_gathered_dense_values(layout):
     if layout == "released":
         assert out.features.shape[0] == combined.num_sites and torch.equal(out.indices, combined.indices)
     else:
-        # The z-only window: same (b, y, x) columns, z from 10 stage-3 cells (40 voxels) to 4.
-        assert combined.spatial_shape == (10, 64, 64) and out.spatial_shape == (4, 64, 64)
+        # The z-only window: same (b, y, x) columns, z from 11 stage-3 cells (40 voxels and the empty top cell)
+        # to 5, as App. D's 400 x 352 x 5 on KITTI.
+        assert combined.spatial_shape == (11, 64, 64) and out.spatial_shape == (5, 64, 64)
         columns = {(b, y, x) for b, _, y, x in combined.indices.tolist()}
         assert {(b, y, x) for b, _, y, x in out.indices.tolist()} == columns
-        want = {(b, o, y, x) for b, z, y, x in combined.indices.tolist() for o in range(4) if 2 * o <= z <= 2 * o + 2}
+        want = {(b, o, y, x) for b, z, y, x in combined.indices.tolist() for o in range(5) if 2 * o <= z <= 2 * o + 2}
         assert {tuple(r) for r in out.indices.tolist()} == want
     with pytest.raises(ValueError, match="occupancy"):
         geo.combine(stages, None)

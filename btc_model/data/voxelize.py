@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..grid import EMPTY_TOP_CELLS
+
 
 @dataclass(frozen=True)
 class VoxelGrid:
@@ -21,9 +23,10 @@ class VoxelGrid:
 
     @property
     def spatial_shape(self) -> tuple[int, int, int]:
-        """(z, y, x) size, the order of sparse-tensor indices."""
+        """(z, y, x) size of the sparse grid the detector's tensors live on, the order of sparse-tensor indices:
+        the voxel cells plus EMPTY_TOP_CELLS empty layers above the range (no point is ever voxelized there)."""
         nx, ny, nz = self.shape_xyz
-        return nz, ny, nx
+        return nz + EMPTY_TOP_CELLS, ny, nx
 
 
 @dataclass
