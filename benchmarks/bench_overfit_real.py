@@ -4,41 +4,73 @@ calib, FOV crop, anchors, targets and the ROI head; synthetic scenes, whose cali
 
     python benchmarks/bench_overfit_real.py [--epochs 100] [--batch-size 2] [--threads 2] [--eval-every 30]
 
+AP on six frames. The devkit samples the precision-recall curve at 41 thresholds taken from the true positives,
+so n < 41 valid objects cap AP_R40 at 100 (n - 1) / 40, even for perfect boxes (docs/evaluation.md); the
+sample's 6 train frames have 11 moderate cars, a cap of 25.0. The AP is therefore computed with every frame and
+its predictions listed K times, K the smallest count that gives each difficulty >= 41 valid cars: that is the
+same precision-recall curve (every count scales by K), sampled without the cap. The label files themselves as
+detections score 100 on it, which this run checks and prints as its first row. The single-copy AP (the capped
+one) is printed beside it.
+
 Augmentation is off (the point is memorising these frames, not generalising). The baseline measured in the same
 run is the untrained model (step 0) on the same frames. Training runs in pieces of --eval-every steps, each
 resumed from the last one's checkpoint (which equals an uninterrupted run, schedule included), with an evaluation
-between pieces; it stops early once the target is met. Issue 17's target: 3D AP >= 90 (Car moderate, R40).
+between pieces; it stops early once the target is met. Issue 17's target: 3D AP >= 90 (Car moderate, R40, on
+the repeated frames).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from btc_model.config import load_config
 from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
-from btc_model.infer import evaluate_model
+from btc_model.evaluation import evaluate
+from btc_model.infer import ground_truth_labels, run_inference
 from btc_model.train import dataset_from_config, train
 from btc_prep.gtdb import build_gtdb
+from btc_prep.kitti import Labels
 from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET = ("3D R40 moderate", 90.0)
+MIN_VALID = 41  # the devkit's recall samples: fewer valid objects cap the AP (docs/evaluation.md)
 
 
-def scores(result) -> dict[str, float]:
-    out = {}
-    for difficulty in ("easy", "moderate", "hard"):
-        out[f"3D R40 {difficulty}"] = result.ap("Car", "3d", difficulty, recall_points=40) or 0.0
+def scores(gt: list[Labels], predictions: list[Labels], copies: int) -> dict[str, float]:
+    """Car AP of the predictions with every frame listed `copies` times, and the single-copy 3D R40 moderate."""
+    result = evaluate(gt * copies, predictions * copies, classes=("Car",))
+    single = evaluate(gt, predictions, classes=("Car",))
+    out = {f"3D R40 {d}": result.ap("Car", "3d", d, recall_points=40) or 0.0 for d in ("easy", "moderate", "hard")}
     out["BEV R40 moderate"] = result.ap("Car", "bev", "moderate", recall_points=40) or 0.0
     out["3D R11 moderate"] = result.ap("Car", "3d", "moderate", recall_points=11) or 0.0
+    out["single copy 3D R40 mod"] = single.ap("Car", "3d", "moderate", recall_points=40) or 0.0
     return out
+
+
+def labels_as_detections(gt: list[Labels]) -> list[Labels]:
+    return [dataclasses.replace(g, score=np.ones(len(g))) for g in gt]
+
+
+def copies_needed(gt: list[Labels]) -> int:
+    n_valid = evaluate(gt, labels_as_detections(gt), classes=("Car",)).n_gt[0]
+    if n_valid.min() < 1:
+        raise SystemExit(f"a difficulty has no valid car in these frames ({n_valid.tolist()}): nothing to overfit")
+    return int(math.ceil(MIN_VALID / n_valid.min()))
+
+
+def model_scores(model: BtcDet, frames, gt: list[Labels], copies: int) -> tuple[dict[str, float], float]:
+    inference = run_inference(model.eval(), frames)
+    return scores(gt, inference.predictions, copies), inference.recall[0.7]
 
 
 def main() -> None:
@@ -71,26 +103,31 @@ def main() -> None:
                         classes=("Car",))
         sources = DataSources(kitti, tmp / "gtdb", "train", tmp / "shapes")
         frames = dataset_from_config(config, sources, training=False)
+        gt = ground_truth_labels(frames, [f["frame_id"] for f in frames.frames])
+        copies = copies_needed(gt)
+        rows = {"label files as detections": (scores(gt, labels_as_detections(gt), copies), None)}
         torch.manual_seed(config.seed)
-        before, _ = evaluate_model(BtcDet(config).eval(), frames)
-        rows, seconds, run = {"untrained (baseline)": (scores(before), None)}, 0.0, None
+        rows["untrained (baseline)"] = model_scores(BtcDet(config), frames, gt, copies)
+        seconds, run = 0.0, None
         while run is None or (run.state.epoch < config.optim.epochs and not met(rows)):
             t0 = time.perf_counter()
             goal = (0 if run is None else run.state.step) + args.eval_every
             run = train(config, sources, tmp / "run", resume=run is not None, max_steps=goal, progress=True)
             seconds += time.perf_counter() - t0
-            after, inference = evaluate_model(run.model.eval(), frames)
-            rows[f"after {run.state.step} steps"] = (scores(after), inference.recall[0.7])
-            print(f"step {run.state.step}: 3D R40 moderate {rows[f'after {run.state.step} steps'][0][TARGET[0]]:.2f}",
-                  flush=True)
+            label = f"after {run.state.step} steps"
+            rows[label] = model_scores(run.model, frames, gt, copies)
+            values, recall = rows[label]
+            print(f"step {run.state.step}: {TARGET[0]} {values[TARGET[0]]:.2f} (single copy "
+                  f"{values['single copy 3D R40 mod']:.2f}), detection recall@0.7 {recall:.3f}", flush=True)
 
-    names = list(scores(before))
-    print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames; "
+    names = list(rows["label files as detections"][0])
+    print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames listed {copies} "
+          f"times; "
           f"batch {args.batch_size}, up to {args.epochs} epochs, no augmentation, {args.threads} threads, "
           f"{seconds:.0f} s training ({seconds / max(run.state.step, 1):.2f} s per step)")
-    print(f"{'model':<24}" + "".join(f"{n:>18}" for n in names) + f"{'recall@0.7':>12}")
+    print(f"{'model':<26}" + "".join(f"{n:>24}" for n in names) + f"{'recall@0.7':>12}")
     for label, (values, recall) in rows.items():
-        print(f"{label:<24}" + "".join(f"{values[n]:>18.2f}" for n in names)
+        print(f"{label:<26}" + "".join(f"{values[n]:>24.2f}" for n in names)
               + (f"{recall:>12.3f}" if recall is not None else f"{'-':>12}"))
     print(f"target {TARGET[0]} >= {TARGET[1]:g}: {'met' if met(rows) else 'NOT met'} after {run.state.step} steps")
 
