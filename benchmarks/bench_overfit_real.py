@@ -65,7 +65,7 @@ def copies_needed(gt: list[Labels]) -> int:
     n_valid = evaluate(gt, labels_as_detections(gt), classes=("Car",)).n_gt[0]
     if n_valid.min() < 1:
         raise SystemExit(f"a difficulty has no valid car in these frames ({n_valid.tolist()}): nothing to overfit")
-    return int(math.ceil(MIN_VALID / n_valid.min()))
+    return math.ceil(MIN_VALID / n_valid.min())
 
 
 def model_scores(model: BtcDet, frames, gt: list[Labels], copies: int) -> tuple[dict[str, float], float]:

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from .boxes import rotate_xy, unrotate_xy
-from .roi_pool import GRID_SHIFTS, _numba_kernels
+from .roi_pool import GRID_SHIFTS, uses_numba_kernels
 
 # Candidate (proposal, point) distances computed at once: bounds the (R, 27, M) temporaries.
 _DISTANCES_PER_CHUNK = 1 << 23
@@ -95,7 +95,7 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
     width = int(counts.max()) if counts.numel() else 0
     if width == 0:
         return results
-    if _numba_kernels(points):
+    if uses_numba_kernels(points):
         offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
         kmax = max(nsamples)
         idx = torch.empty(len(nsamples), num_groups, per_group, kmax, dtype=torch.long)

@@ -120,7 +120,7 @@ def _scatter_kernel(grad, rows, weights, grad_table, lo, hi):
                     grad_table[row, c] += grad[p, c] * w
 
 
-def _numba_kernels(tensor: Tensor) -> bool:
+def uses_numba_kernels(tensor: Tensor) -> bool:
     """Whether the CPU kernels (numba: float32 / float64 arrays) take `tensor`'s work; else torch ops."""
     return tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64)
 
@@ -152,7 +152,7 @@ class _WeightedGather(torch.autograd.Function):
     def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> Tensor:
         ctx.save_for_backward(rows, weights)
         ctx.table_rows = table.shape[0]
-        if _numba_kernels(table):
+        if uses_numba_kernels(table):
             out = table.new_empty(rows.shape[0], table.shape[1])
             _by_channel_halves(_gather_kernel, table.detach().contiguous(), rows, weights, out)
             return out
@@ -167,7 +167,7 @@ class _WeightedGather(torch.autograd.Function):
     def backward(ctx, grad: Tensor):
         rows, weights = ctx.saved_tensors
         grad_table = grad.new_zeros(ctx.table_rows, grad.shape[1])
-        if _numba_kernels(grad):
+        if uses_numba_kernels(grad):
             _by_channel_halves(_scatter_kernel, grad.contiguous(), rows, weights, grad_table)
             return grad_table, None, None
         for k in range(rows.shape[1]):
@@ -255,7 +255,7 @@ def _corners(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index:
     origin = torch.tensor(frame.origin, dtype=points.dtype, device=dev)
     step = torch.tensor(frame.step, dtype=points.dtype, device=dev)
     zs, ys, xs = source.spatial_shape
-    if _numba_kernels(points) and _numba_kernels(source.features):
+    if uses_numba_kernels(points) and uses_numba_kernels(source.features):
         # A dense table of site rows: 4 bytes per cell of the map (5.6 MB per sample for the paper's
         # 5 x 400 x 352 f_geo), for an O(1) lookup per corner.
         lut = torch.full((source.batch_size, zs, ys, xs), -1, dtype=torch.int32)
@@ -320,7 +320,7 @@ def trilinear_sample_nonzero(source: SparseTensor, frame: MapFrame, points: Tens
     if points.shape[0] == 0 or source.num_sites == 0:
         return source.features.new_zeros(0, c), torch.zeros(0, dtype=torch.long, device=points.device)
     rows, weights = _corners(source, frame, points, batch_index)
-    if _numba_kernels(source.features):
+    if uses_numba_kernels(source.features):
         return _WeightedGatherNonzero.apply(source.features, rows, weights)
     out = _WeightedGather.apply(source.features, rows, weights)
     keep = torch.nonzero((out != 0).any(dim=1), as_tuple=True)[0]

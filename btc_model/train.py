@@ -109,12 +109,18 @@ def build_optimizer(model: BtcDet, config: BtcDetConfig, steps_total: int
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    # numpy's state is stored as a tensor and Python scalars: torch's safe loader (weights_only) refuses arrays.
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": random.getstate(),
+            "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
 
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
     random.setstate(state["python"])
 
 
@@ -126,8 +132,16 @@ def save_checkpoint(path: Path, model: BtcDet, optimizer, scheduler, state: Trai
 
 
 def _load_failure(err: Exception) -> str:
-    """A one-line reason from torch.load's error (torch appends paragraphs of advice to the first sentence)."""
-    text = str(err).splitlines()[0] if str(err) else ""
+    """A one-line reason from torch.load's error: torch appends paragraphs of advice to the first sentence, and
+    the safe loader's own reason follows "WeightsUnpickler error:", on that line or the next."""
+    lines = str(err).splitlines()
+    for k, line in enumerate(lines):
+        if "WeightsUnpickler error:" in line:
+            text = line.split("WeightsUnpickler error:", 1)[1].strip() or (lines[k + 1] if k + 1 < len(lines) else "")
+            break
+    else:
+        text = lines[0] if lines else ""
+    text = text.strip()
     return f"{type(err).__name__}: {text.split('. ')[0].rstrip('.')}" if text else type(err).__name__
 
 
@@ -135,6 +149,7 @@ def _load_failure(err: Exception) -> str:
 _CHECKPOINT_KEYS = {"config": dict, "model": dict, "optimizer": dict, "scheduler": dict, "epoch": int, "step": int,
                     "rng": dict}
 _RNG_KEYS = ("torch", "numpy", "python")
+_NUMPY_RNG_KEYS = ("kind", "keys", "pos", "has_gauss", "cached_gaussian")
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
@@ -146,9 +161,14 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if path.stat().st_size == 0:
         raise InputError(path, "empty file, not a checkpoint")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+        # The safe loader: a checkpoint from elsewhere cannot run code when it is read.
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - unpickling arbitrary bytes raises nearly any type (OSError, ...)
-        raise InputError(path, f"not a readable torch checkpoint ({_load_failure(err)})") from None
+        reason = _load_failure(err)
+        if "Unsupported global" in reason:
+            raise InputError(path, f"refused by torch's safe loader (weights_only): {reason}; a btcdet checkpoint "
+                                   "holds only tensors and plain values") from None
+        raise InputError(path, f"not a readable torch checkpoint ({reason})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(path, f"not a btcdet checkpoint (expected format {CHECKPOINT_FORMAT})")
     missing = [k for k in _CHECKPOINT_KEYS if k not in ckpt]
@@ -159,8 +179,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise InputError(path, f"corrupt checkpoint: wrong type for {', '.join(wrong)}")
     if ckpt["epoch"] < 0 or ckpt["step"] < 0:
         raise InputError(path, f"corrupt checkpoint: epoch {ckpt['epoch']}, step {ckpt['step']}")
-    if any(k not in ckpt["rng"] for k in _RNG_KEYS):
-        raise InputError(path, f"corrupt checkpoint: rng needs {', '.join(_RNG_KEYS)}")
+    if any(k not in ckpt["rng"] for k in _RNG_KEYS) or not isinstance(ckpt["rng"]["numpy"], dict) or \
+            any(k not in ckpt["rng"]["numpy"] for k in _NUMPY_RNG_KEYS):
+        raise InputError(path, f"corrupt checkpoint: rng needs {', '.join(_RNG_KEYS)} "
+                               f"(numpy: {', '.join(_NUMPY_RNG_KEYS)})")
     # Optional: checkpoints from before the precision switch have no scaler, and resume fine without one.
     if not isinstance(ckpt.get("scaler", {}), dict):
         raise InputError(path, "corrupt checkpoint: wrong type for scaler")

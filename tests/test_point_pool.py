@@ -33,7 +33,7 @@ def brute_ball_query(points, point_batch, centres, centre_batch, radius, k):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ball_query_matches_brute_force(monkeypatch, seed, kernel):
     """Both paths (the CPU kernel and the torch ops other devices run) against brute force."""
-    monkeypatch.setattr(point_pool, "_numba_kernels", lambda tensor: kernel)
+    monkeypatch.setattr(point_pool, "uses_numba_kernels", lambda tensor: kernel)
     g = torch.Generator().manual_seed(seed)
     points = torch.rand(300, 3, generator=g, dtype=torch.float64) * torch.tensor([6.0, 4.0, 2.0], dtype=torch.float64)
     point_batch = (torch.rand(300, generator=g) < 0.4).long()
@@ -67,7 +67,7 @@ def test_ball_query_paths_agree_in_float32(monkeypatch):
     reach = (centres - rois[:, None, :3]).norm(dim=-1).amax(1) + max(radii)
     got = {}
     for kernel in (True, False):
-        monkeypatch.setattr(point_pool, "_numba_kernels", lambda tensor: kernel)
+        monkeypatch.setattr(point_pool, "uses_numba_kernels", lambda tensor: kernel)
         got[kernel] = ball_query(points, point_batch, centres, roi_batch, rois[:, :3], reach, radii, ks)
     for (idx, found), (ref_idx, ref_found) in zip(got[True], got[False]):
         assert torch.equal(found, ref_found) and torch.equal(idx, ref_idx)

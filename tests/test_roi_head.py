@@ -160,7 +160,7 @@ def test_weighted_gather_kernels_give_the_torch_loops_bits(monkeypatch, dtype, t
 
     monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
     fast = run()
-    monkeypatch.setattr(roi_pool, "_numba_kernels", lambda tensor: False)
+    monkeypatch.setattr(roi_pool, "uses_numba_kernels", lambda tensor: False)
     slow = run()
     assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
     assert torch.all(fast[0][:5] == 0) and fast[1].abs().sum() > 0
@@ -186,7 +186,7 @@ def test_corner_lookup_kernel_gives_the_torch_lookups_bits(monkeypatch, dtype):
         monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
         fast = roi_pool._corners(source, frame, points, batch)
         with monkeypatch.context() as m:
-            m.setattr(roi_pool, "_numba_kernels", lambda tensor: False)
+            m.setattr(roi_pool, "uses_numba_kernels", lambda tensor: False)
             slow = roi_pool._corners(source, frame, points, batch)
         assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
         assert 0 < int((fast[0] >= 0).sum()) < fast[0].numel()
@@ -205,7 +205,7 @@ def test_trilinear_nonzero_rows_are_the_nonzero_rows_of_trilinear(monkeypatch, t
     (want,) = torch.autograd.grad(full[keep], feats, grad)
     assert 0 < len(keep) < len(points)
     for kernel in (True, False):
-        monkeypatch.setattr(roi_pool, "_numba_kernels", lambda tensor: kernel)
+        monkeypatch.setattr(roi_pool, "uses_numba_kernels", lambda tensor: kernel)
         rows, got_keep = roi_pool.trilinear_sample_nonzero(source.replace_feature(feats), frame, points, batch)
         (got,) = torch.autograd.grad(rows, feats, grad)
         assert torch.equal(got_keep, keep) and torch.equal(rows, full[keep].detach()) and torch.equal(got, want)

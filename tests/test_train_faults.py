@@ -10,6 +10,7 @@ import shutil
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -129,8 +130,9 @@ def _saved(obj) -> bytes:
     return buf.getvalue()
 
 
-def _corrupt(kind: str, good: bytes) -> tuple[bytes, str]:
-    """A damaged checkpoint and (part of) the reason the error should give."""
+def _corrupt(kind: str, good: bytes, marker: Path) -> tuple[bytes, str]:
+    """A damaged checkpoint and (part of) the reason the error should give; `marker` is the file that
+    unpickling the code-running kind would create."""
     if kind == "text":
         return b"not a checkpoint\n", "not a readable torch checkpoint (UnpicklingError"
     if kind == "random bytes":
@@ -155,16 +157,34 @@ def _corrupt(kind: str, good: bytes) -> tuple[bytes, str]:
     if kind == "config no longer parses":
         ckpt["config"]["model"]["rpn"]["renamed_key"] = 1
         return _saved(ckpt), "the saved config does not parse: unknown key model.rpn.renamed_key"
+    if kind == "numpy rng state (old format)":
+        ckpt["rng"]["numpy"] = np.random.get_state()
+        return _saved(ckpt), "refused by torch's safe loader (weights_only): UnpicklingError: Unsupported global"
+    if kind == "object that runs code when unpickled":
+        ckpt["rng"] = _RunsCode(marker)
+        return _saved(ckpt), "refused by torch's safe loader (weights_only): UnpicklingError: Unsupported global"
     raise AssertionError(kind)
 
 
+class _RunsCode:
+    """Unpickling it would create the file `marker`: the safe loader must refuse it without running it."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
 KINDS = ["text", "random bytes", "empty", "truncated", "tail cut", "plain tensor", "zip without data.pkl",
-         "no optimizer and rng", "step is a string", "config no longer parses"]
+         "no optimizer and rng", "step is a string", "config no longer parses", "numpy rng state (old format)",
+         "object that runs code when unpickled"]
 
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_corrupt_checkpoint_is_one_error_line(scenes, config_file, uninterrupted, tmp_path, kind):
-    data, reason = _corrupt(kind, (uninterrupted / "checkpoint_epoch_1.pt").read_bytes())
+    marker = tmp_path / "unpickling-ran-code"
+    data, reason = _corrupt(kind, (uninterrupted / "checkpoint_epoch_1.pt").read_bytes(), marker)
     run = tmp_path / "run"
     run.mkdir()
     ckpt = run / "latest.pt"
@@ -178,6 +198,7 @@ def test_corrupt_checkpoint_is_one_error_line(scenes, config_file, uninterrupted
     res = CliRunner().invoke(eval_cli, ["--checkpoint", str(ckpt), *data_args, "--split", "train"])
     assert reason in _assert_input_error(res, f"{ckpt}: ")
     assert res.stdout == "" and _snapshot(tmp_path) == before  # no predictions_train/, log not cut
+    assert not marker.exists()
 
 
 def test_load_checkpoint_raises_input_error_for_any_bytes(tmp_path, uninterrupted):
