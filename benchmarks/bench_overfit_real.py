@@ -81,10 +81,14 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--eval-every", type=int, default=30, help="optimizer steps between evaluations")
+    parser.add_argument("--bn-momentum", type=float, default=0.1,
+                        help="BatchNorm momentum (the config's 0.01 settles only after thousands of steps)")
     args = parser.parse_args()
     for name in ("epochs", "batch_size", "threads", "eval_every"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if not 0 < args.bn_momentum <= 1:
+        parser.error(f"--bn-momentum must be in (0, 1], got {args.bn_momentum}")
     torch.set_num_threads(args.threads)
     kitti = Path(args.kitti)
     if not (kitti / "ImageSets" / "train.txt").is_file():
@@ -93,7 +97,12 @@ def main() -> None:
     base = load_config(args.config)
     augment = dataclasses.replace(base.data.augment, gt_sampling=False, flip_probability=0.0,
                                   rotation_range=(0.0, 0.0), scale_range=(1.0, 1.0))
+    # BatchNorm momentum 0.1 as in the tiny configs: the released 0.01 keeps 0.99^n of the initial running
+    # statistics after n steps (38 % after 100), and an eval-mode forward on such statistics gave proposals
+    # scoring 1.0 at places metres away from any car (3D AP 0); recomputing the statistics on the same weights
+    # gave sane proposals.
     config = dataclasses.replace(base, data=dataclasses.replace(base.data, augment=augment),
+                                 model=dataclasses.replace(base.model, bn_momentum=args.bn_momentum),
                                  optim=dataclasses.replace(base.optim, epochs=args.epochs,
                                                            batch_size=args.batch_size))
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,7 +132,8 @@ def main() -> None:
     names = list(rows["label files as detections"][0])
     print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames listed {copies} "
           f"times; "
-          f"batch {args.batch_size}, up to {args.epochs} epochs, no augmentation, {args.threads} threads, "
+          f"batch {args.batch_size}, up to {args.epochs} epochs, BN momentum {args.bn_momentum:g}, no augmentation, "
+          f"{args.threads} threads, "
           f"{seconds:.0f} s training ({seconds / max(run.state.step, 1):.2f} s per step)")
     print(f"{'model':<26}" + "".join(f"{n:>24}" for n in names) + f"{'recall@0.7':>12}")
     for label, (values, recall) in rows.items():
