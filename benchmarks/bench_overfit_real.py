@@ -3,6 +3,7 @@ and evaluated on those same frames. A model that cannot overfit six frames has a
 calib, FOV crop, anchors, targets and the ROI head; synthetic scenes, whose calib is fixed, cannot show that.
 
     python benchmarks/bench_overfit_real.py [--epochs 100] [--batch-size 2] [--threads 2] [--eval-every 30]
+        [--lr LR] [--bn-momentum 0.1]
 
 AP on six frames. The devkit samples the precision-recall curve at 41 thresholds taken from the true positives,
 so n < 41 valid objects cap AP_R40 at 100 (n - 1) / 40, even for perfect boxes (docs/evaluation.md); the
@@ -81,12 +82,17 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--eval-every", type=int, default=30, help="optimizer steps between evaluations")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="peak learning rate of the detector (default: the config's, scaled by batch size / "
+                             "the config's batch size; Omega's occ_lr scales alike)")
     parser.add_argument("--bn-momentum", type=float, default=0.1,
                         help="BatchNorm momentum (the config's 0.01 settles only after thousands of steps)")
     args = parser.parse_args()
     for name in ("epochs", "batch_size", "threads", "eval_every"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.lr is not None and args.lr <= 0:
+        parser.error(f"--lr must be positive, got {args.lr}")
     if not 0 < args.bn_momentum <= 1:
         parser.error(f"--bn-momentum must be in (0, 1], got {args.bn_momentum}")
     torch.set_num_threads(args.threads)
@@ -101,10 +107,13 @@ def main() -> None:
     # statistics after n steps (38 % after 100), and an eval-mode forward on such statistics gave proposals
     # scoring 1.0 at places metres away from any car (3D AP 0); recomputing the statistics on the same weights
     # gave sane proposals.
+    # The linear scaling rule for the learning rates: kitti_car's 0.01 is for batch 8. At batch 1 and lr 0.01
+    # the RPN's losses rose while the one-cycle warm-up passed 0.003 and stood still from step 30 to 180.
+    scale = (args.lr / base.optim.lr) if args.lr is not None else args.batch_size / base.optim.batch_size
     config = dataclasses.replace(base, data=dataclasses.replace(base.data, augment=augment),
                                  model=dataclasses.replace(base.model, bn_momentum=args.bn_momentum),
-                                 optim=dataclasses.replace(base.optim, epochs=args.epochs,
-                                                           batch_size=args.batch_size))
+                                 optim=dataclasses.replace(base.optim, epochs=args.epochs, batch_size=args.batch_size,
+                                                           lr=base.optim.lr * scale, occ_lr=base.optim.occ_lr * scale))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         build_gtdb(kitti, "train", tmp / "gtdb")
@@ -132,7 +141,8 @@ def main() -> None:
     names = list(rows["label files as detections"][0])
     print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames listed {copies} "
           f"times; "
-          f"batch {args.batch_size}, up to {args.epochs} epochs, BN momentum {args.bn_momentum:g}, no augmentation, "
+          f"batch {args.batch_size}, up to {args.epochs} epochs, lr {config.optim.lr:g} (Omega {config.optim.occ_lr:g}), "
+          f"BN momentum {args.bn_momentum:g}, no augmentation, "
           f"{args.threads} threads, "
           f"{seconds:.0f} s training ({seconds / max(run.state.step, 1):.2f} s per step)")
     print(f"{'model':<26}" + "".join(f"{n:>24}" for n in names) + f"{'recall@0.7':>12}")
