@@ -245,6 +245,16 @@ def _cut_log(path: Path, step: int) -> None:
         write_bytes_atomic(path, cut)
 
 
+# Eval-mode outputs are trusted once BatchNorm's running statistics keep less than this share of their initial
+# values (mean 0, variance 1).
+SETTLED_BN_SHARE = 0.05
+
+
+def initial_bn_share(momentum: float, steps: int) -> float:
+    """The share (1 - momentum)^steps of BatchNorm's initial running statistics left after `steps` updates."""
+    return (1.0 - momentum) ** steps
+
+
 @dataclass
 class TrainResult:
     checkpoint: Path
@@ -252,6 +262,19 @@ class TrainResult:
     state: TrainState
     last_losses: dict[str, float]
     model: BtcDet  # the trained model (this process's replica under DDP)
+
+    @property
+    def batchnorm_warning(self) -> str | None:
+        """One line when the run is too short for its BatchNorm momentum: its running statistics, which eval mode
+        uses, still hold more than SETTLED_BN_SHARE of their initial values (docs/pipeline.md). None otherwise."""
+        momentum = self.model.config.model.bn_momentum
+        share = initial_bn_share(momentum, self.state.step)
+        if share <= SETTLED_BN_SHARE:
+            return None
+        needed = math.ceil(math.log(SETTLED_BN_SHARE) / math.log(1.0 - momentum)) if momentum < 1 else 1
+        return (f"BatchNorm's running statistics still hold {100 * share:.0f} % of their initial values after "
+                f"{self.state.step} steps at model.bn_momentum {momentum:g}, so eval-mode results of this "
+                f"checkpoint are unreliable: train at least {needed} steps, or raise model.bn_momentum")
 
 
 def _distributed() -> tuple[int, int]:

@@ -42,6 +42,8 @@ def main(config_path, data_root, gtdb_dir, shapes_dir, split, out_dir, resume, d
     losses = ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.last_losses.items()))
     click.echo(f"trained {result.state.step} steps ({result.state.epoch} epochs); last losses: {losses}")
     click.echo(f"checkpoint {result.checkpoint}, log {result.log}")
+    if result.batchnorm_warning:
+        click.echo(f"warning: {result.batchnorm_warning}", err=True)
 
 
 if __name__ == "__main__":

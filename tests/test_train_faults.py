@@ -18,7 +18,8 @@ from click.testing import CliRunner
 import btc_model.train as train_module
 from btc_model.config import load_config
 from btc_model.data.dataset import DataSources
-from btc_model.train import train
+from btc_model.detector import BtcDet
+from btc_model.train import TrainResult, TrainState, train
 from btc_prep.errors import InputError
 from btc_prep.parquet_io import read_table, write_table_atomic
 from cli.eval import main as eval_cli
@@ -260,3 +261,28 @@ def test_output_paths_under_a_file_are_refused_before_work(scenes, config_file, 
         assert res.stdout == ""
     assert _snapshot(tmp_path) == before
     assert not (uninterrupted / "predictions_train").exists()
+
+
+def test_batchnorm_warning_after_a_short_run(scenes, config_file, tmp_path):
+    """(1 - m)^n of the initial running statistics is left after n steps: a warning while it is above 5 %."""
+    assert train_module.initial_bn_share(0.1, 2) == pytest.approx(0.81)
+    assert train_module.initial_bn_share(0.01, 300) == pytest.approx(0.99 ** 300)
+    model = BtcDet(load_config(config_file))  # bn_momentum 0.1: 29 steps leave 4.7 %, 28 leave 5.2 %
+
+    def warning(steps: int) -> str | None:
+        return TrainResult(tmp_path / "latest.pt", tmp_path / "log.jsonl", TrainState(step=steps), {},
+                           model).batchnorm_warning
+
+    assert warning(29) is None and warning(1000) is None
+    assert warning(28) == ("BatchNorm's running statistics still hold 5 % of their initial values after 28 steps "
+                           "at model.bn_momentum 0.1, so eval-mode results of this checkpoint are unreliable: train "
+                           "at least 29 steps, or raise model.bn_momentum")
+    data_args = ["--data-root", str(scenes.data_root), "--gtdb", str(scenes.gtdb_dir)]
+    res = CliRunner().invoke(train_cli, ["--config", str(config_file), *data_args, "--out", str(tmp_path / "run"),
+                                         "--device", "cpu", "--max-steps", "1"])
+    assert res.exit_code == 0, res.output
+    assert "trained 1 steps" in res.stdout
+    assert res.stderr.strip().splitlines()[-1] == (
+        "warning: BatchNorm's running statistics still hold 90 % of their initial values after 1 steps at "
+        "model.bn_momentum 0.1, so eval-mode results of this checkpoint are unreliable: train at least 29 steps, "
+        "or raise model.bn_momentum")
