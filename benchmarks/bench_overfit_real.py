@@ -3,7 +3,7 @@ and evaluated on those same frames. A model that cannot overfit six frames has a
 calib, FOV crop, anchors, targets and the ROI head; synthetic scenes, whose calib is fixed, cannot show that.
 
     python benchmarks/bench_overfit_real.py [--epochs 100] [--batch-size 2] [--threads 2] [--eval-every 30]
-        [--lr LR] [--bn-momentum 0.1]
+        [--lr LR] [--bn-momentum 0.1] [--seed S]
 
 AP on six frames. The devkit samples the precision-recall curve at 41 thresholds taken from the true positives,
 so n < 41 valid objects cap AP_R40 at 100 (n - 1) / 40, even for perfect boxes (docs/evaluation.md); the
@@ -85,6 +85,8 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=None,
                         help="peak learning rate of the detector (default: the config's, scaled by batch size / "
                              "the config's batch size; Omega's occ_lr scales alike)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="the run's seed (initialisation, data order, RoI sampling; default: the config's)")
     parser.add_argument("--bn-momentum", type=float, default=0.1,
                         help="BatchNorm momentum (the config's 0.01 settles only after thousands of steps)")
     args = parser.parse_args()
@@ -110,7 +112,8 @@ def main() -> None:
     # The linear scaling rule for the learning rates: kitti_car's 0.01 is for batch 8. At batch 1 and lr 0.01
     # the RPN's losses rose while the one-cycle warm-up passed 0.003 and stood still from step 30 to 180.
     scale = (args.lr / base.optim.lr) if args.lr is not None else args.batch_size / base.optim.batch_size
-    config = dataclasses.replace(base, data=dataclasses.replace(base.data, augment=augment),
+    config = dataclasses.replace(base, seed=base.seed if args.seed is None else args.seed,
+                                 data=dataclasses.replace(base.data, augment=augment),
                                  model=dataclasses.replace(base.model, bn_momentum=args.bn_momentum),
                                  optim=dataclasses.replace(base.optim, epochs=args.epochs, batch_size=args.batch_size,
                                                            lr=base.optim.lr * scale, occ_lr=base.optim.occ_lr * scale))
@@ -142,7 +145,7 @@ def main() -> None:
     print(f"{args.config} on the {len(frames)} train frames of {kitti}, evaluated on the same frames listed {copies} "
           f"times; "
           f"batch {args.batch_size}, up to {args.epochs} epochs, lr {config.optim.lr:g} (Omega {config.optim.occ_lr:g}), "
-          f"BN momentum {args.bn_momentum:g}, no augmentation, "
+          f"BN momentum {args.bn_momentum:g}, seed {config.seed}, no augmentation, "
           f"{args.threads} threads, "
           f"{seconds:.0f} s training ({seconds / max(run.state.step, 1):.2f} s per step)")
     print(f"{'model':<26}" + "".join(f"{n:>24}" for n in names) + f"{'recall@0.7':>12}")
