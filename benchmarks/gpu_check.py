@@ -189,14 +189,17 @@ def learning_check(table: Table, device: str, frames: int, epochs: int, tmp: Pat
     build_gtdb(tmp / "synth", "train", tmp / "synth_gtdb")
     sources = DataSources(tmp / "synth", tmp / "synth_gtdb", "train")
     t0 = time.perf_counter()
-    run = train(config, sources, tmp / "run", device=device, progress=False)
+    # Stopped after one step and resumed: a checkpoint read back onto the device (map_location) must resume.
+    train(config, sources, tmp / "run", device=device, progress=False, max_steps=1)
+    run = train(config, sources, tmp / "run", resume=True, device=device, progress=False)
     seconds = time.perf_counter() - t0
     dataset = dataset_from_config(config, sources, training=False)
     result, _ = evaluate_model(run.model.eval(), dataset, device=device, out_dir=tmp / "pred")
     ci = result.classes.index("Car")
     ap = result.ap_r40[ci, 0, 2, 1]  # 3-D, moderate, strict overlap
     table.add(f"learning check ({frames} frames x {epochs} epochs)", f"3D AP R40 {ap:.1f}",
-              f"{run.state.step} steps in {seconds:.0f} s (train = test frames: must be well above 0)")
+              f"{run.state.step} steps in {seconds:.0f} s, resumed after step 1 (train = test frames: must be well "
+              "above 0)")
 
 
 def main() -> None:
