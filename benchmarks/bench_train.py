@@ -9,6 +9,11 @@ proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, ref
 Issue 7's target for the finished detector's inference: <= 1.5 s per frame on 2 cores; issue 17's for a
 training step: <= 3 s.
 
+--floor adds the step's GEMM floor: the multiply-add work of every dense conv, linear layer and sparse-conv pair
+product in one training step on the KITTI frame (forward per stage, backward as the gradients the layers need),
+divided by the best torch.mm rate measured in the same process. It is what the step would cost if everything
+else were free and every product ran at the GEMM peak; a target below it cannot be met at that precision.
+
 --against DIR also times a baseline checkout DIR (say, a copy of the tree before a change) in subprocesses
 that run this script with DIR's btc_model first on the path, alternating with this tree's runs --rounds
 times, and prints each stage's best seconds of both and the ratio new / baseline: on a shared machine only
@@ -18,20 +23,25 @@ such same-run ratios mean much.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+from unittest import mock
 
 import torch
+from torch import Tensor, nn
 
 from btc_model.config import load_config
 from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
+from btc_model.sparse import conv as sparse_conv
 from btc_model.timing import StageTimer
 from btc_model.train import dataset_from_config
 from btc_prep.gtdb import build_gtdb
@@ -69,6 +79,109 @@ def infer_step(model: BtcDet, dataset, index: int) -> dict[str, float]:
     return dict(timer.seconds)
 
 
+class GemmTally(StageTimer):
+    """A StageTimer that also adds up, per stage, the FLOPs (2 per multiply-add) of the GEMM-shaped work run
+    inside it; the gradients of that work go to "backward": 1 product for the weight, 1 more when the input
+    needs a gradient (as autograd computes them)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.flops: dict[str, float] = {}
+        self._stages: list[str] = []
+        self._model = model
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        self._stages.append(name)
+        try:
+            with super().__call__(name):
+                yield
+        finally:
+            self._stages.pop()
+
+    def add(self, forward: float, weight: Tensor, inputs: Tensor) -> None:
+        stage = self._stages[-1] if self._stages else "other"
+        self.flops[stage] = self.flops.get(stage, 0.0) + forward
+        grads = int(weight.requires_grad) + int(inputs.requires_grad)
+        self.flops["backward"] = self.flops.get("backward", 0.0) + forward * grads
+
+    def _dense_hook(self, module: nn.Module, inputs: tuple, output: Tensor) -> None:
+        x = inputs[0]
+        if isinstance(module, nn.Linear):
+            forward = 2.0 * output.numel() * module.in_features
+        elif isinstance(module, nn.ConvTranspose2d):
+            forward = 2.0 * x.numel() * module.out_channels * module.weight[0, 0].numel() / module.groups
+        else:  # nn.Conv2d
+            forward = 2.0 * output.numel() * module.weight[0].numel()
+        self.add(forward, module.weight, x)
+
+    def _pair_conv(self, features, weight, bias, pair_in, pair_out, counts, num_out, identity):
+        rows = sum(counts) + (num_out if identity is not None else 0)  # SubM's centre pairs are implied
+        self.add(2.0 * rows * weight.shape[-2] * weight.shape[-1], weight, features)
+        return self._pair_conv_impl(features, weight, bias, pair_in, pair_out, counts, num_out, identity)
+
+    _pair_conv_impl = staticmethod(sparse_conv.pair_conv)
+
+    def __enter__(self):
+        self._hooks = [m.register_forward_hook(self._dense_hook) for m in self._model.modules()
+                       if isinstance(m, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d))]
+        self._patch = mock.patch.object(sparse_conv, "pair_conv", self._pair_conv)
+        self._patch.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._patch.__exit__(*exc)
+        for hook in self._hooks:
+            hook.remove()
+
+
+def gemm_rate(repeats: int = 10) -> float:
+    """Best FLOP/s at this thread count of the step's three typical products: torch.mm of a dense 3x3 conv's
+    (BEV pixels x 9 C) @ (9 C x C) and of a sparse conv step's (rows x C) @ (C x C), and the BEV's own 3x3 conv
+    (oneDNN), C = 128. The best of them makes the floor a lower bound."""
+    c = 128
+    image, kernel = torch.randn(1, c, 200, 176), torch.randn(c, c, 3, 3)
+    im2col, conv_weight = torch.randn(35200, 9 * c), torch.randn(9 * c, c)
+    rows, pair_weight = torch.randn(16384, c), torch.randn(c, c)
+    products = [(lambda: torch.mm(im2col, conv_weight), 2.0 * 35200 * 9 * c * c),
+                (lambda: torch.mm(rows, pair_weight), 2.0 * 16384 * c * c),
+                (lambda: torch.nn.functional.conv2d(image, kernel, padding=1), 2.0 * 200 * 176 * 9 * c * c)]
+    best_rate = 0.0
+    for product, flops in products:
+        product()
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            product()
+            best_rate = max(best_rate, flops / (time.perf_counter() - t0))
+    return best_rate
+
+
+def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], dict[str, float]]:
+    """(seconds, FLOPs) per stage of one training step."""
+    tally = GemmTally(model)
+    model.train()
+    batch = collate([dataset[index]])
+    with tally:
+        output = model(batch, tally)
+        with tally("loss"):
+            losses = model.loss(output, batch)
+        with tally("backward"):
+            model.zero_grad(set_to_none=True)
+            losses["total"].backward()
+    return dict(tally.seconds), tally.flops
+
+
+def print_floor(seconds: dict[str, float], flops: dict[str, float], rate: float) -> None:
+    print(f"GEMM floor of one training step (KITTI frame), torch.mm peak {rate / 1e9:.1f} GFLOP/s in this process")
+    print(f"{'stage':<12}{'GFLOP':>10}{'floor s':>10}{'measured s':>12}{'measured/floor':>16}")
+    for stage in [*TRAIN_STAGES, "total"]:
+        f = sum(flops.values()) if stage == "total" else flops.get(stage, 0.0)
+        s = sum(seconds.values()) if stage == "total" else seconds.get(stage, 0.0)
+        ratio = f"{s / (f / rate):>16.2f}" if f else f"{'-':>16}"
+        print(f"{stage:<12}{f / 1e9:>10.1f}{f / rate:>10.2f}{s:>12.3f}{ratio}")
+    print(f"floor {sum(flops.values()) / rate:.2f} s against the 3.0 s target")
+
+
 def best(fn, repeats: int) -> dict[str, float]:
     fn()  # warm-up: JIT caches, allocator
     runs = [fn() for _ in range(repeats)]
@@ -97,6 +210,8 @@ def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
             index = train_ds.frame_ids().index(args.frame)
             columns[f"KITTI {args.frame} train"] = best(lambda: train_step(model, train_ds, index), args.repeats)
             columns[f"KITTI {args.frame} infer"] = best(lambda: infer_step(model, test_ds, index), args.repeats)
+            if args.floor:
+                print_floor(*floor_step(model, train_ds, index), gemm_rate())
         if not args.no_synth:
             synth = dataclasses.replace(SynthConfig(), frames=4, train_fraction=1.0)
             write_dataset(tmp / "synth", synth, progress=False)
@@ -131,10 +246,15 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-synth", action="store_true", help="time the KITTI frame only")
+    parser.add_argument("--floor", action="store_true", help="also print the training step's GEMM floor (see above)")
     parser.add_argument("--against", help="a baseline checkout to time in the same run (see above)")
     parser.add_argument("--rounds", type=int, default=2, help="with --against: alternations of the two trees")
     parser.add_argument("--json", help=argparse.SUPPRESS)  # the baseline subprocess's answer
     args = parser.parse_args()
+    if args.floor and args.against:
+        parser.error("--floor measures this tree only; run it without --against")
+    if args.floor and not (Path(args.kitti) / "ImageSets" / "train.txt").is_file():
+        parser.error(f"--floor needs the KITTI sample, none at {args.kitti} (give --kitti)")
     if args.no_synth and not (Path(args.kitti) / "ImageSets" / "train.txt").is_file():
         parser.error(f"--no-synth, and no KITTI sample at {args.kitti} (give --kitti)")
     if args.json:

@@ -1,0 +1,86 @@
+"""bench_train --floor's GEMM tally: the dense layers' FLOPs, forward and backward, equal torch's own
+FlopCounterMode on the same layers, and a sparse conv's equal a brute-force count of its pairs."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import sys
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from btc_model.sparse import SparseConv3d, SparseTensor, SubMConv3d
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def bench_train():
+    spec = importlib.util.spec_from_file_location("bench_train", REPO / "benchmarks" / "bench_train.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("bench_train", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+class Dense(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.first = nn.Conv2d(3, 8, 3, padding=1, bias=False)
+        self.down = nn.Conv2d(8, 8, 3, stride=2, padding=1)
+        self.up = nn.ConvTranspose2d(8, 4, 2, stride=2, bias=False)
+        self.head = nn.Linear(4 * 10 * 12, 5)
+
+    def forward(self, x, timer):
+        with timer("bev"):
+            x = self.up(self.down(self.first(x)))
+        with timer("roi"):
+            return self.head(x.flatten(1))
+
+
+def test_dense_flops_equal_torch_flop_counter():
+    torch.manual_seed(0)
+    model = Dense()
+    x = torch.randn(2, 3, 10, 12)  # no gradient: the first conv computes its weight's only
+    with FlopCounterMode(display=False) as reference:
+        model(x, bench_train().StageTimer()).sum().backward()
+    tally = bench_train().GemmTally(model)
+    with tally:
+        model(x, tally).sum().backward()
+    assert sum(tally.flops.values()) == reference.get_total_flops()
+    # 2 FLOPs per multiply-add: outputs x (C_in x kernel) for the convs, inputs x (C_out x kernel) transposed.
+    first, down, up = 2 * 8 * 10 * 12 * (3 * 9), 2 * 8 * 5 * 6 * (8 * 9), 2 * 8 * 5 * 6 * (4 * 4)
+    assert tally.flops["bev"] == 2 * (first + down + up)
+    assert tally.flops["roi"] == 2 * (2 * 5) * 480
+    assert tally.flops["backward"] == 2 * (first + 2 * down + 2 * up + 2 * 2 * 5 * 480)
+
+
+def brute_force_pairs(sites: list[tuple[int, int, int]], kernel: int, stride: int, padding: int,
+                      shape: tuple[int, int, int], subm: bool) -> int:
+    """(input site, output site, offset) triples of a conv on these sites, counted cell by cell."""
+    active = set(sites)
+    if subm:
+        return sum((z + dz, y + dy, x + dx) in active
+                   for z, y, x in sites for dz, dy, dx in itertools.product(range(-1, 2), repeat=3))
+    out_shape = [(n + 2 * padding - kernel) // stride + 1 for n in shape]
+    return sum((o[0] * stride - padding + k[0], o[1] * stride - padding + k[1], o[2] * stride - padding + k[2])
+               in active for o in itertools.product(*map(range, out_shape))
+               for k in itertools.product(range(kernel), repeat=3))
+
+
+def test_sparse_conv_flops_equal_brute_force_pairs():
+    torch.manual_seed(0)
+    shape = (4, 5, 6)
+    sites = [(0, 0, 0), (0, 0, 1), (1, 1, 1), (3, 4, 5), (2, 2, 2), (2, 3, 2)]
+    indices = torch.tensor([(0, *s) for s in sites], dtype=torch.int32)
+    x = SparseTensor(torch.randn(len(sites), 3, requires_grad=True), indices, shape, 1)
+    subm, strided = SubMConv3d(3, 4, 3, bias=False), SparseConv3d(4, 2, 3, stride=2, padding=1, bias=False)
+    tally = bench_train().GemmTally(nn.ModuleList([subm, strided]))
+    with tally, tally("psi"):
+        strided(subm(x))
+    subm_rows = brute_force_pairs(sites, 3, 1, 1, shape, subm=True)
+    strided_rows = brute_force_pairs(sites, 3, 2, 1, shape, subm=False)
+    assert tally.flops["psi"] == 2 * (subm_rows * 3 * 4 + strided_rows * 4 * 2)
+    assert tally.flops["backward"] == 2 * tally.flops["psi"]  # both need their input's and weight's gradients
