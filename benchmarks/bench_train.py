@@ -172,7 +172,8 @@ def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], di
 
 
 def print_floor(seconds: dict[str, float], flops: dict[str, float], rate: float) -> None:
-    print(f"GEMM floor of one training step (KITTI frame), torch.mm peak {rate / 1e9:.1f} GFLOP/s in this process")
+    print(f"GEMM floor of one training step (KITTI frame), at {rate / 1e9:.1f} GFLOP/s (the best product rate "
+          "measured in this process)")
     print(f"{'stage':<12}{'GFLOP':>10}{'floor s':>10}{'measured s':>12}{'measured/floor':>16}")
     for stage in [*TRAIN_STAGES, "total"]:
         f = sum(flops.values()) if stage == "total" else flops.get(stage, 0.0)
@@ -192,6 +193,7 @@ def best(fn, repeats: int) -> dict[str, float]:
 def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
     """{column: {stage: best seconds}} for the KITTI frame (when the sample is there) and a synthetic one."""
     torch.set_num_threads(args.threads)
+    rate = gemm_rate() if args.floor else 0.0  # measured first too: a process that has trained runs it slower
     config = load_config(args.config)
     torch.manual_seed(0)
     model = BtcDet(config)
@@ -211,7 +213,7 @@ def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
             columns[f"KITTI {args.frame} train"] = best(lambda: train_step(model, train_ds, index), args.repeats)
             columns[f"KITTI {args.frame} infer"] = best(lambda: infer_step(model, test_ds, index), args.repeats)
             if args.floor:
-                print_floor(*floor_step(model, train_ds, index), gemm_rate())
+                print_floor(*floor_step(model, train_ds, index), max(rate, gemm_rate()))
         if not args.no_synth:
             synth = dataclasses.replace(SynthConfig(), frames=4, train_fraction=1.0)
             write_dataset(tmp / "synth", synth, progress=False)
