@@ -157,7 +157,7 @@ def gemm_rate(repeats: int = 10) -> float:
 
 
 def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], dict[str, float]]:
-    """(seconds, FLOPs) per stage of one training step."""
+    """(seconds, FLOPs) per stage of one more training step, the tallied one."""
     tally = GemmTally(model)
     model.train()
     batch = collate([dataset[index]])
@@ -175,7 +175,7 @@ def print_floor(seconds: dict[str, float], flops: dict[str, float], rate: float)
     print(f"GEMM floor of one training step (KITTI frame), at {rate / 1e9:.1f} GFLOP/s (the best product rate "
           "measured in this process)")
     print(f"{'stage':<12}{'GFLOP':>10}{'floor s':>10}{'measured s':>12}{'measured/floor':>16}")
-    for stage in [*TRAIN_STAGES, "total"]:
+    for stage in [*TRAIN_STAGES, *sorted(set(flops) - set(TRAIN_STAGES)), "total"]:  # "other": outside every stage
         f = sum(flops.values()) if stage == "total" else flops.get(stage, 0.0)
         s = sum(seconds.values()) if stage == "total" else seconds.get(stage, 0.0)
         ratio = f"{s / (f / rate):>16.2f}" if f else f"{'-':>16}"
