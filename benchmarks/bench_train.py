@@ -11,8 +11,9 @@ training step: <= 3 s.
 
 --floor adds the step's GEMM floor: the multiply-add work of every dense conv, linear layer and sparse-conv pair
 product in one training step on the KITTI frame (forward per stage, backward as the gradients the layers need),
-divided by the best torch.mm rate measured in the same process. It is what the step would cost if everything
-else were free and every product ran at the GEMM peak; a target below it cannot be met at that precision.
+divided by the best product rate (torch.mm or oneDNN's conv: gemm_rate) measured in the same process. It is
+what the step would cost if everything else were free and every product ran at that rate; a target below it
+cannot be met at that precision.
 
 --against DIR also times a baseline checkout DIR (say, a copy of the tree before a change) in subprocesses
 that run this script with DIR's btc_model first on the path, alternating with this tree's runs --rounds
