@@ -1,7 +1,7 @@
 """Seconds per stage of one training iteration and one inference of a config (default: the paper's KITTI Car
 config) on a full-size real KITTI frame and on a synthetic one.
 
-    python benchmarks/bench_train.py [--config kitti_car] [--threads 2] [--repeats 3] [--against DIR]
+    python benchmarks/bench_train.py [--config kitti_car] [--threads 2] [--repeats 3] [--floor] [--against DIR]
 
 Stages: data (load, GT sampling, augmentation, labels, voxels, collate), omega, fusion, psi, bev, rpn,
 proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, refinement), loss, backward
