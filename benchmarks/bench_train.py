@@ -54,8 +54,8 @@ TRAIN_STAGES = ("data", "omega", "fusion", "psi", "bev", "rpn", "proposals", "ro
 INFER_STAGES = ("data", "omega", "fusion", "psi", "bev", "rpn", "proposals", "roi", "detect")
 
 
-def train_step(model: BtcDet, dataset, index: int) -> dict[str, float]:
-    timer = StageTimer()
+def train_step(model: BtcDet, dataset, index: int, timer: StageTimer | None = None) -> dict[str, float]:
+    timer = StageTimer() if timer is None else timer
     model.train()
     with timer("data"):
         batch = collate([dataset[index]])
@@ -160,16 +160,9 @@ def gemm_rate(repeats: int = 10) -> float:
 def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], dict[str, float]]:
     """(seconds, FLOPs) per stage of one more training step, the tallied one."""
     tally = GemmTally(model)
-    model.train()
-    batch = collate([dataset[index]])
     with tally:
-        output = model(batch, tally)
-        with tally("loss"):
-            losses = model.loss(output, batch)
-        with tally("backward"):
-            model.zero_grad(set_to_none=True)
-            losses["total"].backward()
-    return dict(tally.seconds), tally.flops
+        seconds = train_step(model, dataset, index, tally)
+    return seconds, tally.flops
 
 
 def print_floor(seconds: dict[str, float], flops: dict[str, float], rate: float) -> None:
