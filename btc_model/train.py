@@ -273,7 +273,7 @@ class TrainResult:
         share = initial_bn_share(momentum, self.state.step)
         if share <= SETTLED_BN_SHARE:
             return None
-        needed = math.ceil(math.log(SETTLED_BN_SHARE) / math.log(1.0 - momentum)) if momentum < 1 else 1
+        needed = math.ceil(math.log(SETTLED_BN_SHARE) / math.log(1.0 - momentum))  # momentum < 1 here
         return (f"BatchNorm's running statistics still hold {100 * share:.0f} % of their initial values after "
                 f"{self.state.step} steps at model.bn_momentum {momentum:g}, so eval-mode results of this "
                 f"checkpoint are unreliable: train at least {needed} steps, or raise model.bn_momentum")
