@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import itertools
+import subprocess
 import sys
 from pathlib import Path
 
@@ -84,3 +85,16 @@ def test_sparse_conv_flops_equal_brute_force_pairs():
     strided_rows = brute_force_pairs(sites, 3, 2, 1, shape, subm=False)
     assert tally.flops["psi"] == 2 * (subm_rows * 3 * 4 + strided_rows * 4 * 2)
     assert tally.flops["backward"] == 2 * tally.flops["psi"]  # both need their input's and weight's gradients
+
+
+def test_floor_refusals_name_the_problem(tmp_path):
+    """--floor with --against, or without the KITTI sample, stops before any work with argparse's error line."""
+    script = str(REPO / "benchmarks" / "bench_train.py")
+    for extra, message in ((["--against", str(tmp_path)], "--floor measures this tree only"),
+                           (["--kitti", str(tmp_path / "none")], "--floor needs the KITTI sample")):
+        res = subprocess.run([sys.executable, script, "--floor", *extra], capture_output=True, text=True,
+                             cwd=tmp_path, timeout=120)
+        assert res.returncode == 2
+        assert message in res.stderr.strip().splitlines()[-1]
+        assert res.stdout == ""
+    assert list(tmp_path.iterdir()) == []
