@@ -1,6 +1,6 @@
-"""BtcDet against its base detector BtcDet_1 (no Omega, nothing fused), and optionally BtcDet_2 (the binary
-R_OC u R_SM map fused instead of P(O_S)), over several seeds on heavily occluded synthetic scenes; plus the full
-model's inference time on a real KITTI frame.
+"""BtcDet against its base detector BtcDet_1 (no Omega, nothing fused), and optionally other variants (BtcDet_2:
+the binary R_OC u R_SM map fused instead of P(O_S); BtcDet_6: P(O_S) in Psi only, not in the ROI head), over
+several seeds on heavily occluded synthetic scenes; plus the full model's inference time on a real KITTI frame.
 
     python benchmarks/bench_ablation.py [--seeds 0 1 2] [--variants BtcDet BtcDet_1] [--frames 192]
                                         [--epochs 32] [--jobs 2] [--threads 1] [--out DIR]
@@ -8,8 +8,13 @@ model's inference time on a real KITTI frame.
 A seed fixes both the scenes (the synthetic writer's seed) and the run (the config's seed: initialisation, data
 order, augmentation), so seed S of every variant trains on the same frames in the same order. Each variant uses
 the same config apart from its occupancy fields. Runs go to --jobs spawned processes at --threads torch threads
-each. With --out every finished run is kept as DIR/runs/VARIANT-seedS.json and a rerun skips it (a record made
-with other settings is refused), so an interrupted sweep resumes where it stopped.
+each. With --out DIR the sweep can be stopped and continued, in another session too: DIR keeps the scenes, each
+run's checkpoints (DIR/train/VARIANT-seedS, one per epoch) and each finished run's record
+(DIR/runs/VARIANT-seedS.json). A rerun skips the finished runs and resumes the others from their last epoch's
+checkpoint, exactly: a resumed run's record equals an uninterrupted one's. DIR/settings.json holds the settings
+(config file and its contents, frames, epochs); a rerun with other settings is refused. Once a run's record is
+written, its per-epoch checkpoints are deleted (latest.pt and log.jsonl stay). Each record names the commit it
+was trained at, and the report says when its records come from more than one.
 
 The report gives each run, mean +- sample std per variant, and the paired difference BtcDet - other per seed:
 a claim holds only as far as every seed's difference supports it. Paper Table 4: BtcDet 86.57, BtcDet_1
@@ -21,9 +26,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import hashlib
 import json
 import os
 import statistics
+import subprocess
 import tempfile
 import time
 import tomllib
@@ -38,7 +45,7 @@ from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
 from btc_model.infer import evaluate_model
-from btc_model.train import dataset_from_config, train
+from btc_model.train import dataset_from_config, load_checkpoint, train
 from btc_prep.gtdb import build_gtdb
 from btc_prep.runtime import write_bytes_atomic
 from btc_prep.synth import write_dataset
@@ -64,19 +71,57 @@ def variant_config(path: Path, variant: str, epochs: int, seed: int):
 
 
 def prepare_scenes(root: Path, frames: int, seed: int, x_max: float, workers: int) -> DataSources:
+    """The seed's scenes and their GT database under root; kept from an earlier call when complete (the val
+    table is written last, and DIR/settings.json vouches that they were made with these settings)."""
+    sources = DataSources(root / "data", root / "gtdb", "train")
+    if (root / "gtdb" / "frames_val.parquet").is_file():
+        return sources
     write_dataset(root / "data", heavy_occlusion(frames, seed, x_max), progress=False, workers=workers)
     for split in ("train", "val"):
         build_gtdb(root / "data", split, root / "gtdb")
-    return DataSources(root / "data", root / "gtdb", "train")
+    return sources
+
+
+def check_settings(out: Path, settings: dict) -> None:
+    """Everything in out (scenes, checkpoints, records) was made with `settings`: out/settings.json is written
+    on first use, and a later call with other settings is refused."""
+    path = out / "settings.json"
+    if not path.is_file() and (out / "runs").exists():
+        raise SystemExit(f"error: {out}: holds runs but no settings.json (made by an older bench_ablation); use "
+                         "another --out")
+    if not path.is_file():
+        write_bytes_atomic(path, (json.dumps(settings, indent=1, sort_keys=True) + "\n").encode())
+        return
+    kept = json.loads(path.read_text())
+    if kept != settings:
+        changed = ", ".join(k for k in sorted(set(kept) | set(settings)) if kept.get(k) != settings.get(k))
+        raise SystemExit(f"error: {path}: this folder's runs were made with other settings ({changed} differ); "
+                         "use another --out")
+
+
+def source_commit() -> str:
+    """The commit of this checkout ("+dirty" when the code has uncommitted changes), or "unknown"."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True, check=True).stdout
+    try:
+        dirty = git("status", "--porcelain", "--", "btc_model", "btc_prep", "benchmarks").strip()
+        return git("rev-parse", "--short", "HEAD").strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def run_variant(task: tuple) -> dict:
-    """Train one (variant, seed) and evaluate it on the held-out frames; the record the report is made of."""
-    settings, variant, seed, sources, work, threads = task
+    """Train one (variant, seed), resuming from the checkpoint its work folder holds, and evaluate it on the
+    held-out frames; the record the report is made of."""
+    settings, variant, seed, sources, work, threads, commit = task
     torch.set_num_threads(threads)
     config = variant_config(Path(settings["config"]), variant, settings["epochs"], seed)
+    latest = work / "latest.pt"
+    resumed_at = load_checkpoint(latest)["step"] if latest.is_file() else 0
+    if not latest.is_file():
+        (work / "log.jsonl").unlink(missing_ok=True)  # a run stopped before its first checkpoint starts over
     t0 = time.perf_counter()
-    run = train(config, sources, work / f"{variant}-seed{seed}", progress=False)
+    run = train(config, sources, work, resume=latest.is_file(), progress=False)
     seconds = time.perf_counter() - t0
     val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
     result, inference = evaluate_model(run.model.eval(), val)
@@ -86,16 +131,7 @@ def run_variant(task: tuple) -> dict:
             "ap3d_r11": result.ap("Car", "3d", "moderate", recall_points=11) or 0.0,
             "apbev_r40": result.ap("Car", "bev", "moderate", recall_points=40) or 0.0,
             "recall07": inference.recall[0.7], "occ_f1": f1, "train_seconds": round(seconds, 1),
-            "threads": threads}
-
-
-def load_record(path: Path, settings: dict) -> dict | None:
-    if not path.is_file():
-        return None
-    record = json.loads(path.read_text())
-    if record["settings"] != settings:
-        raise SystemExit(f"error: {path}: made with {record['settings']}, not {settings}; use another --out")
-    return record
+            "resumed_at_step": resumed_at, "threads": threads, "commit": commit}
 
 
 @torch.no_grad()
@@ -143,6 +179,14 @@ def report(records: list[dict], seeds: list[int], variants: list[str]) -> None:
     for variant in variants:
         print(f"{variant:<10}" + "".join(f"{mean_std([by[(variant, s)][key] for s in seeds]):>18}"
                                          for _, key in METRICS) + f"{PAPER_R11.get(variant, float('nan')):>11.2f}")
+    resumed = [f"{r['variant']} seed {r['seed']} (at step {r['resumed_at_step']})" for r in records
+               if r["resumed_at_step"]]
+    if resumed:
+        print("train s counts only the last call's part of the runs resumed from a checkpoint: " + ", ".join(resumed))
+    commits = sorted({r["commit"] for r in records})
+    if len(commits) > 1:
+        print("the records come from more than one commit: " + ", ".join(
+            f"{c} ({sum(r['commit'] == c for r in records)} runs)" for c in commits))
     if "BtcDet" not in variants:
         return
     for other in (v for v in variants if v != "BtcDet"):
@@ -156,6 +200,36 @@ def report(records: list[dict], seeds: list[int], variants: list[str]) -> None:
                   + f"{sum(d > 0 for d in diffs):>8d}/{len(diffs)}")
 
 
+def sweep(out: Path, settings: dict, seeds: list[int], variants: list[str], jobs: int,
+          threads: int) -> tuple[list[dict], int]:
+    """(records of every (variant, seed), runs trained by this call): the runs without a record in out/runs
+    are trained (resumed where out/train holds their checkpoint) in `jobs` processes."""
+    check_settings(out, settings)
+    records, todo = [], []
+    for seed in seeds:
+        for variant in variants:
+            path = out / "runs" / f"{variant}-seed{seed}.json"
+            (records.append(json.loads(path.read_text())) if path.is_file() else todo.append((variant, seed)))
+    x_max = load_config(settings["config"]).data.point_cloud_range[3]
+    sources = {seed: prepare_scenes(out / f"scenes-seed{seed}", settings["frames"], seed, x_max, jobs)
+               for seed in sorted({s for _, s in todo})}
+    commit = source_commit()
+    tasks = [(settings, v, s, sources[s], out / "train" / f"{v}-seed{s}", threads, commit) for v, s in todo]
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    with ProcessPoolExecutor(max(1, min(jobs, len(tasks) or 1)), mp_context=get_context("spawn")) as pool:
+        for future in as_completed([pool.submit(run_variant, task) for task in tasks]):
+            record = future.result()
+            name = f"{record['variant']}-seed{record['seed']}"
+            write_bytes_atomic(out / "runs" / f"{name}.json", (json.dumps(record, indent=1) + "\n").encode())
+            for checkpoint in (out / "train" / name).glob("checkpoint_epoch_*.pt"):
+                checkpoint.unlink()  # the record is what the report reads; latest.pt and log.jsonl stay
+            records.append(record)
+            resumed = f", resumed at step {record['resumed_at_step']}" if record["resumed_at_step"] else ""
+            print(f"done: {record['variant']} seed {record['seed']}: 3D R40 {record['ap3d_r40']:.2f} "
+                  f"({record['train_seconds']:.0f} s{resumed})", flush=True)
+    return records, len(tasks)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "synth_tiny.toml"))
@@ -165,7 +239,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["BtcDet", "BtcDet_1"])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side, each in its own process")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per training run (the inference timing uses torch's default)")
-    parser.add_argument("--out", help="keep each finished run's record here and skip it on a rerun")
+    parser.add_argument("--out", help="keep the scenes, checkpoints and records here: a rerun skips finished runs and resumes the others")
     parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
     parser.add_argument("--kitti-config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
     parser.add_argument("--frame", default="000008")
@@ -176,37 +250,20 @@ def main() -> None:
     if args.frames < 2:
         parser.error("--frames must be at least 2 (half train, half held-out)")
     config_path = Path(args.config).resolve()
-    settings = {"config": str(config_path), "frames": args.frames, "epochs": args.epochs}
+    settings = {"config": str(config_path), "config_sha256": hashlib.sha256(config_path.read_bytes()).hexdigest(),
+                "frames": args.frames, "epochs": args.epochs}
     seeds, variants = list(dict.fromkeys(args.seeds)), list(dict.fromkeys(args.variants))
     for variant in variants:
         variant_config(config_path, variant, args.epochs, seeds[0])  # an unknown variant fails before any work
 
     with contextlib.ExitStack() as stack:
-        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        out = Path(args.out) if args.out else tmp
-        records, todo = [], []
-        for seed in seeds:
-            for variant in variants:
-                record = load_record(out / "runs" / f"{variant}-seed{seed}.json", settings)
-                (records.append(record) if record else todo.append((variant, seed)))
-        x_max = load_config(config_path).data.point_cloud_range[3]
-        sources = {seed: prepare_scenes(tmp / f"scenes-seed{seed}", args.frames, seed, x_max, max(args.jobs, 1))
-                   for seed in sorted({s for _, s in todo})}
-        tasks = [(settings, v, s, sources[s], tmp / "train", args.threads) for v, s in todo]
-        os.environ["OMP_NUM_THREADS"] = str(args.threads)
+        out = Path(args.out) if args.out else Path(stack.enter_context(tempfile.TemporaryDirectory()))
         t0 = time.perf_counter()
-        with ProcessPoolExecutor(max(1, min(args.jobs, len(tasks) or 1)), mp_context=get_context("spawn")) as pool:
-            for future in as_completed([pool.submit(run_variant, task) for task in tasks]):
-                record = future.result()
-                write_bytes_atomic(out / "runs" / f"{record['variant']}-seed{record['seed']}.json",
-                                   (json.dumps(record, indent=1) + "\n").encode())
-                records.append(record)
-                print(f"done: {record['variant']} seed {record['seed']}: 3D R40 {record['ap3d_r40']:.2f} "
-                      f"({record['train_seconds']:.0f} s)", flush=True)
+        records, ran = sweep(out, settings, seeds, variants, args.jobs, args.threads)
         wall = time.perf_counter() - t0
 
     print(f"\nsynthetic heavy-occlusion split: {args.frames // 2} train / {args.frames - args.frames // 2} held-out "
-          f"frames, {args.epochs} epochs, config {config_path.name}, Car moderate, AP at IoU 0.7; {len(tasks)} runs "
+          f"frames, {args.epochs} epochs, config {config_path.name}, Car moderate, AP at IoU 0.7; {ran} runs "
           f"this call in {wall:.0f} s wall ({args.jobs} jobs x {args.threads} threads)")
     report(records, seeds, variants)
     timing = inference_seconds(Path(args.kitti_config), Path(args.kitti), args.frame, seeds[0])

@@ -1,0 +1,94 @@
+"""bench_ablation --out: a sweep stopped inside a run resumes it from its checkpoint, and the resumed run's
+record and loss log equal those of a run that was never stopped; a folder made with other settings is
+refused."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from btc_model.train import train
+
+REPO = Path(__file__).resolve().parents[1]
+TIMING_KEYS = ("train_seconds", "resumed_at_step")
+
+
+def bench_ablation():
+    # Imported by name from the benchmarks folder: the sweep's spawned processes unpickle run_variant from it.
+    if str(REPO / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(REPO / "benchmarks"))
+    return importlib.import_module("bench_ablation")
+
+
+def losses(log: Path) -> list[dict]:
+    return [{k: v for k, v in json.loads(line).items() if k != "seconds"} for line in log.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def settings(tmp_path_factory) -> dict:
+    config = tmp_path_factory.mktemp("config") / "tiny.toml"
+    shutil.copy(REPO / "btc_model" / "configs" / "synth_tiny.toml", config)
+    bench = bench_ablation()
+    # 4 frames: 2 train (one batch, one step an epoch) and 2 held out; 3 epochs
+    return {"config": str(config), "config_sha256": bench.hashlib.sha256(config.read_bytes()).hexdigest(),
+            "frames": 4, "epochs": 3}
+
+
+def test_stopped_run_resumes_to_the_uninterrupted_record(tmp_path, settings):
+    bench = bench_ablation()
+    whole, ran = bench.sweep(tmp_path / "whole", settings, [0], ["BtcDet_1"], jobs=1, threads=1)
+    assert ran == 1 and whole[0]["steps"] == 3 and whole[0]["resumed_at_step"] == 0
+
+    # The same sweep, stopped after its first step: what a killed process leaves is its last checkpoint. The
+    # scenes are the first sweep's (kept when complete; writing them again gives the same bytes).
+    out = tmp_path / "stopped"
+    bench.check_settings(out, settings)
+    shutil.copytree(tmp_path / "whole" / "scenes-seed0", out / "scenes-seed0")
+    sources = bench.prepare_scenes(out / "scenes-seed0", settings["frames"], 0, 40.96, 1)
+    config = bench.variant_config(Path(settings["config"]), "BtcDet_1", settings["epochs"], 0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the sweep's runs: another thread count sums in another order
+    try:
+        train(config, sources, out / "train" / "BtcDet_1-seed0", max_steps=1, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    first_step = (out / "train" / "BtcDet_1-seed0" / "log.jsonl").read_text()
+    resumed, ran = bench.sweep(out, settings, [0], ["BtcDet_1"], jobs=1, threads=1)
+
+    # Resumed, not started over: the stopped run's logged step (its timing too) is still the log's first line.
+    assert (out / "train" / "BtcDet_1-seed0" / "log.jsonl").read_text().startswith(first_step)
+    assert ran == 1 and resumed[0]["resumed_at_step"] == 1
+    assert {k: v for k, v in resumed[0].items() if k not in TIMING_KEYS} == \
+        {k: v for k, v in whole[0].items() if k not in TIMING_KEYS}
+    assert losses(out / "train" / "BtcDet_1-seed0" / "log.jsonl") == \
+        losses(tmp_path / "whole" / "train" / "BtcDet_1-seed0" / "log.jsonl")
+    final = [torch.load(d / "train" / "BtcDet_1-seed0" / "latest.pt", weights_only=True)["model"]
+             for d in (out, tmp_path / "whole")]
+    assert final[0].keys() == final[1].keys()
+    assert all(torch.equal(final[0][k], final[1][k]) for k in final[0])
+    run_dir = sorted(p.name for p in (out / "train" / "BtcDet_1-seed0").iterdir())
+    assert run_dir == ["latest.pt", "log.jsonl"]  # per-epoch checkpoints go once the record is written
+
+    again, ran = bench.sweep(out, settings, [0], ["BtcDet_1"], jobs=1, threads=1)
+    assert ran == 0 and again == resumed
+
+
+def test_folder_made_with_other_settings_is_refused(tmp_path, settings):
+    bench = bench_ablation()
+    bench.check_settings(tmp_path, settings)
+    bench.check_settings(tmp_path, dict(settings))  # the same settings: accepted
+    with pytest.raises(SystemExit, match=r"settings\.json: .*\(frames differ\); use another --out"):
+        bench.check_settings(tmp_path, {**settings, "frames": 6})
+    with pytest.raises(SystemExit, match=r"\(config_sha256 differ\)"):
+        bench.check_settings(tmp_path, {**settings, "config_sha256": "0" * 64})
+
+    older = tmp_path / "older"
+    (older / "runs").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="holds runs but no settings.json"):
+        bench.check_settings(older, settings)
