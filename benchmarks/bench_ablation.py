@@ -13,8 +13,9 @@ run's checkpoints (DIR/train/VARIANT-seedS, one per epoch) and each finished run
 (DIR/runs/VARIANT-seedS.json). A rerun skips the finished runs and resumes the others from their last epoch's
 checkpoint, exactly: a resumed run's record equals an uninterrupted one's. DIR/settings.json holds the settings
 (config file and its contents, frames, epochs); a rerun with other settings is refused. Once a run's record is
-written, its per-epoch checkpoints are deleted (latest.pt and log.jsonl stay). Each record names the commit it
-was trained at, and the report says when its records come from more than one.
+written, its per-epoch checkpoints are deleted (latest.pt, log.jsonl and commit.txt stay). Each record names the
+commit it was trained at (both, "A -> B", for a run started at A and resumed at B), and the report says when its
+records come from more than one.
 
 The report gives each run, mean +- sample std per variant, and the paired difference BtcDet - other per seed:
 a claim holds only as far as every seed's difference supports it. Paper Table 4: BtcDet 86.57, BtcDet_1
@@ -116,10 +117,14 @@ def run_variant(task: tuple) -> dict:
     settings, variant, seed, sources, work, threads, commit = task
     torch.set_num_threads(threads)
     config = variant_config(Path(settings["config"]), variant, settings["epochs"], seed)
-    latest = work / "latest.pt"
+    latest, started_at = work / "latest.pt", work / "commit.txt"
     resumed_at = load_checkpoint(latest)["step"] if latest.is_file() else 0
     if not latest.is_file():
         (work / "log.jsonl").unlink(missing_ok=True)  # a run stopped before its first checkpoint starts over
+        write_bytes_atomic(started_at, f"{commit}\n".encode())
+    # A run resumed at another commit than it started at is named by both: its steps ran on two versions.
+    first = started_at.read_text().strip() if started_at.is_file() else commit
+    commit = commit if first == commit else f"{first} -> {commit}"
     t0 = time.perf_counter()
     run = train(config, sources, work, resume=latest.is_file(), progress=False)
     seconds = time.perf_counter() - t0

@@ -16,7 +16,7 @@ import torch
 from btc_model.train import train
 
 REPO = Path(__file__).resolve().parents[1]
-TIMING_KEYS = ("train_seconds", "resumed_at_step")
+HISTORY_KEYS = ("train_seconds", "resumed_at_step", "commit")
 
 
 def bench_ablation():
@@ -59,13 +59,15 @@ def test_stopped_run_resumes_to_the_uninterrupted_record(tmp_path, settings):
     finally:
         torch.set_num_threads(threads)
     first_step = (out / "train" / "BtcDet_1-seed0" / "log.jsonl").read_text()
+    (out / "train" / "BtcDet_1-seed0" / "commit.txt").write_text("0123abc\n")  # as if started at another commit
     resumed, ran = bench.sweep(out, settings, [0], ["BtcDet_1"], jobs=1, threads=1)
 
     # Resumed, not started over: the stopped run's logged step (its timing too) is still the log's first line.
     assert (out / "train" / "BtcDet_1-seed0" / "log.jsonl").read_text().startswith(first_step)
     assert ran == 1 and resumed[0]["resumed_at_step"] == 1
-    assert {k: v for k, v in resumed[0].items() if k not in TIMING_KEYS} == \
-        {k: v for k, v in whole[0].items() if k not in TIMING_KEYS}
+    assert resumed[0]["commit"] == f"0123abc -> {whole[0]['commit']}"
+    assert {k: v for k, v in resumed[0].items() if k not in HISTORY_KEYS} == \
+        {k: v for k, v in whole[0].items() if k not in HISTORY_KEYS}
     assert losses(out / "train" / "BtcDet_1-seed0" / "log.jsonl") == \
         losses(tmp_path / "whole" / "train" / "BtcDet_1-seed0" / "log.jsonl")
     final = [torch.load(d / "train" / "BtcDet_1-seed0" / "latest.pt", weights_only=True)["model"]
@@ -73,7 +75,7 @@ def test_stopped_run_resumes_to_the_uninterrupted_record(tmp_path, settings):
     assert final[0].keys() == final[1].keys()
     assert all(torch.equal(final[0][k], final[1][k]) for k in final[0])
     run_dir = sorted(p.name for p in (out / "train" / "BtcDet_1-seed0").iterdir())
-    assert run_dir == ["latest.pt", "log.jsonl"]  # per-epoch checkpoints go once the record is written
+    assert run_dir == ["commit.txt", "latest.pt", "log.jsonl"]  # per-epoch checkpoints go once the record is written
 
     again, ran = bench.sweep(out, settings, [0], ["BtcDet_1"], jobs=1, threads=1)
     assert ran == 0 and again == resumed
