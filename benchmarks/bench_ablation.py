@@ -18,8 +18,8 @@ commit it was trained at (both, "A -> B", for a run started at A and resumed at 
 records come from more than one.
 
 The report gives each run, mean +- sample std per variant, and the paired difference BtcDet - other per seed:
-a claim holds only as far as every seed's difference supports it. Paper Table 4: BtcDet 86.57, BtcDet_1
-83.71, BtcDet_2 84.01 (3D AP R11, Car moderate, KITTI val).
+a claim holds only as far as every seed's difference supports it. Paper Tables 4 and 5 (3D AP R11, Car moderate,
+KITTI val): BtcDet 86.57, BtcDet_1 83.71, BtcDet_2 84.01, BtcDet_6 85.72 (PAPER_R11 has them all).
 """
 
 from __future__ import annotations
@@ -53,7 +53,9 @@ from btc_prep.synth import write_dataset
 from btc_prep.synth_scene import SynthConfig
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER_R11 = {"BtcDet": 86.57, "BtcDet_1": 83.71, "BtcDet_2": 84.01}
+# Paper Tables 4 and 5: final boxes, 3D AP R11, KITTI val Car moderate.
+PAPER_R11 = {"BtcDet": 86.57, "BtcDet_1": 83.71, "BtcDet_2": 84.01, "BtcDet_3": 86.03, "BtcDet_4": 85.59,
+             "BtcDet_5": 84.50, "BtcDet_6": 85.72, "BtcDet_7": 85.73, "BtcDet_8": 86.11}
 METRICS = (("3D R40", "ap3d_r40"), ("3D R11", "ap3d_r11"), ("BEV R40", "apbev_r40"), ("recall@0.7", "recall07"))
 
 
