@@ -120,15 +120,16 @@ def run_variant(task: tuple) -> dict:
     torch.set_num_threads(threads)
     config = variant_config(Path(settings["config"]), variant, settings["epochs"], seed)
     latest, started_at = work / "latest.pt", work / "commit.txt"
-    resumed_at = load_checkpoint(latest)["step"] if latest.is_file() else 0
-    if not latest.is_file():
+    resuming = latest.is_file()
+    resumed_at = load_checkpoint(latest)["step"] if resuming else 0
+    if not resuming:
         (work / "log.jsonl").unlink(missing_ok=True)  # a run stopped before its first checkpoint starts over
         write_bytes_atomic(started_at, f"{commit}\n".encode())
     # A run resumed at another commit than it started at is named by both: its steps ran on two versions.
     first = started_at.read_text().strip() if started_at.is_file() else commit
     commit = commit if first == commit else f"{first} -> {commit}"
     t0 = time.perf_counter()
-    run = train(config, sources, work, resume=latest.is_file(), progress=False)
+    run = train(config, sources, work, resume=resuming, progress=False)
     seconds = time.perf_counter() - t0
     val = dataset_from_config(config, dataclasses.replace(sources, split="val"), training=False)
     result, inference = evaluate_model(run.model.eval(), val)
@@ -229,7 +230,7 @@ def sweep(out: Path, settings: dict, seeds: list[int], variants: list[str], jobs
             name = f"{record['variant']}-seed{record['seed']}"
             write_bytes_atomic(out / "runs" / f"{name}.json", (json.dumps(record, indent=1) + "\n").encode())
             for checkpoint in (out / "train" / name).glob("checkpoint_epoch_*.pt"):
-                checkpoint.unlink()  # the record is what the report reads; latest.pt and log.jsonl stay
+                checkpoint.unlink()  # the record is what the report reads; latest.pt, log.jsonl, commit.txt stay
             records.append(record)
             resumed = f", resumed at step {record['resumed_at_step']}" if record["resumed_at_step"] else ""
             print(f"done: {record['variant']} seed {record['seed']}: 3D R40 {record['ap3d_r40']:.2f} "
