@@ -13,7 +13,9 @@ training step: <= 3 s.
 product in one training step on the KITTI frame (forward per stage, backward as the gradients the layers need),
 divided by the best product rate (torch.mm or oneDNN's conv: gemm_rate) measured in the same process. It is
 what the step would cost if everything else were free and every product ran at that rate; a target below it
-cannot be met at that precision.
+cannot be met at that precision. It also counts how much of the BEV network's arithmetic makes cells that equal
+the map's per-channel constant (far from every site and from the border: bev_support), and what the floor
+would be were only the rest computed.
 
 --against DIR also times a baseline checkout DIR (say, a copy of the tree before a change) in subprocesses
 that run this script with DIR's btc_model first on the path, alternating with this tree's runs --rounds
@@ -36,8 +38,10 @@ from pathlib import Path
 from unittest import mock
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
+from btc_model.bev import BEVBackbone
 from btc_model.config import load_config
 from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
@@ -157,15 +161,57 @@ def gemm_rate(repeats: int = 10) -> float:
     return best_rate
 
 
-def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], dict[str, float]]:
-    """(seconds, FLOPs) per stage of one more training step, the tallied one."""
+def bev_support(bev: BEVBackbone, features: Tensor) -> list[tuple[nn.Module, Tensor]]:
+    """Each conv of the BEV network, in forward order, with the (B, H, W) mask of its output cells that are
+    not the map's per-channel constant: the cells a BEV network computing only off that constant would have
+    to compute. The input is zero off Psi's sites. A 3x3 conv's output is non-constant where its window holds
+    a non-constant cell, or the zero padding once the map's constant is not zero (after the first BN and
+    ReLU it is not, in general); a 1x1 or k-by-k stride-k transposed conv's where its input cell is. BN and
+    ReLU act per cell and channel, so they keep a constant constant, in training too: their statistics are
+    the map's."""
+    masks: list[tuple[nn.Module, Tensor]] = []
+    mask = (features != 0).any(dim=1).float()
+    zero_background = True
+    for block, deblock in zip(bev.blocks, bev.deblocks):
+        for conv in (m for m in block if isinstance(m, nn.Conv2d)):
+            padded = F.pad(mask, (1, 1, 1, 1), value=0.0 if zero_background else 1.0)
+            mask = F.max_pool2d(padded[:, None], 3, stride=conv.stride)[:, 0]
+            masks.append((conv, mask))
+            zero_background = False
+        up = deblock[0]
+        up_mask = mask.repeat_interleave(up.stride[0], 1).repeat_interleave(up.stride[1], 2)
+        masks.append((up, up_mask if isinstance(up, nn.ConvTranspose2d) else mask))
+    return masks
+
+
+def bev_support_flops(bev: BEVBackbone, features: Tensor) -> tuple[float, float]:
+    """(FLOPs of the BEV network's forward, FLOPs of the same convs computed only at their non-constant
+    cells: bev_support)."""
+    dense = support = 0.0
+    for conv, mask in bev_support(bev, features):
+        # a transposed conv with kernel = stride gives each output cell one tap of C_in x C_out
+        per_cell = 2.0 * conv.weight.numel() / (conv.stride[0] * conv.stride[1] if isinstance(
+            conv, nn.ConvTranspose2d) else 1)
+        dense += per_cell * mask.numel()
+        support += per_cell * float(mask.sum())
+    return dense, support
+
+
+def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], dict[str, float], tuple[float, float]]:
+    """(seconds, FLOPs) per stage of one more training step, the tallied one, and its bev_support_flops."""
+    seen: list[Tensor] = []
+    hook = model.bev.register_forward_pre_hook(lambda module, inputs: seen.append(inputs[0].detach()))
     tally = GemmTally(model)
-    with tally:
-        seconds = train_step(model, dataset, index, tally)
-    return seconds, tally.flops
+    try:
+        with tally:
+            seconds = train_step(model, dataset, index, tally)
+    finally:
+        hook.remove()
+    return seconds, tally.flops, bev_support_flops(model.bev, seen[0])
 
 
-def print_floor(seconds: dict[str, float], flops: dict[str, float], rate: float) -> None:
+def print_floor(seconds: dict[str, float], flops: dict[str, float], bev_flops: tuple[float, float],
+                rate: float) -> None:
     print(f"GEMM floor of one training step (KITTI frame), at {rate / 1e9:.1f} GFLOP/s (the best product rate "
           "measured in this process)")
     print(f"{'stage':<12}{'GFLOP':>10}{'floor s':>10}{'measured s':>12}{'measured/floor':>16}")
@@ -174,7 +220,17 @@ def print_floor(seconds: dict[str, float], flops: dict[str, float], rate: float)
         s = sum(seconds.values()) if stage == "total" else seconds.get(stage, 0.0)
         ratio = f"{s / (f / rate):>16.2f}" if f else f"{'-':>16}"
         print(f"{stage:<12}{f / 1e9:>10.1f}{f / rate:>10.2f}{s:>12.3f}{ratio}")
+    dense, support = bev_flops
+    if abs(dense - flops["bev"]) > 1e-9 * dense:
+        raise RuntimeError(f"bev_support_flops counts {dense:.4g} FLOPs for the BEV network, the tally "
+                           f"{flops['bev']:.4g}: one of them misses a layer")
     print(f"floor {sum(flops.values()) / rate:.2f} s against the 3.0 s target")
+    # every BEV conv needs its weight's and its input's gradient (Psi trains), each over the same cells
+    saved = 3.0 * (dense - support)
+    print(f"bev off its constant: {1 - support / dense:.0%} of the BEV convs' forward FLOPs make cells that "
+          f"equal the map's per-channel constant; computing only the rest ({support / 1e9:.1f} of "
+          f"{dense / 1e9:.1f} GFLOP, and by estimate the same share of the backward) would bring the floor to "
+          f"{(sum(flops.values()) - saved) / rate:.2f} s")
 
 
 def best(fn, repeats: int) -> dict[str, float]:

@@ -98,3 +98,60 @@ def test_floor_refusals_name_the_problem(tmp_path):
         assert message in res.stderr.strip().splitlines()[-1]
         assert res.stdout == ""
     assert list(tmp_path.iterdir()) == []
+
+
+def test_bev_support_is_where_the_network_leaves_its_constant():
+    """bev_support's masks equal, conv by conv, the cells where the real BEV network's output differs from its
+    value far from every input site and from the border: in training (batch statistics) and in evaluation
+    (running statistics), on a map whose input is zero but for a few cells near one corner and one edge. A
+    stride-s transposed conv turns the constant into a pattern of period s, so its cells are compared with the
+    far cell of the same phase."""
+    from btc_model.bev import BEVBackbone
+
+    torch.manual_seed(0)
+    bev = BEVBackbone(6, (2, 1), (1, 2), (8, 8), (1, 2), (4, 4))
+    for m in bev.modules():
+        if isinstance(m, nn.BatchNorm2d):  # non-trivial statistics and affine terms
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.5, 2)
+            nn.init.uniform_(m.weight, 0.5, 2)
+            nn.init.uniform_(m.bias, -1, 1)
+    h, w = 48, 40
+    x = torch.zeros(2, 6, h, w)
+    x[0, :, 2, 3] = torch.randn(6)
+    x[0, 1, 3, 3] = 1.5
+    x[1, :, 20, 0] = torch.randn(6)
+    support = bench_train().bev_support(bev, x)
+    for training in (True, False):
+        bev.train(training)
+        outputs = {}
+        hooks = [conv.register_forward_hook(lambda m, i, o: outputs.__setitem__(m, o.detach()))
+                 for conv, _ in support]
+        with torch.no_grad():
+            bev(x)
+        for hook in hooks:
+            hook.remove()
+        for conv, mask in support:
+            out = outputs[conv]
+            period = conv.stride[0] if isinstance(conv, nn.ConvTranspose2d) else 1
+            rows, cols = out.shape[2] // period, out.shape[3] // period
+            r, c = period * (rows * 3 // 4), period * (cols // 2)  # no site, no border nearby
+            assert not mask[0, r:r + period, c:c + period].any()
+            far = out[0, :, r:r + period, c:c + period].repeat(1, rows, cols)
+            differs = (out - far).abs().amax(dim=1) > 1e-5
+            assert torch.equal(differs, mask.bool()), (conv, training)
+    masks = [mask.mean() for _, mask in support]
+    assert 0 < masks[0] < masks[1] < masks[2] < 1  # it grows from the sites and, after the first BN, the border
+
+
+def test_bev_support_flops_count_the_dense_network_and_its_support():
+    from btc_model.bev import BEVBackbone
+
+    bev = BEVBackbone(6, (1, 1), (1, 2), (8, 8), (1, 2), (4, 4))
+    x = torch.zeros(1, 6, 8, 8)
+    dense, support = bench_train().bev_support_flops(bev, x)
+    # hand count: 3x3 convs 6->8 and 8->8 at 8x8, 8->8 twice at 4x4; 1x1 8->4 at 8x8; 2x2 stride-2 8->4 to 8x8
+    assert dense == 2 * (64 * 8 * 6 * 9 + 64 * 8 * 8 * 9 + 2 * 16 * 8 * 8 * 9 + 64 * 4 * 8 + 64 * 4 * 8)
+    # zero input: only the border is non-constant, from the second conv on (a ring of 28 cells at 8x8, the
+    # 4x4 map's 12 of 16, then 16 of 16; the deblocks follow their inputs)
+    assert support == 2 * (28 * 8 * 8 * 9 + 12 * 8 * 8 * 9 + 16 * 8 * 8 * 9 + 28 * 4 * 8 + 64 * 4 * 8)
