@@ -88,6 +88,8 @@ def prepare_scenes(root: Path, frames: int, seed: int, x_max: float, workers: in
 def check_settings(out: Path, settings: dict) -> None:
     """Everything in out (scenes, checkpoints, records) was made with `settings`: out/settings.json is written
     on first use, and a later call with other settings is refused."""
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"error: {out}: is a file, not a folder; give --out a folder")
     path = out / "settings.json"
     if not path.is_file() and (out / "runs").exists():
         raise SystemExit(f"error: {out}: holds runs but no settings.json (made by an older bench_ablation); use "

@@ -94,3 +94,9 @@ def test_folder_made_with_other_settings_is_refused(tmp_path, settings):
     (older / "runs").mkdir(parents=True)
     with pytest.raises(SystemExit, match="holds runs but no settings.json"):
         bench.check_settings(older, settings)
+
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine\n")
+    with pytest.raises(SystemExit, match=r"notes\.txt: is a file, not a folder; give --out a folder"):
+        bench.check_settings(a_file, settings)
+    assert a_file.read_text() == "mine\n"
