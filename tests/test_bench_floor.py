@@ -155,3 +155,15 @@ def test_bev_support_flops_count_the_dense_network_and_its_support():
     # zero input: only the border is non-constant, from the second conv on (a ring of 28 cells at 8x8, the
     # 4x4 map's 12 of 16, then 16 of 16; the deblocks follow their inputs)
     assert support == 2 * (28 * 8 * 8 * 9 + 12 * 8 * 8 * 9 + 16 * 8 * 8 * 9 + 28 * 4 * 8 + 64 * 4 * 8)
+
+
+def test_every_pair_conv_call_is_one_the_tally_sees():
+    """GemmTally replaces btc_model.sparse.conv's module-level pair_conv. A call through a name imported into
+    another module would bypass it and the floor would silently undercount, so only conv.py calls it by its
+    bare name (a call through the module attribute, sparse_conv.pair_conv, is seen)."""
+    import ast
+
+    callers = [path.relative_to(REPO).as_posix() for path in sorted((REPO / "btc_model").rglob("*.py"))
+               for node in ast.walk(ast.parse(path.read_text()))
+               if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "pair_conv"]
+    assert callers and set(callers) == {"btc_model/sparse/conv.py"}
