@@ -168,7 +168,7 @@ def bev_support(bev: BEVBackbone, features: Tensor) -> list[tuple[nn.Module, Ten
     a non-constant cell, or the zero padding once the map's constant is not zero (after the first BN and
     ReLU it is not, in general); a 1x1 or k-by-k stride-k transposed conv's where its input cell is. BN and
     ReLU act per cell and channel, so they keep a constant constant, in training too: their statistics are
-    the map's."""
+    the map's. (After a stride-s transposed conv the constant is a pattern of period s, one value per phase.)"""
     masks: list[tuple[nn.Module, Tensor]] = []
     mask = (features != 0).any(dim=1).float()
     zero_background = True
