@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -31,6 +30,7 @@ from torch import Tensor, nn
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from best_time import best_seconds
 from bench_train import bev_support
 
 from btc_model.bev import BEVBackbone
@@ -96,16 +96,6 @@ def randomize_batch_norm(bev: BEVBackbone, seed: int = 0) -> None:
                 tensor.data.copy_(torch.rand(tensor.shape, generator=generator) * (hi - lo) + lo)
 
 
-def best_seconds(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
@@ -138,9 +128,9 @@ def main() -> None:
                 x = seen[0]
                 dense = model.bev(x)
                 error = float((masked_bev_forward(model.bev, x) - dense).abs().max() / dense.abs().max())
-                seconds = [best_seconds(lambda: model.bev(x), args.repeats),
-                           best_seconds(lambda: masked_bev_forward(model.bev, x), args.repeats),
-                           best_seconds(lambda: masked_bev_forward(model.bev, x, args.dense_above), args.repeats)]
+                seconds = [best_seconds(fn, args.repeats, warmup=1) for fn in (
+                    lambda: model.bev(x), lambda: masked_bev_forward(model.bev, x),
+                    lambda: masked_bev_forward(model.bev, x, args.dense_above))]
             rows.append((frame, float((x != 0).any(dim=1).float().mean()), error, *seconds))
     print(f"BEV network at inference, {Path(args.config).name}, {args.threads} threads, best of {args.repeats}; "
           f"hybrid: dense above {args.dense_above:.0%} of a layer's cells")

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,8 @@ from btc_prep.gtdb import build_gtdb
 from btc_prep.kitti import KittiLayout, read_calib, read_image_set, read_label, read_velodyne
 from btc_prep.synth import write_dataset
 from btc_prep.synth_scene import SynthConfig
+
+from best_time import best_seconds
 
 
 def naive_gtdb(root: Path, split: str, out: Path) -> int:
@@ -52,15 +53,6 @@ def naive_gtdb(root: Path, split: str, out: Path) -> int:
     return len(rows)
 
 
-def timed(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=200, help="synthetic frames (all go to one split)")
@@ -80,7 +72,7 @@ def main() -> None:
             "build-gtdb --workers 1": lambda: build_gtdb(root, "train", out / "w1"),
             "build-gtdb --workers 2": lambda: build_gtdb(root, "train", out / "w2", workers=2),
         }
-        seconds = {name: timed(fn, args.repeats) for name, fn in runs.items()}
+        seconds = {name: best_seconds(fn, args.repeats) for name, fn in runs.items()}
         objects = pq.read_metadata(out / "w1" / "objects_train.parquet").num_rows
         same = (out / "w1" / "objects_train.parquet").read_bytes() == (out / "w2" / "objects_train.parquet").read_bytes()
 

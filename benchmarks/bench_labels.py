@@ -34,6 +34,8 @@ from btc_prep.spherical import SphericalGrid, compute_regions, voxelize
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from references import compute_labels_numpy
 
+from best_time import best_seconds
+
 
 def load(root: Path, fid: str, rng: np.random.Generator):
     """The frame's objects with own + mirrored shapes plus two jittered copies as borrowed points."""
@@ -44,15 +46,6 @@ def load(root: Path, fid: str, rng: np.random.Generator):
         shapes.append(np.concatenate([base_pts, borrowed]).astype(np.float32))
         own.append(len(base_pts))
     return objects.points, objects.boxes, shapes, np.array(own)
-
-
-def best_of(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def main() -> None:
@@ -78,10 +71,10 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     lab_times, np_times, reg_times, vox_times = [], [], [], []
     for fid, (points, boxes, shapes, own) in zip(ids, frames):
-        t_reg = best_of(lambda: compute_regions(points, grid), args.repeat)
-        t_lab = best_of(lambda: compute_labels(points, boxes, shapes, own, grid), args.repeat)
-        t_np = best_of(lambda: compute_labels_numpy(points, boxes, shapes, own, grid), 1)
-        t_vox = best_of(lambda: voxelize(points, grid), args.repeat)
+        t_reg = best_seconds(lambda: compute_regions(points, grid), args.repeat)
+        t_lab = best_seconds(lambda: compute_labels(points, boxes, shapes, own, grid), args.repeat)
+        t_np = best_seconds(lambda: compute_labels_numpy(points, boxes, shapes, own, grid), 1)
+        t_vox = best_seconds(lambda: voxelize(points, grid), args.repeat)
         lab = compute_labels(points, boxes, shapes, own, grid)
         ref = compute_labels_numpy(points, boxes, shapes, own, grid)
         assert np.array_equal(lab.coords, ref.coords) and np.array_equal(lab.weight, ref.weight)
