@@ -44,3 +44,22 @@ def test_masked_forward_refuses_training_mode():
     bev = BEVBackbone(6, (1,), (1,), (8,), (1,), (4,))
     with pytest.raises(ValueError, match="put the network in eval"):
         bench().masked_bev_forward(bev.train(), torch.zeros(1, 6, 8, 8))
+
+
+def test_bad_arguments_stop_with_one_line(tmp_path):
+    """An out-of-range --dense-above or --repeats, or no KITTI sample, stops before any work with argparse's error
+    line, writing nothing."""
+    import subprocess
+
+    script = str(REPO / "benchmarks" / "bench_bev_support.py")
+    for extra, message in ((["--dense-above", "1.5"], "--dense-above in [0, 1]"),
+                           (["--repeats", "0"], "--repeats must be at least 1"),
+                           (["--kitti", str(tmp_path / "none")], "needs the KITTI sample")):
+        if "--kitti" not in extra and not (REPO.parent / "shared" / "kitti_sample" / "ImageSets").is_dir():
+            continue  # the sample is checked first
+        res = subprocess.run([sys.executable, script, *extra], capture_output=True, text=True, cwd=tmp_path,
+                             timeout=120)
+        assert res.returncode == 2
+        assert message in res.stderr.strip().splitlines()[-1]
+        assert res.stdout == ""
+    assert list(tmp_path.iterdir()) == []
