@@ -283,6 +283,35 @@ class SparseGridAggregation(nn.Module):
         return result.index_put((out.indices[:, 0].long(),), out.features)
 
 
+class DenseGridAggregation(nn.Sequential):
+    """App. D's aggregation as dense 3-D convs over every cell of the N * 27 local grids, empty ones included:
+    (G, C, gz, gy, gx) -> (G, C). A Sequential, so its parameters keep the names `aggregate.0.weight`, ...
+
+    It always computes in float32, also under autocast. With bf16 its spatial conv / BatchNorm pairs (layers
+    0-1 and 3-4, channels-last) returned non-finite and 1e37-sized weight gradients on CPUs with native bf16
+    kernels (AVX512-BF16), while their BatchNorms' own gradients and every data gradient stayed below 3: the
+    fault lies in those reduced-precision backward kernels, not in the values. The layers are narrow (C
+    channels on a few hundred cells each), so float32 costs little of the step.
+    """
+
+    def __init__(self, channels: int, rest: tuple[int, int, int]):
+        super().__init__(
+            nn.Conv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False),
+            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+            nn.Conv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False),
+            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+            nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
+            nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
+            nn.Flatten())
+        # The pooled cells arrive channels-last (a view of (points, C)); channels-last weights let oneDNN
+        # take them as they are instead of re-laying them out on every call.
+        self.to(memory_format=torch.channels_last_3d)
+
+    def forward(self, cells: Tensor) -> Tensor:
+        with torch.autocast(cells.device.type, enabled=False):
+            return super().forward(cells.float())
+
+
 # ------------------------------------------------------------------------------------------------ head
 
 
@@ -321,17 +350,7 @@ class RoiHead(nn.Module):
         if settings.aggregation == "sparse":
             self.aggregate = SparseGridAggregation(channels, (gz, gy, gx), rest)
         elif settings.aggregation == "dense":
-            self.aggregate = nn.Sequential(
-                nn.Conv3d(channels, channels, 3, stride=(1, 1, 2), padding=1, bias=False),
-                nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
-                nn.Conv3d(channels, channels, 3, stride=(1, 2, 2), padding=1, bias=False),
-                nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
-                nn.Conv3d(channels, channels, rest, stride=rest, padding=0, bias=False),
-                nn.BatchNorm3d(channels, eps=1e-3, momentum=0.01), nn.ReLU(),
-                nn.Flatten())
-            # The pooled cells arrive channels-last (a view of (points, C)); channels-last weights let oneDNN
-            # take them as they are instead of re-laying them out on every call.
-            self.aggregate.to(memory_format=torch.channels_last_3d)
+            self.aggregate = DenseGridAggregation(channels, rest)
         else:
             raise ValueError(f"aggregation must be 'dense' or 'sparse', got {settings.aggregation!r}")
         shared_fc, branch_fc, dropout = settings.shared_fc, settings.branch_fc, settings.dropout
@@ -389,8 +408,8 @@ class RoiHead(nn.Module):
     def occupancy_point_set(self, occupancy: SparseTensor) -> PointSet:
         """The fused P(O_S)_perp voxels as points: their centres and probabilities (feature channel 0)."""
         idx = occupancy.indices.long()
-        return PointSet(voxel_centres(idx, self.voxel_grid, occupancy.features.dtype), occupancy.features[:, 0],
-                        idx[:, 0])
+        coords = torch.promote_types(occupancy.features.dtype, torch.float32)  # as forward's positions
+        return PointSet(voxel_centres(idx, self.voxel_grid, coords), occupancy.features[:, 0], idx[:, 0])
 
     def forward(self, backbone: BackboneOutput, occupancy: SparseTensor | None, proposals: Sequence[Boxes],
                 points: Sequence[Tensor] | None = None) -> RoiOutput:
@@ -408,13 +427,16 @@ class RoiHead(nn.Module):
             empty = backbone.stages[3].features.new_zeros(0)
             return RoiOutput(rois, labels, scores, batch_index, empty, empty.view(0, 7), batch_size)
         fgeo = self.geometry(backbone.stages, occupancy)
-        rois_f = rois.to(fgeo.features.dtype)
+        # Positions stay in at least float32 whatever autocast gives the features: bf16 resolves a coordinate
+        # 32 m out only to 0.25 m, against point-branch ball radii of 0.4 m.
+        coords = torch.promote_types(fgeo.features.dtype, torch.float32)
+        rois_f = rois.to(coords)
         x = self.pool_and_aggregate(fgeo, rois_f, batch_index).view(n, len(GRID_SHIFTS), -1)
         if self.raw_points is not None:
             if points is None or len(points) != batch_size:
                 raise ValueError("the ROI head's point branches need the batch's raw points, one tensor per sample")
             centres = grid_centres(rois_f, self.settings.shift_lambda)
-            parts = [x, self.raw_points(PointSet.from_samples([p.to(x.dtype) for p in points]), rois_f, batch_index,
+            parts = [x, self.raw_points(PointSet.from_samples([p.to(coords) for p in points]), rois_f, batch_index,
                                         centres)]
             if self.occupancy_points is not None:
                 parts.append(self.occupancy_points(self.occupancy_point_set(occupancy), rois_f, batch_index, centres))

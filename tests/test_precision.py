@@ -21,7 +21,9 @@ from btc_prep.errors import InputError
 from btc_model.config import ConfigError, config_from_dict
 from btc_model.data.collate import collate
 from btc_model.detector import BtcDet
+from btc_model.point_pool import PointBranch
 from btc_model.precision import autocast, float_outputs, grad_scaler
+from btc_model.roi_head import DenseGridAggregation
 from btc_model.sparse import SparseConv3d, SparseTensor, SubMConv3d
 from btc_model.train import TrainState, build_optimizer, dataset_from_config, load_checkpoint, save_checkpoint, train
 from conftest import synth_sources, tiny_config_tables
@@ -130,7 +132,9 @@ def test_sparse_conv_under_autocast(layer, input_dtype, torch_pair_loop):
                          ids=["tiny", "paper-head"])
 def test_model_is_autocast_safe(scenes, overrides, torch_pair_loop):
     """One training step and one inference of the whole model under autocast, on CUDA's code path (the torch-ops
-    sparse loop) run on CPU with bf16: finite losses and gradients, float32 boxes out of post-processing."""
+    sparse loop) run on CPU with bf16: finite losses, gradients of the fp32 step's size, float32 boxes out of
+    post-processing. On a CPU with native bf16 kernels (AVX512-BF16) this also runs oneDNN's bf16 kernels,
+    which is where the dense ROI aggregation's gradients blew up while it ran in bf16."""
     config = tiny(**overrides)
     batch = collate([dataset_from_config(config, scenes, training=True)[0]])
     torch.manual_seed(0)
@@ -139,12 +143,59 @@ def test_model_is_autocast_safe(scenes, overrides, torch_pair_loop):
         losses = model.loss(model.train()(batch), batch)
     assert all(torch.isfinite(v).all() for v in losses.values()), losses
     losses["total"].backward()
-    grads = [p.grad for p in model.parameters() if p.grad is not None]
-    assert grads and all(torch.isfinite(g).all() for g in grads)
+    grads = {name: p.grad for name, p in model.named_parameters() if p.grad is not None}
+    assert grads and all(torch.isfinite(g).all() for g in grads.values())
+    # Finite is not enough: a faulty reduced-precision kernel can also return finite gradients of 1e37. Each
+    # parameter's largest gradient stays within a small factor of the fp32 step's.
+    torch.manual_seed(0)
+    reference = BtcDet(config)
+    reference.loss(reference.train()(batch), batch)["total"].backward()
+    for name, p in reference.named_parameters():
+        if name in grads:
+            assert grads[name].abs().max() <= 10 * p.grad.abs().max() + 1e-3, name
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         output = float_outputs(model.eval()(batch))
     detections = model.detect(output)
     assert detections and all(d.boxes.dtype == torch.float32 and torch.isfinite(d.boxes).all() for d in detections)
+
+
+def test_dense_roi_aggregation_computes_in_float32_under_autocast():
+    """The dense aggregation leaves autocast: under bf16 it gives what it gives without autocast, in float32,
+    and so do its gradients (its bf16 kernels are the ones that failed on native-bf16 CPUs)."""
+    torch.manual_seed(0)
+    module = DenseGridAggregation(8, (2, 2, 2))
+    cells = torch.relu(torch.randn(12, 2, 4, 6, 8)).permute(0, 4, 1, 2, 3)  # channels-last, as pooled
+    runs = []
+    for enabled in (False, True):
+        module.zero_grad()
+        x = cells.detach().requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled):
+            out = module(x)
+        assert out.dtype == torch.float32 and out.shape == (12, 8)
+        out.square().sum().backward()
+        runs.append([out.detach(), x.grad, *(p.grad.clone() for p in module.parameters())])
+    for got, want in zip(runs[1], runs[0]):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_roi_head_positions_stay_float32_under_autocast(scenes, torch_pair_loop, monkeypatch):
+    """Point coordinates reach the point branches in float32 under bf16 autocast, with the dense aggregation
+    (whose output dtype they once followed)."""
+    seen = []
+    forward = PointBranch.forward
+
+    def spy(self, points, rois, roi_batch, centres):
+        seen.append((points.xyz.dtype, rois.dtype, centres.dtype))
+        return forward(self, points, rois, roi_batch, centres)
+
+    monkeypatch.setattr(PointBranch, "forward", spy)
+    config = tiny(**{"model.roi.point_branches": True, "model.roi.aggregation": "dense"})
+    batch = collate([dataset_from_config(config, scenes, training=True)[0]])
+    torch.manual_seed(0)
+    model = BtcDet(config)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        model.eval()(batch)
+    assert seen and all(dtypes == (torch.float32,) * 3 for dtypes in seen), seen
 
 
 # ---------------------------------------------------------------------------------------- GradScaler
