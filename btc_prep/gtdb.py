@@ -21,7 +21,7 @@ from . import __version__
 from .errors import InputError
 from .geometry import camera_to_lidar_boxes, mirror_canonical, points_in_boxes, to_canonical
 from .kitti import OBJECT_CLASSES, Calib, KittiLayout, Labels, difficulty, fov_mask, read_calib, \
-    read_image_set, read_label, read_text_lines, read_velodyne, require_object_classes
+    read_image_set_lines, read_label, read_velodyne, require_object_classes
 from .parquet_io import list_column, read_table, row_list, table_metadata, with_metadata, write_table
 from .provenance import file_sha256, table_fingerprint
 from .runtime import OutputStage, map_frames
@@ -198,18 +198,14 @@ def _check_frames(layout: KittiLayout, split: str) -> list[str]:
     if not image_set.is_file() and is_v2_root(layout.root):
         raise InputError(image_set, "not found: the data root is a Waymo v2 root (SPLIT/lidar/*.parquet); build "
                                     "it with --dataset waymo")
-    ids = read_image_set(image_set)
-    if not ids:
+    lines = read_image_set_lines(image_set)
+    if not lines:
         raise InputError(image_set, "lists no frames: an empty split would give empty tables")
-    lines = {fid: i for i, fid in enumerate(read_text_lines(image_set), start=1)}
-    for fid in ids:
+    for fid, line in lines.items():
         for path in (layout.velodyne(fid), layout.label(fid), layout.calib(fid)):
             if not path.is_file():
-                raise InputError(image_set, f"frame {fid}: missing {path}", lines.get(fid))
-    if len(set(ids)) != len(ids):
-        dup = next(fid for fid, n in Counter(ids).items() if n > 1)
-        raise InputError(image_set, f"frame {dup} listed twice", lines.get(dup))
-    return sorted(ids)
+                raise InputError(image_set, f"frame {fid}: missing {path}", line)
+    return sorted(lines)
 
 
 _FRAME_SCHEMA = pa.schema([

@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import InputError
 from .runtime import write_bytes_atomic
@@ -135,14 +137,76 @@ class Calib:
         return self.rect_to_image(self.lidar_to_rect(points))
 
 
-_CALIB_KEYS = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+CALIB_KEYS = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+# KITTI's calib files (7 significant digits) are orthonormal to within 1e-7 (the sample's 13 files: at most
+# 9e-8), a file printed with 4 decimals to within about 1e-4. A deviation of 1e-3 is a 0.1 % scale or shear:
+# a wrong matrix, not rounding.
+ROTATION_TOLERANCE = 1e-3
+
+
+def _rotation_problem(rotation: np.ndarray) -> str | None:
+    """Why a 3x3 matrix is not a rotation (orthonormal, determinant +1 within ROTATION_TOLERANCE), or None."""
+    det = float(np.linalg.det(rotation))
+    if abs(det) < ROTATION_TOLERANCE:
+        return f"is singular (determinant {det:.3g}) and cannot be inverted"
+    deviation = float(np.abs(rotation @ rotation.T - np.eye(3)).max())
+    if deviation > ROTATION_TOLERANCE:
+        return f"is not orthonormal (R R^T differs from the identity by {deviation:.3g}, more than {ROTATION_TOLERANCE:g})"
+    if det < 0:
+        return f"is a reflection (determinant {det:.6g}), not a rotation"
+    return None
+
+
+def _intrinsics_problem(p2: np.ndarray) -> str | None:
+    """Why P2's left 3x3 part is not a rectified camera's [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0
+    (the depth rect_to_image divides by is then the point's z plus P2's z offset), or None."""
+    k = p2[:, :3]
+    lower = np.array([k[1, 0], k[2, 0], k[2, 1], k[2, 2] - 1.0])
+    if not (k[0, 0] > 0 and k[1, 1] > 0) or np.abs(lower).max() > ROTATION_TOLERANCE:
+        rows = "; ".join(" ".join(f"{v:.6g}" for v in row) for row in k)
+        return f"left 3x3 part [{rows}] is not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
+    return None
+
+
+def calib_from_values(path: str | Path, values: Mapping[str, ArrayLike],
+                      lines: Mapping[str, int] | None = None, frame: str | None = None) -> Calib:
+    """The one check of a calibration: every key of CALIB_KEYS present with its number of finite values,
+    R0_rect a rotation, Tr_velo_to_cam a rigid motion, P2 a projection of the rectified camera. An InputError
+    names `path`, the key's line in `lines` (a calib file) or else `frame` (a table of calibrations)."""
+    where = f"frame {frame}: " if frame is not None else ""
+    missing = [k for k in CALIB_KEYS if k not in values]
+    if missing:
+        raise InputError(path, f"{where}missing calib key(s): {', '.join(missing)}")
+    out: dict[str, np.ndarray] = {}
+    for key, shape in CALIB_KEYS.items():
+        line = None if lines is None else lines.get(key)
+        nums = np.asarray(values[key], dtype=np.float64).ravel()
+        if nums.size != shape[0] * shape[1]:
+            raise InputError(path, f"{where}{key} has {nums.size} values, expected {shape[0] * shape[1]}", line)
+        if not np.isfinite(nums).all():
+            raise InputError(path, f"{where}{key} contains NaN/inf", line)
+        matrix = nums.reshape(shape)
+        if key == "P2":
+            problem = _intrinsics_problem(matrix)
+        else:
+            problem = _rotation_problem(matrix[:, :3])
+            if problem is not None and key == "Tr_velo_to_cam":
+                problem = f"rotation part {problem}: not a rigid motion"
+        if problem is not None:
+            raise InputError(path, f"{where}{key} {problem}", line)
+        out[key] = matrix
+    return Calib(out["P2"], out["R0_rect"], out["Tr_velo_to_cam"])
 
 
 def read_calib(path: str | Path) -> Calib:
+    """A KITTI calib file: `KEY: values` lines, each key at most once; P2, R0_rect and Tr_velo_to_cam are
+    checked by calib_from_values, other keys (P0, Tr_imu_to_velo, ...) are not read."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "calib file not found")
     values: dict[str, np.ndarray] = {}
+    lines: dict[str, int] = {}
+    seen: dict[str, int] = {}
     for lineno, line in enumerate(read_text_lines(path), start=1):
         if not line.strip():
             continue
@@ -150,22 +214,18 @@ def read_calib(path: str | Path) -> Calib:
         if not sep:
             raise InputError(path, f"expected 'KEY: values', got {line[:40]!r}", lineno)
         key = key.strip()
-        if key not in _CALIB_KEYS:
+        # Readers disagree on which of two lines wins (the last in a dict, the first in a line search).
+        if key in seen:
+            raise InputError(path, f"{key} given twice (first on line {seen[key]})", lineno)
+        seen[key] = lineno
+        if key not in CALIB_KEYS:
             continue
         try:
-            nums = np.array([float(v) for v in rest.split()], dtype=np.float64)
+            values[key] = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
             raise InputError(path, f"non-numeric value in {key}", lineno) from None
-        shape = _CALIB_KEYS[key]
-        if nums.size != shape[0] * shape[1]:
-            raise InputError(path, f"{key} has {nums.size} values, expected {shape[0] * shape[1]}", lineno)
-        if not np.isfinite(nums).all():
-            raise InputError(path, f"{key} contains NaN/inf", lineno)
-        values[key] = nums.reshape(shape)
-    missing = [k for k in _CALIB_KEYS if k not in values]
-    if missing:
-        raise InputError(path, f"missing calib key(s): {', '.join(missing)}")
-    return Calib(values["P2"], values["R0_rect"], values["Tr_velo_to_cam"])
+        lines[key] = lineno
+    return calib_from_values(path, values, lines)
 
 
 def write_calib(path: str | Path, calib: Calib) -> None:
@@ -287,19 +347,28 @@ def write_label(path: str | Path, labels: Labels) -> None:
 
 # ----------------------------------------------------------------------------------------------
 # ImageSets, images
-def read_image_set(path: str | Path) -> list[str]:
+def read_image_set_lines(path: str | Path) -> dict[str, int]:
+    """The frame ids of an ImageSets (or --ids) file, in file order, each with its line number. A frame listed
+    twice would be read, evaluated and counted twice: refused at its second line."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "ImageSets file not found")
-    ids = []
+    ids: dict[str, int] = {}
     for lineno, line in enumerate(read_text_lines(path), start=1):
         token = line.strip()
         if not token:
             continue
         if not token.isdigit():
             raise InputError(path, f"frame id {token!r} is not a number", lineno)
-        ids.append(token)
+        if token in ids:
+            raise InputError(path, f"frame {token} listed twice (first on line {ids[token]})", lineno)
+        ids[token] = lineno
     return ids
+
+
+def read_image_set(path: str | Path) -> list[str]:
+    """The frame ids of an ImageSets (or --ids) file, in file order (read_image_set_lines)."""
+    return list(read_image_set_lines(path))
 
 
 def png_size(path: str | Path) -> tuple[int, int]:

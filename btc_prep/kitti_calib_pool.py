@@ -9,9 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from .kitti import Calib
+from .kitti import Calib, calib_from_values
 
 
 @dataclass(frozen=True)
@@ -25,7 +23,8 @@ class KittiCalibEntry:
     Tr_velo_to_cam: tuple[tuple[float, ...], ...]
 
     def calib(self) -> Calib:
-        return Calib(np.array(self.P2), np.array(self.R0_rect), np.array(self.Tr_velo_to_cam))
+        return calib_from_values(__file__, {"P2": self.P2, "R0_rect": self.R0_rect,
+                                            "Tr_velo_to_cam": self.Tr_velo_to_cam}, frame=self.frames[0])
 
 
 # The sample's 13 calib files hold three distinct calibrations (three recording days).

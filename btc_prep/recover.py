@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import from_canonical, points_in_boxes
-from .kitti import write_velodyne
+from .kitti import read_calib, write_velodyne
 from .labels import SceneSource, SceneTask
 from .runtime import OutputStage, map_frames
 from .scans import VelodyneScans
@@ -148,6 +148,9 @@ def recover_split(data_root: str | Path, gtdb_dir: str | Path, split: str, out_r
         for name in ("label", "calib"):
             if name in source.frame_files:
                 copies.append(Path(source.frame_files[name][fid]))
+        if "calib" in source.frame_files:
+            # The copy is what readers of the recovered dataset get: a bad calib is refused before any write.
+            read_calib(data_root / source.frame_files["calib"][fid])
         if "label" in source.frame_files:
             image = Path(source.frame_files["label"][fid]).parent.parent / "image_2" / f"{fid}.png"
             if (data_root / image).is_file():

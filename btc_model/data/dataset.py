@@ -25,7 +25,7 @@ import torch
 
 from btc_prep.errors import InputError
 from btc_prep.gtdb import GtdbSplit, lidar_boxes, object_mirrored, object_points, open_split
-from btc_prep.kitti import Calib, fov_mask
+from btc_prep.kitti import CALIB_KEYS, Calib, calib_from_values, fov_mask
 from btc_prep.labels import LabelConfig, OccupancyLabels, compute_labels
 from btc_prep.parquet_io import flat_list_column
 from btc_prep.provenance import read_shapes
@@ -153,6 +153,9 @@ class BtcDataset(torch.utils.data.Dataset):
         # traceback, and every scan is read in the first epoch anyway.
         self.scan_source.verify_all(self.scan_records)
         self.frames = gtdb.frames.to_pylist()
+        # Checked here for the reason the scans are: an error inside a DataLoader worker is a traceback.
+        self._calibs = [calib_from_values(gtdb.frames_path, {k: f[k] for k in CALIB_KEYS if k in f}, frame=f["frame_id"])
+                        if "P2" in f else None for f in self.frames]
         self.objects = _read_objects(sources, gtdb)
         self._rows = self.objects.rows_of_frame()
         self.bank = build_object_bank(sources, self.classes, self.sampler, gtdb.train_split) if self.sampler \
@@ -186,11 +189,7 @@ class BtcDataset(torch.utils.data.Dataset):
         return [f["frame_id"] for f in self.frames]
 
     def calib(self, index: int) -> Calib | None:
-        f = self.frames[index]
-        if "P2" not in f:
-            return None
-        return Calib(np.array(f["P2"]).reshape(3, 4), np.array(f["R0_rect"]).reshape(3, 3),
-                     np.array(f["Tr_velo_to_cam"]).reshape(3, 4))
+        return self._calibs[index]
 
     def scene(self, index: int) -> Scene:
         """The stored frame as a Scene: its points (with fov_only, those in the camera image) and the objects
