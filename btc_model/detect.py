@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,12 +28,11 @@ from btc_prep.parquet_io import with_metadata, write_table
 from btc_prep.runtime import OutputStage, atomic_path, check_output_files
 
 from .config import BtcDetConfig
-from .data.collate import collate
 from .data.dataset import BtcDataset
 from .data.scene import Scene
 from .detector import BtcDet
 from .evaluation.pr_plot import PrCurves, write_curves_png
-from .infer import detections_to_labels
+from .infer import detections_to_labels, sample_batches
 from .precision import autocast, float_outputs
 from .train import dataset_settings, model_from_checkpoint
 from .viz import bev_figure, camera_figure, read_image, save_png
@@ -157,18 +157,18 @@ def _occupancy_bev(cartesian, b: int, point_range: Sequence[float]) -> Occupancy
 
 @torch.no_grad()
 def detect_frames(model: BtcDet, frames: Sequence[ScanFrame], device: str = "cpu", batch_size: int = 1,
-                  progress: bool = False) -> Iterator[FrameDetections]:
-    """Detections per frame, in order, batched like run_inference."""
+                  progress: bool = False, workers: int = 0) -> Iterator[FrameDetections]:
+    """Detections per frame, in order, batched like run_inference (`workers`: sample_batches)."""
     model.eval()
     config = model.config
     classes = tuple(config.data.classes)
     dataset = ScanDataset(frames, config)
     # a with-block: an error inside the loop must end the bar's line before the CLI prints its one line
-    with tqdm(range(0, len(dataset), batch_size), desc="detect", unit="batch", disable=not progress) as bar:
-        for start in bar:
-            samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
+    with tqdm(sample_batches(dataset, batch_size, device, workers), total=math.ceil(len(dataset) / batch_size),
+              desc="detect", unit="batch", disable=not progress) as bar:
+        for start, samples, batch in bar:
             with autocast(config.precision, device):
-                output = float_outputs(model(collate(samples).to(device)))
+                output = float_outputs(model(batch))
             for k, (sample, det) in enumerate(zip(samples, model.detect(output))):
                 frame = dataset.scans[start + k]
                 occupancy = None if output.occupancy_cartesian is None else \
@@ -221,7 +221,7 @@ class DetectSummary:
 
 def run_detect(checkpoint: str | Path, frames: Sequence[ScanFrame], out_dir: str | Path | None = None,
                parquet: str | Path | None = None, device: str = "cpu", batch_size: int = 1,
-               progress: bool = False) -> DetectSummary:
+               progress: bool = False, workers: int = 0) -> DetectSummary:
     """btc-detect: OUT/<frame>.txt for every frame (empty when nothing was found), committed together, and
     optionally all detections as one Parquet table."""
     if out_dir is None and parquet is None:
@@ -232,7 +232,7 @@ def run_detect(checkpoint: str | Path, frames: Sequence[ScanFrame], out_dir: str
     results = []
     with contextlib.ExitStack() as stack:
         stage = stack.enter_context(OutputStage(out_dir, inputs=inputs)) if out_dir is not None else None
-        for det in detect_frames(model, frames, device, batch_size, progress):
+        for det in detect_frames(model, frames, device, batch_size, progress, workers):
             if stage is not None:
                 write_label(stage.file(Path(out_dir) / f"{det.frame.frame_id}.txt"), det.labels)
             # The table needs the boxes only; holding every scan until the end would cost gigabytes.

@@ -3,6 +3,10 @@ Waymo gtdb, the detections table in the vehicle frame that the Waymo metric read
 
 from __future__ import annotations
 
+import math
+import os
+import pickle
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,8 +24,8 @@ from btc_prep.waymo.frame import WAYMO_CLASSES
 
 from .boxes import Boxes, iou3d
 from .config import load_config
-from .data.collate import collate
-from .data.dataset import BtcDataset, DataSources
+from .data.collate import Batch, collate
+from .data.dataset import BtcDataset, DataSources, FrameSample
 from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
 from .evaluation.waymo import WaymoReport, evaluate_waymo, load_waymo
@@ -74,10 +78,68 @@ def _image_size(dataset: BtcDataset, index: int) -> tuple[int, int]:
     return f["image_width"], f["image_height"]
 
 
+def default_workers() -> int:
+    """Sample-building processes for btc-eval and btc-detect: the CPUs this process may use less the main
+    process's own (it drives the model), at most 8, so that a many-core machine does not fork a process per
+    core to feed one model."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return min(8, cpus - 1)
+
+
+class _Batches(torch.utils.data.Dataset):
+    """Item k: the samples of dataset frames [k * batch_size, (k + 1) * batch_size) and their Batch, built in
+    whichever process the loader gives it to."""
+
+    def __init__(self, dataset: BtcDataset, batch_size: int):
+        self.dataset = dataset
+        self.batch_size = batch_size
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.dataset) / self.batch_size)
+
+    def __getitem__(self, k: int) -> tuple[list[FrameSample], Batch] | Exception:
+        indices = range(k * self.batch_size, min((k + 1) * self.batch_size, len(self.dataset)))
+        try:
+            samples = [self.dataset[i] for i in indices]
+            return samples, collate(samples)
+        except Exception as err:
+            if torch.utils.data.get_worker_info() is None:
+                raise
+            # Returned, not raised: the DataLoader would re-raise it in the main process as a RuntimeError
+            # holding the worker's traceback, where the commands print one line for an InputError or OSError.
+            try:
+                pickle.dumps(err)
+            except Exception:  # noqa: BLE001 - it must reach the main process in some form
+                return RuntimeError(f"{type(err).__name__}: {err}")
+            return err
+
+
+def _as_is(item):
+    return item
+
+
+def sample_batches(dataset: BtcDataset, batch_size: int, device: str | torch.device, workers: int = 0,
+                   ) -> Iterator[tuple[int, list[FrameSample], Batch]]:
+    """(index of the first frame, samples, their Batch on `device`) for consecutive runs of batch_size frames,
+    in order. With workers > 0, DataLoader processes build the samples while the model runs; they are the same
+    samples, since a test-time sample depends on its frame alone, and an error raised while building one
+    reaches the caller as the same exception as with workers = 0. On CUDA the batches are pinned, so the copy
+    to the device does not wait for a staging copy."""
+    batches = _Batches(dataset, batch_size)
+    loader = torch.utils.data.DataLoader(batches, batch_size=None, num_workers=min(workers, len(batches)),
+                                         collate_fn=_as_is, pin_memory=torch.device(device).type == "cuda")
+    for k, item in enumerate(loader):
+        if isinstance(item, Exception):
+            raise item
+        samples, batch = item
+        yield k * batch_size, samples, batch.to(device)
+
+
 @torch.no_grad()
 def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch_size: int = 1,
-                  out_dir: str | Path | None = None, progress: bool = False) -> InferenceResult:
-    """Detect on every frame of the dataset (which must not augment); optionally write OUT/<frame>.txt."""
+                  out_dir: str | Path | None = None, progress: bool = False, workers: int = 0) -> InferenceResult:
+    """Detect on every frame of the dataset (which must not augment); optionally write OUT/<frame>.txt.
+    `workers`: sample-building processes (sample_batches)."""
     if dataset.training:
         raise ValueError("run_inference needs a dataset built with training=False (no augmentation)")
     model.eval()
@@ -86,17 +148,15 @@ def run_inference(model: BtcDet, dataset: BtcDataset, device: str = "cpu", batch
         dataset.with_labels else None
     predictions, found, ids, num_gt = [], [], [], 0
     hits = {kind: {t: 0 for t in RECALL_THRESHOLDS} for kind in ("detections", "proposals")}
-    indices = list(range(len(dataset)))
     # a with-block: an error inside the loop must end the bar's line before the CLI prints its one line
-    with tqdm(range(0, len(indices), batch_size), desc="inference", unit="batch", disable=not progress) as bar:
-        for start in bar:
-            samples = [dataset[i] for i in indices[start:start + batch_size]]
-            batch = collate(samples).to(device)
+    with tqdm(sample_batches(dataset, batch_size, device, workers), total=math.ceil(len(dataset) / batch_size),
+              desc="inference", unit="batch", disable=not progress) as bar:
+        for start, samples, batch in bar:
             with autocast(model.config.precision, device):
                 output = float_outputs(model(batch))
             detections = model.detect(output)
             for k, (sample, det) in enumerate(zip(samples, detections)):
-                index = indices[start + k]
+                index = start + k
                 found.append(FrameBoxes(det.boxes.detach().cpu().double().numpy(),
                                         [classes[int(c) - 1] for c in det.labels.cpu()],
                                         det.scores.detach().cpu().double().numpy()))
@@ -142,9 +202,9 @@ def ground_truth_labels(dataset: BtcDataset, frame_ids: list[str]) -> list[Label
 
 def evaluate_model(model: BtcDet, dataset: BtcDataset, device: str = "cpu", out_dir: str | Path | None = None,
                    classes: tuple[str, ...] | None = None, overlap_sets: tuple[str, ...] = ("strict",),
-                   progress: bool = False) -> tuple[EvalResult, InferenceResult]:
+                   progress: bool = False, workers: int = 0) -> tuple[EvalResult, InferenceResult]:
     """Run inference, then the KITTI protocol on the model's classes; recall and occupancy metrics ride along."""
-    inference = run_inference(model, dataset, device=device, out_dir=out_dir, progress=progress)
+    inference = run_inference(model, dataset, device=device, out_dir=out_dir, progress=progress, workers=workers)
     gt = ground_truth_labels(dataset, inference.frame_ids)
     if classes is None:
         classes = tuple(model.config.data.classes)
@@ -165,7 +225,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir:
                         shapes_dir: str | Path | None = None, config_path: str | Path | None = None,
                         out_dir: str | Path | None = None, device: str = "cpu",
                         classes: tuple[str, ...] | None = None, overlap_sets: tuple[str, ...] = ("strict",),
-                        progress: bool = False) -> EvalResult:
+                        progress: bool = False, workers: int = 0) -> EvalResult:
     """btc-eval --checkpoint: the checkpoint's model over a split, predictions to out_dir (default
     <checkpoint dir>/predictions_<split>), then evaluate_model."""
     model = model_from_checkpoint(checkpoint, device, load_config(config_path) if config_path else None)
@@ -176,7 +236,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir:
         dataset = dataset_from_config(model.config, sources, training=False)
         require_frames(dataset)
         result, _ = evaluate_model(model, dataset, device=device, out_dir=out_dir, classes=classes,
-                                   overlap_sets=overlap_sets, progress=progress)
+                                   overlap_sets=overlap_sets, progress=progress, workers=workers)
     return result
 
 
@@ -185,7 +245,7 @@ _BOX_FIELDS = ("x", "y", "z", "l", "w", "h", "yaw")
 
 def waymo_detections(checkpoint: str | Path, gtdb_dir: str | Path, split: str, out: str | Path | None = None,
                      config_path: str | Path | None = None, device: str = "cpu", batch_size: int = 1,
-                     progress: bool = False) -> pa.Table:
+                     progress: bool = False, workers: int = 0) -> pa.Table:
     """A checkpoint over a Waymo gtdb split: one row per detection (frame_id, class, score, x, y, z, l, w, h,
     yaw) in the **vehicle frame** (the sensor-frame box moved by the frame's sensor_x/y/z; the heading is
     unchanged by a translation). Metadata: `schema` btcdet.detections/1 and `frame_ids`, every frame of the
@@ -198,7 +258,8 @@ def waymo_detections(checkpoint: str | Path, gtdb_dir: str | Path, split: str, o
     model = model_from_checkpoint(checkpoint, device, load_config(config_path) if config_path else None)
     dataset = dataset_from_config(model.config, DataSources(None, Path(gtdb_dir), split), training=False)
     require_frames(dataset)
-    inference = run_inference(model, dataset, device=device, batch_size=batch_size, progress=progress)
+    inference = run_inference(model, dataset, device=device, batch_size=batch_size, progress=progress,
+                              workers=workers)
     origin = {f["frame_id"]: np.array([f["sensor_x"], f["sensor_y"], f["sensor_z"]]) for f in dataset.frames}
     cols: dict[str, list] = {"frame_id": [], "class": [], "score": [], **{name: [] for name in _BOX_FIELDS}}
     for fid, det in zip(inference.frame_ids, inference.detections):
@@ -223,10 +284,11 @@ def waymo_detections(checkpoint: str | Path, gtdb_dir: str | Path, split: str, o
 def evaluate_waymo_checkpoint(checkpoint: str | Path, gtdb_dir: str | Path, split: str,
                               out_dir: str | Path | None = None, config_path: str | Path | None = None,
                               device: str = "cpu", classes: tuple[str, ...] | None = None,
-                              progress: bool = False) -> tuple[WaymoReport, Path]:
+                              progress: bool = False, workers: int = 0) -> tuple[WaymoReport, Path]:
     """btc-eval --dataset waymo --checkpoint: the checkpoint over a Waymo split, its detections table written to
     out_dir/detections_<split>.parquet (default: next to the checkpoint), then the Waymo metric of that table."""
     out = Path(out_dir if out_dir else Path(checkpoint).parent) / f"detections_{split}.parquet"
-    waymo_detections(checkpoint, gtdb_dir, split, out=out, config_path=config_path, device=device, progress=progress)
+    waymo_detections(checkpoint, gtdb_dir, split, out=out, config_path=config_path, device=device, progress=progress,
+                     workers=workers)
     inputs = load_waymo(gtdb_dir, split, out)
     return evaluate_waymo(inputs.gt, inputs.pred, classes=classes or WAYMO_CLASSES), out

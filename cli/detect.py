@@ -12,6 +12,7 @@ import click
 import torch
 
 from btc_model.detect import ScanFrame, kitti_frames, run_detect, scan_folder_frames
+from btc_model.infer import default_workers
 from cli.errors import Command
 
 
@@ -57,14 +58,19 @@ def frames_from_options(data_root: Path | None, split: str, subset: str, scans_d
               help="Directory for OUT/<frame>.txt, KITTI result lines with the score (16 fields).")
 @click.option("--parquet", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also (or instead) write every detection as one Parquet table.")
+@click.option("--workers", type=click.IntRange(min=0), default=default_workers,
+              show_default="the usable CPUs less one, at most 8",
+              help="Processes that build the samples while the model runs (0: in the main process). The results "
+                   "do not depend on it.")
 @click.version_option(package_name="btcdet")
-def main(checkpoint, data_root, split, subset, scans_dir, calib_file, device, batch_size, out_dir, parquet) -> None:
+def main(checkpoint, data_root, split, subset, scans_dir, calib_file, device, batch_size, out_dir, parquet,
+         workers) -> None:
     """Detect objects in scans without labels: KITTI result files ready for a benchmark submission."""
     if out_dir is None and parquet is None:
         raise click.UsageError("give --out and/or --parquet")
     frames = frames_from_options(data_root, split, subset, scans_dir, calib_file)
     summary = run_detect(checkpoint, frames, out_dir=out_dir, parquet=parquet, device=device,
-                         batch_size=batch_size, progress=True)
+                         batch_size=batch_size, progress=True, workers=workers)
     click.echo(summary.format(), nl=False)
 
 

@@ -66,6 +66,9 @@ _KITTI_ONLY = ("gt_dir", "ids_file", "data_root", "shapes_dir", "loose", "pr_png
               help="With --checkpoint: where the KITTI prediction files, or with --dataset waymo the detections "
                    "table detections_<split>.parquet, go (default: next to the checkpoint).")
 @click.option("--device", default="cpu", show_default=True, help="With --checkpoint.")
+@click.option("--workers", type=click.IntRange(min=0), default=None,
+              help="With --checkpoint: processes that build the samples while the model runs (default: the usable "
+                   "CPUs less one, at most 8; 0 builds them in the main process). The results do not depend on it.")
 @click.option("--classes", default=None,
               help=f"Comma-separated subset of {','.join(CLASSES)} (default: all), or with --dataset waymo of "
                    f"{','.join(WAYMO_CLASSES)}.")
@@ -75,12 +78,12 @@ _KITTI_ONLY = ("gt_dir", "ids_file", "data_root", "shapes_dir", "loose", "pr_png
 @click.version_option(package_name="btcdet")
 @click.pass_context
 def main(ctx, dataset, gt_dir, pred_dir, ids_file, allow_missing, checkpoint, config_path, data_root, gtdb_dir,
-         shapes_dir, split, out_dir, device, classes, loose, out_json, pr_png) -> None:
+         shapes_dir, split, out_dir, device, workers, classes, loose, out_json, pr_png) -> None:
     """Evaluate KITTI predictions with the official devkit's protocol (R11 and R40; bbox, BEV, 3D, AOS), or
     Waymo detections with the official Waymo metric (--dataset waymo)."""
     if dataset == "waymo":
         _waymo(ctx, pred_dir, gtdb_dir, split or "validation", _parse_classes(classes, WAYMO_CLASSES), allow_missing,
-               out_json, checkpoint, config_path, out_dir, device)
+               out_json, checkpoint, config_path, out_dir, device, workers)
         return
     classes = _parse_classes(classes, CLASSES)
     split = split or "val"
@@ -99,14 +102,17 @@ def main(ctx, dataset, gt_dir, pred_dir, ids_file, allow_missing, checkpoint, co
             raise click.UsageError("--checkpoint needs --data-root and --gtdb")
         check_output_files([out_json, pr_png], inputs=[checkpoint, data_root, gtdb_dir])
         # torch is imported only here: file-based evaluation stays numpy-only.
-        from btc_model.infer import evaluate_checkpoint
+        from btc_model.infer import default_workers, evaluate_checkpoint
 
         result = evaluate_checkpoint(checkpoint, data_root, gtdb_dir, split, shapes_dir=shapes_dir,
                                      config_path=config_path, out_dir=out_dir, device=device, classes=classes,
-                                     overlap_sets=overlap_sets, progress=True)
+                                     overlap_sets=overlap_sets, progress=True,
+                                     workers=default_workers() if workers is None else workers)
     else:
         if not (gt_dir and pred_dir):
             raise click.UsageError("give --gt and --pred (or --checkpoint)")
+        if workers is not None:
+            raise click.UsageError("--workers goes with --checkpoint")
         check_output_files([out_json, pr_png], inputs=[p for p in (gt_dir, pred_dir, ids_file) if p])
         frames = load_frames(gt_dir, pred_dir, ids_file, allow_missing=allow_missing)
         if frames.missing_predictions:
@@ -126,7 +132,7 @@ def _param(ctx: click.Context, name: str) -> click.Parameter:
 
 
 def _waymo(ctx: click.Context, pred_path, gtdb_dir, split, classes, allow_missing, out_json, checkpoint, config_path,
-           out_dir, device) -> None:
+           out_dir, device, workers) -> None:
     given = [_param(ctx, name).opts[0] for name in _KITTI_ONLY
              if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
     if given:
@@ -138,15 +144,17 @@ def _waymo(ctx: click.Context, pred_path, gtdb_dir, split, classes, allow_missin
             raise click.UsageError("--dataset waymo --checkpoint needs --gtdb")
         check_output_files([out_json], inputs=[gtdb_dir, checkpoint])
         # torch is imported only here: file-based evaluation stays numpy-only.
-        from btc_model.infer import evaluate_waymo_checkpoint
+        from btc_model.infer import default_workers, evaluate_waymo_checkpoint
 
         report, written = evaluate_waymo_checkpoint(checkpoint, gtdb_dir, split, out_dir=out_dir,
                                                     config_path=config_path, device=device, classes=classes,
-                                                    progress=True)
+                                                    progress=True,
+                                                    workers=default_workers() if workers is None else workers)
         click.echo(f"detections: {written}", err=True)
     else:
-        if config_path or out_dir or ctx.get_parameter_source("device") == click.core.ParameterSource.COMMANDLINE:
-            raise click.UsageError("--config, --out-dir and --device go with --checkpoint")
+        if config_path or out_dir or workers is not None or \
+                ctx.get_parameter_source("device") == click.core.ParameterSource.COMMANDLINE:
+            raise click.UsageError("--config, --out-dir, --device and --workers go with --checkpoint")
         if not (gtdb_dir and pred_path):
             raise click.UsageError("--dataset waymo needs --gtdb and --pred (or --checkpoint)")
         check_output_files([out_json], inputs=[gtdb_dir, pred_path])

@@ -23,6 +23,7 @@ from btc_prep.kitti import read_image_set, read_label
 from btc_prep.parquet_io import read_table
 from cli.detect import main as detect_cli
 from cli.eval import main as eval_cli
+from conftest import synth_sources
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -185,3 +186,54 @@ def test_usage_errors(checkpoint, hidden, tmp_path):
                                           str(tmp_path / "o")])
     assert res.exit_code == 2 and "--calib" in res.output
     assert not (tmp_path / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    """Three synthetic frames in a KITTI layout (training/, ImageSets/train.txt) with their gtdb in ROOT/gtdb."""
+    return synth_sources(tmp_path_factory.mktemp("synth"), frames=3).data_root
+
+
+def _predictions(out: Path) -> dict[str, str]:
+    return {p.name: p.read_text() for p in sorted(out.iterdir())}
+
+
+def test_worker_processes_give_the_same_predictions(checkpoint, synth_root, tmp_path):
+    runs = {}
+    for workers in ("0", "2"):
+        out = tmp_path / f"eval_{workers}"
+        res = CliRunner().invoke(eval_cli, ["--checkpoint", str(checkpoint), "--data-root", str(synth_root),
+                                            "--gtdb", str(synth_root / "gtdb"), "--split", "train", "--classes",
+                                            "Car", "--out-dir", str(out), "--workers", workers])
+        assert res.exit_code == 0, res.output
+        runs[f"btc-eval --workers {workers}"] = _predictions(out)
+        out = tmp_path / f"detect_{workers}"
+        res = CliRunner().invoke(detect_cli, ["--checkpoint", str(checkpoint), "--data-root", str(synth_root),
+                                              "--subset", "training", "--split", "train", "--out", str(out),
+                                              "--workers", workers])
+        assert res.exit_code == 0, res.output + res.stderr
+        runs[f"btc-detect --workers {workers}"] = _predictions(out)
+    reference = runs["btc-eval --workers 0"]
+    assert sorted(reference) == ["000000.txt", "000001.txt", "000002.txt"]
+    assert any(reference.values())  # boxes to compare, not only empty files
+    for name, predictions in runs.items():
+        assert predictions == reference, name
+
+
+def test_an_error_in_a_worker_is_the_same_one_line(checkpoint, synth_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    scan = root / "training" / "velodyne" / "000001.bin"  # a worker's frame, not the first batch's
+    scan.write_bytes(scan.read_bytes()[:-3])
+    lines = []
+    for workers in ("0", "2"):
+        res = CliRunner().invoke(detect_cli, ["--checkpoint", str(checkpoint), "--data-root", str(root), "--subset",
+                                              "training", "--split", "train", "--out", str(tmp_path / "out"),
+                                              "--workers", workers])
+        assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.output
+        assert "Traceback" not in res.output + res.stderr
+        errors = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+        assert len(errors) == 1 and str(scan) in errors[0], res.stderr
+        lines.append(errors[0])
+    assert lines[0] == lines[1]
+    assert not (tmp_path / "out").exists()
