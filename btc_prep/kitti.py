@@ -275,6 +275,30 @@ class Labels:
         )
 
 
+# The devkit's "no 3D box" values (dimensions, location): DontCare rows carry them, and a result line may, for
+# a detection that has only its 2D box (evaluated in bbox and AOS; docs/evaluation.md).
+NO_BOX_DIMENSION = -1.0
+NO_BOX_LOCATION = -1000.0
+
+
+def _check_box(path: Path, lineno: int, name: str, dims: list[float], location: list[float],
+               detection: bool) -> None:
+    """A labelled object needs a 3D box: with a zero or negative size it would get no points and silently
+    vanish from training. A detection may instead carry the devkit's no-box values in full; a part of them
+    with a box is refused, since the devkit would score such a line by the box's remaining numbers."""
+    h, w, l = dims
+    if detection:
+        if all(d == NO_BOX_DIMENSION for d in dims) and all(v == NO_BOX_LOCATION for v in location):
+            return
+        if NO_BOX_DIMENSION in dims or NO_BOX_LOCATION in location:
+            x, y, z = location
+            raise InputError(path, f"{name} mixes the devkit's no-3D-box values with a 3D box: h {h:g}, w {w:g}, "
+                                   f"l {l:g}, x {x:g}, y {y:g}, z {z:g} (a 2D-only detection has dimensions -1 -1 "
+                                   "-1 and location -1000 -1000 -1000)", lineno)
+    if min(dims) <= 0:
+        raise InputError(path, f"{name} with non-positive dimensions h {h:g}, w {w:g}, l {l:g}", lineno)
+
+
 def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
                with_score: bool | None = None) -> Labels:
     """Parse a label_2 file strictly: 15 fields (ground truth) or 16 (with score).
@@ -304,11 +328,8 @@ def read_label(path: str | Path, classes: tuple[str, ...] = KITTI_LABEL_CLASSES,
             raise InputError(path, "non-numeric field", lineno) from None
         if not all(math.isfinite(v) for v in nums):
             raise InputError(path, "NaN/inf field", lineno)
-        # DontCare regions carry -1 placeholders; any other object with a zero or negative size would get no
-        # points and silently vanish from training.
-        if fields[0] != "DontCare" and min(nums[7:10]) <= 0:
-            h, w, l = nums[7:10]
-            raise InputError(path, f"{fields[0]} with non-positive dimensions h {h:g}, w {w:g}, l {l:g}", lineno)
+        if fields[0] != "DontCare":
+            _check_box(path, lineno, fields[0], nums[7:10], nums[10:13], detection=len(fields) == 16)
         rows.append((lineno, fields))
     if not rows:
         return Labels.empty(with_score=bool(with_score))

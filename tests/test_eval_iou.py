@@ -164,14 +164,17 @@ def test_hand_worked_values():
     assert image_overlap(ia, ib, criterion=0)[0, 0] == 0.5
 
 
-def test_dontcare_sentinel_boxes_have_no_extent():
-    # DontCare rows: dimensions -1 -1 -1, location -1000 -1000 -1000, rotation_y -10
+def test_dontcare_sentinel_boxes_as_the_devkit_sees_them():
+    # DontCare rows: dimensions -1 -1 -1, location -1000 -1000 -1000, rotation_y -10. The devkit's toPolygon
+    # makes the 1 x 1 square at (-1000, -1000) of them, far from any real box; the negative height leaves no
+    # vertical extent, so no 3D overlap even between two of them (tests/test_devkit_sentinels.py).
     dc = camera_boxes([[-1000.0, -1000.0, -1000.0]], [[-1.0, -1.0, -1.0]], [-10.0])
     real = np.array([[0.0, 1.0, 10.0, 1.5, 1.6, 3.9, 0.1]])
     for crit in (-1, 0):
         assert bev_overlap(real, dc, crit)[0, 0] == 0.0
         assert box3d_overlap(real, dc, crit)[0, 0] == 0.0
-        assert bev_overlap(dc, dc, crit)[0, 0] == 0.0
+        assert bev_overlap(dc, dc, crit)[0, 0] == 1.0
+        assert box3d_overlap(dc, dc, crit)[0, 0] == 0.0
 
 
 def test_shape_errors():

@@ -112,16 +112,31 @@ def _convex_intersection_area(p: np.ndarray, q: np.ndarray, buf_a: np.ndarray, b
 
 
 @numba.njit(cache=True)
+def _footprint(w: float, l: float) -> tuple[float, float]:
+    """(w, l) of the rectangle the devkit's toPolygon makes of a box. With both negative (the -1 of DontCare
+    rows and 2D-only detections) its corners are those of the |w| x |l| rectangle in the same turning order,
+    so boost sees that rectangle; a zero side, or one negative side (a mirrored polygon), has no area."""
+    if w < 0.0 and l < 0.0:
+        return -w, -l
+    if w <= 0.0 or l <= 0.0:
+        return 0.0, 0.0
+    return w, l
+
+
+@numba.njit(cache=True)
 def _rotated_pair(a: np.ndarray, b: np.ndarray, ca: np.ndarray, cb: np.ndarray,
                   buf_a: np.ndarray, buf_b: np.ndarray) -> tuple[float, float, float, float, float, float]:
     """a, b: (x, y, z, h, w, l, ry). Returns BEV (inter, area_a, area_b) and 3D (inter, vol_a, vol_b).
 
-    A box with l <= 0 or w <= 0 (DontCare rows carry -1) has no extent: everything is 0.
+    The footprints are the devkit's (_footprint); a box without one gives 0 everywhere. A negative height
+    (the sentinels again) gives an empty vertical extent, hence no 3D intersection, as in the devkit.
     """
-    if a[4] <= 0.0 or a[5] <= 0.0 or b[4] <= 0.0 or b[5] <= 0.0:
+    wa, la = _footprint(a[4], a[5])
+    wb, lb = _footprint(b[4], b[5])
+    if wa == 0.0 or wb == 0.0:
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    _bev_corners(a[0], a[2], a[5], a[4], a[6], ca)
-    _bev_corners(b[0], b[2], b[5], b[4], b[6], cb)
+    _bev_corners(a[0], a[2], la, wa, a[6], ca)
+    _bev_corners(b[0], b[2], lb, wb, b[6], cb)
     area_a = _shoelace(ca, 4)
     area_b = _shoelace(cb, 4)
     ha = max(a[1] - (a[1] - a[3]), 0.0)
@@ -129,8 +144,8 @@ def _rotated_pair(a: np.ndarray, b: np.ndarray, ca: np.ndarray, cb: np.ndarray,
     # Disjoint bounding circles: no intersection, skip the clipping.
     dx = a[0] - b[0]
     dz = a[2] - b[2]
-    ra = 0.5 * math.sqrt(a[4] * a[4] + a[5] * a[5])
-    rb = 0.5 * math.sqrt(b[4] * b[4] + b[5] * b[5])
+    ra = 0.5 * math.sqrt(wa * wa + la * la)
+    rb = 0.5 * math.sqrt(wb * wb + lb * lb)
     if dx * dx + dz * dz > (ra + rb) * (ra + rb) * (1.0 + 1e-9):
         return 0.0, area_a, area_b, 0.0, area_a * ha, area_b * hb
     inter = _convex_intersection_area(ca, cb, buf_a, buf_b)
