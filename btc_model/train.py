@@ -1,5 +1,8 @@
 """Training loop: Adam with a one-cycle schedule, gradient clipping, checkpoints with exact resume, a
-JSON-lines log of every loss term, and DistributedDataParallel under torchrun (gloo on CPU, nccl on GPU).
+JSON-lines log of every loss term, and DistributedDataParallel under torchrun (gloo on CPU, nccl on GPU, one
+GPU per process).
+
+docs/reliability.md says what resume guarantees and what a fault during training leaves on disk.
 """
 
 from __future__ import annotations
@@ -55,7 +58,11 @@ def dataset_from_config(config: BtcDetConfig, sources: DataSources, training: bo
 
 
 class EpochSampler(torch.utils.data.Sampler):
-    """A permutation per epoch from (seed, epoch), split across ranks; the same for any worker count."""
+    """A permutation per epoch from (seed, epoch), split across ranks; the same for any worker count.
+
+    It yields (epoch, index) pairs: persistent DataLoader workers keep their own copy of the dataset, which
+    set_epoch in the training process would not reach, so the epoch travels with each index (EpochFrames).
+    """
 
     def __init__(self, size: int, seed: int, rank: int = 0, world: int = 1, shuffle: bool = True):
         self.size, self.seed, self.rank, self.world, self.shuffle = size, seed, rank, world, shuffle
@@ -74,10 +81,52 @@ class EpochSampler(torch.utils.data.Sampler):
         return order[self.rank::self.world][self.start:]
 
     def __iter__(self):
-        return iter(self._order().tolist())
+        return iter([(self.epoch, index) for index in self._order().tolist()])
 
     def __len__(self) -> int:
         return math.ceil(self.size / self.world) - self.start
+
+
+@dataclass
+class LoadFailure:
+    """What EpochFrames returns for a frame that could not be read: the error itself, raised again by the
+    training loop. torch re-raises a worker's exception as RuntimeError("Caught InputError in DataLoader worker
+    process N. Original Traceback ...") when the type cannot be rebuilt from that text alone (InputError and
+    OSError cannot), so the error travels back as data, and the file and reason arrive intact."""
+
+    error: InputError | OSError
+
+
+class EpochFrames(torch.utils.data.Dataset):
+    """A BtcDataset indexed by EpochSampler's (epoch, index) pairs; bad input is returned as a LoadFailure."""
+
+    def __init__(self, dataset: BtcDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]):
+        epoch, index = key
+        self.dataset.set_epoch(epoch)
+        try:
+            return self.dataset[index]
+        except (InputError, OSError) as err:
+            return LoadFailure(err)
+
+
+def _collate(samples: list) -> object:
+    failures = [s for s in samples if isinstance(s, LoadFailure)]
+    return failures[0] if failures else collate(samples)
+
+
+def default_workers() -> int:
+    """btc-train's DataLoader processes when --workers is not given: the cores this process may use (its share
+    under torchrun) less one for the training loop itself, at most 4, since each worker holds its own copy of
+    the dataset's tables and GT-sampling bank. 0 (on one core) loads in the training process."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    per_process = cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return max(0, min(4, per_process - 1))
 
 
 @dataclass
@@ -111,26 +160,104 @@ def build_optimizer(model: BtcDet, config: BtcDetConfig, steps_total: int
 def _rng_state() -> dict:
     # numpy's state is stored as a tensor and Python scalars: torch's safe loader (weights_only) refuses arrays.
     kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "python": random.getstate(),
-            "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
+    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
+             "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
+    # On a GPU, dropout and the RoI sampling draw from the CUDA generators. Only once CUDA is initialised: asking
+    # earlier would start it (and claim memory on every device) in a CPU run.
+    if torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def _set_rng_state(state: dict) -> None:
-    # .cpu(): a checkpoint loaded with map_location="cuda" has its RNG tensors on the GPU, and both setters want host
+    # .cpu(): a checkpoint loaded with map_location="cuda" has its RNG tensors on the GPU, and the setters want host
     # memory.
     torch.set_rng_state(state["torch"].cpu())
     n = state["numpy"]
     np.random.set_state((n["kind"], n["keys"].cpu().numpy().astype(np.uint32), n["pos"], n["has_gauss"],
                          n["cached_gaussian"]))
     random.setstate(state["python"])
+    # Optional: a checkpoint of a CPU run, or from before the CUDA state was saved, resumes with the CUDA
+    # generators as seeded.
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+
+
+class _Recorded:
+    """The file torch.save writes a checkpoint through, keeping what its write raised: torch.save replaces any
+    exception of its writer by RuntimeError("[enforce fail at inline_container.cc:N] . unexpected pos ..."),
+    which would lose a full disk's errno and an interrupt (SIGTERM, Ctrl-C) alike."""
+
+    def __init__(self, fh):
+        self.fh = fh
+        self.error: BaseException | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self.fh.write(data)
+        except BaseException as err:
+            self.error = err
+            raise
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
+def _naming(err: OSError, path: Path) -> OSError:
+    """`err` with `path` as its file, for the error line; an error that names its file already is kept."""
+    if err.filename is not None:
+        return err
+    return OSError(err.errno, err.strerror or str(err), str(path))
+
+
+def write_checkpoint(path: Path, payload: dict) -> None:
+    """torch.save(payload) to `path` atomically and durably: under a temp name, flushed to the disk, then renamed.
+    A failed write raises OSError naming `path` (ENOSPC or whatever the disk said) and an interrupt raises
+    itself; either way the temp file is gone and the previous file at `path` is as it was."""
+    with atomic_path(path) as tmp:
+        try:
+            with open(tmp, "wb") as fh:
+                out = _Recorded(fh)
+                try:
+                    torch.save(payload, out)
+                except RuntimeError:
+                    if out.error is None:
+                        raise
+                    raise out.error from None
+                fh.flush()
+                # before the rename: a power cut after it must not leave an empty latest.pt over the previous one
+                os.fsync(fh.fileno())
+        except OSError as err:
+            raise _naming(err, path) from None
+
+
+class Diverged(InputError):
+    """A non-finite loss, gradient norm or weight. It is named by the step, not by a file: no input is at fault
+    alone (a learning rate too high, a config or data the model cannot fit)."""
+
+    def __init__(self, step: int, what: str, latest: Path):
+        self.step, self.what, self.latest = step, what, latest
+        # latest.pt is good: every save checks the weights first, and a resumed run started from it
+        kept = f"the last good checkpoint is {latest}" if latest.is_file() else "no checkpoint was written"
+        super().__init__(f"step {step}", f"{what}; {kept}")
+
+    def __reduce__(self):
+        return (type(self), (self.step, self.what, self.latest))
+
+
+def _non_finite_weight(model: BtcDet) -> str | None:
+    """The name of the first parameter or buffer holding a NaN or an infinity; None when all are finite. One
+    host sync for all of them."""
+    named = [(n, t) for n, t in (*model.named_parameters(), *model.named_buffers()) if t.is_floating_point()]
+    finite = torch.stack([torch.isfinite(t).all() for _, t in named]).tolist() if named else []
+    return next((n for (n, _), ok in zip(named, finite) if not ok), None)
 
 
 def save_checkpoint(path: Path, model: BtcDet, optimizer, scheduler, state: TrainState, config: BtcDetConfig) -> None:
-    with atomic_path(path) as tmp:
-        torch.save({"format": CHECKPOINT_FORMAT, "config": config_to_dict(config), "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "epoch": state.epoch, "step": state.step, "rng": _rng_state(), "scaler": state.scaler}, tmp)
+    write_checkpoint(path, {"format": CHECKPOINT_FORMAT, "config": config_to_dict(config), "model": model.state_dict(),
+                            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                            "epoch": state.epoch, "step": state.step, "rng": _rng_state(), "scaler": state.scaler})
 
 
 def _load_failure(err: Exception) -> str:
@@ -279,12 +406,43 @@ class TrainResult:
                 f"checkpoint are unreliable: train at least {needed} steps, or raise model.bn_momentum")
 
 
-def _distributed() -> tuple[int, int]:
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+def _distributed(device: str) -> tuple[int, int, torch.device]:
+    """This process's rank, the world size and its device.
+
+    Under torchrun (WORLD_SIZE > 1) a CUDA device is this process's own GPU, cuda:LOCAL_RANK (an index given
+    with --device is ignored there), made current before the process group starts: NCCL and every CUDA call
+    without a device use the current one, which is otherwise cuda:0 in every process. The group is NCCL's on
+    GPUs and gloo's on the CPU.
+    """
+    chosen = torch.device(device)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and chosen.type == "cuda":
+        if "LOCAL_RANK" not in os.environ:
+            raise InputError("LOCAL_RANK", f"not set, but WORLD_SIZE is {world}: start the processes with torchrun, "
+                                           "which tells each its GPU")
+        local_rank, visible = int(os.environ["LOCAL_RANK"]), torch.cuda.device_count()
+        if local_rank >= visible:
+            raise InputError("LOCAL_RANK", f"{local_rank}, but {visible} CUDA devices are visible: start at most "
+                                           f"{visible} processes per machine (torchrun --nproc_per_node)")
+        chosen = torch.device("cuda", local_rank)
+        torch.cuda.set_device(chosen)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if chosen.type == "cuda" else "gloo")
     if dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
+        return dist.get_rank(), dist.get_world_size(), chosen
+    return 0, 1, chosen
+
+
+def _ddp_options(device: torch.device) -> dict:
+    """DistributedDataParallel's arguments for this process's device: its one GPU, or none on the CPU."""
+    return {"device_ids": [device.index], "output_device": device.index} if device.type == "cuda" else {}
+
+
+def loader_options(device: torch.device, workers: int) -> dict:
+    """The DataLoader's process options. Workers persist across epochs (the epoch travels with each index,
+    EpochSampler), so they start once; batches are page-locked for a CUDA device, whose copies then overlap
+    the step."""
+    return {"num_workers": workers, "persistent_workers": workers > 0, "pin_memory": device.type == "cuda"}
 
 
 def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resume: bool = False,
@@ -296,12 +454,13 @@ def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resum
     RNG states are restored and the data order follows from (seed, epoch), so the next step's loss equals
     that of an uninterrupted run; log.jsonl is first cut back to the checkpoint's step, so it too ends up
     as an uninterrupted run's (timings aside). Without resume, an out_dir that holds a run is refused.
+    A non-finite loss, gradient norm or weight stops the run with Diverged before anything non-finite is saved.
     """
     out_dir = check_writable_dir(out_dir)
-    rank, world = _distributed()
+    rank, world, chosen = _distributed(device)
     latest, log_path = out_dir / "latest.pt", out_dir / "log.jsonl"
     if rank != 0:
-        return _train(config, sources, out_dir, resume, device, workers, max_steps, progress, rank, world)
+        return _train(config, sources, out_dir, resume, chosen, workers, max_steps, progress, rank, world)
     if not resume and (latest.exists() or log_path.exists()):
         raise InputError(out_dir, "holds a training run (latest.pt, log.jsonl): continue it with --resume or "
                                   "choose another output directory")
@@ -312,11 +471,42 @@ def train(config: BtcDetConfig, sources: DataSources, out_dir: str | Path, resum
               *(p for s in splits for p in gtdb_dir.glob(f"objects_{glob_escape(s)}*.parquet")),
               *([Path(sources.shapes_dir) / f"shapes_{s}.parquet" for s in splits] if sources.shapes_dir else [])]
     with OutputStage(out_dir, inputs=inputs, outputs=[latest, log_path]):
-        return _train(config, sources, out_dir, resume, device, workers, max_steps, progress, rank, world)
+        try:
+            return _train(config, sources, out_dir, resume, chosen, workers, max_steps, progress, rank, world)
+        except BaseException:
+            # A new run stopped before its first checkpoint has nothing to resume, and its log alone would make
+            # the rerun refuse the folder as holding a run.
+            if not resume and not latest.exists():
+                log_path.unlink(missing_ok=True)
+            raise
 
 
-def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bool, device: str, workers: int,
-           max_steps: int | None, progress: bool, rank: int, world: int) -> TrainResult:
+def _append_log(path: Path, record: dict) -> None:
+    try:
+        with open(path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+    except OSError as err:
+        raise _naming(err, path) from None
+
+
+# The loss terms that sum others: a non-finite one is named only when none of its parts is.
+_SUM_TERMS = ("total", "rpn", "roi")
+
+
+def _check_finite(step: int, losses: dict[str, float], norms: dict[str, float], scaled: bool, latest: Path) -> None:
+    """Diverged at the first non-finite loss term or gradient norm. With an enabled GradScaler (fp16) a
+    non-finite gradient is its overflow signal: it skips that step and lowers the scale."""
+    bad = [k for k, v in losses.items() if not math.isfinite(v)]
+    if bad:
+        name = min(bad, key=lambda k: k in _SUM_TERMS)
+        raise Diverged(step, f"loss {name} is not finite ({losses[name]})", latest)
+    for group, norm in norms.items():
+        if not scaled and not math.isfinite(norm):
+            raise Diverged(step, f"gradient norm of the {group} parameters is not finite ({norm})", latest)
+
+
+def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bool, device: torch.device,
+           workers: int, max_steps: int | None, progress: bool, rank: int, world: int) -> TrainResult:
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     random.seed(config.seed)
@@ -326,8 +516,8 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
     sampler = EpochSampler(len(dataset), config.seed, rank, world)
     # The loader gets its own generator: each new iterator draws a seed from it, and drawing from the global
     # one would shift dropout and RoI sampling after a resume.
-    loader = torch.utils.data.DataLoader(dataset, batch_size=per_rank_batch, sampler=sampler, num_workers=workers,
-                                         collate_fn=collate, drop_last=False, persistent_workers=False,
+    loader = torch.utils.data.DataLoader(EpochFrames(dataset), batch_size=per_rank_batch, sampler=sampler,
+                                         collate_fn=_collate, drop_last=False, **loader_options(device, workers),
                                          generator=torch.Generator().manual_seed(config.seed))
     steps_per_epoch = math.ceil(len(sampler) / per_rank_batch)
     model = BtcDet(config).to(device)
@@ -353,19 +543,21 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
         state = TrainState(ckpt["epoch"], ckpt["step"], ckpt.get("scaler", {}))
         if rank == 0:
             _cut_log(log_path, state.step)
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    net = torch.nn.parallel.DistributedDataParallel(model, **_ddp_options(device)) if world > 1 else model
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
+    groups = [g["name"] for g in optimizer.param_groups]
     last: dict[str, float] = {}
     skip = state.step - state.epoch * steps_per_epoch  # steps already done inside the current epoch
     for epoch in range(state.epoch, config.optim.epochs):
         sampler.set_epoch(epoch, skip * per_rank_batch)
-        dataset.set_epoch(epoch)
         model.train()
         # a with-block: an error inside the loop must end the bar's line before the CLI prints its one line
         with tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{config.optim.epochs}",
                   disable=not progress or rank != 0, unit="it") as bar:
             for batch in loader:
+                if isinstance(batch, LoadFailure):
+                    raise batch.error
                 t0 = time.perf_counter()
                 batch = batch.to(device)
                 with autocast(config.precision, device):
@@ -374,18 +566,28 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(losses["total"]).backward()
                 scaler.unscale_(optimizer)  # clip the true gradients, not the loss-scaled ones
-                for group in optimizer.param_groups:
-                    torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip)
-                scaler.step(optimizer)
+                norms = [torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip)
+                         for group in optimizer.param_groups]
+                try:
+                    scaler.step(optimizer)
+                except RuntimeError as err:
+                    # AdamW's step size (lr over its bias correction) beyond float32's range
+                    if "without overflow" not in str(err):
+                        raise
+                    raise Diverged(state.step + 1, f"the optimizer's update overflows float32 ({err}); lower "
+                                                   "optim.lr or optim.occ_lr", latest) from None
                 scaler.update()
                 scheduler.step()
                 state.step += 1
-                last = {k: float(v.detach()) for k, v in losses.items()}
+                # One copy to the host for the log's loss terms and the finiteness check's norms together (.to:
+                # clip_grad_norm_ returns a CPU zero for a group without gradients).
+                values = torch.stack([t.detach().float().to(device) for t in (*losses.values(), *norms)]).tolist()
+                last = dict(zip(losses, values))
+                _check_finite(state.step, last, dict(zip(groups, values[len(losses):])), scaler.is_enabled(), latest)
                 if rank == 0:
-                    record = {"epoch": epoch, "step": state.step, "seconds": round(time.perf_counter() - t0, 4),
-                              "lr": [g["lr"] for g in optimizer.param_groups], **last}
-                    with open(log_path, "a") as fh:
-                        fh.write(json.dumps(record) + "\n")
+                    _append_log(log_path, {"epoch": epoch, "step": state.step,
+                                           "seconds": round(time.perf_counter() - t0, 4),
+                                           "lr": [g["lr"] for g in optimizer.param_groups], **last})
                 bar.set_postfix(loss=f"{last['total']:.3f}")
                 bar.update()
                 if max_steps is not None and state.step >= max_steps:
@@ -395,6 +597,10 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
         if finished_epoch:
             state.epoch = epoch + 1
         state.scaler = scaler.state_dict()  # where it is saved, not per step: it copies the scale to the host
+        # A learning rate too high can overflow the weights in a step whose loss and gradients were finite.
+        bad = _non_finite_weight(model)
+        if bad is not None:
+            raise Diverged(state.step, f"weight {bad} is not finite after the update", latest)
         if rank == 0:
             save_checkpoint(latest, model, optimizer, scheduler, state, config)
             if finished_epoch:

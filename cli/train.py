@@ -1,7 +1,9 @@
-"""`btc-train`: train BtcDet from a TOML config. Argument parsing only; the loop is btc_model.train."""
+"""`btc-train`: train BtcDet from a TOML config. Argument parsing and signals only; the loop is btc_model.train."""
 
 from __future__ import annotations
 
+import signal
+import sys
 from pathlib import Path
 
 import click
@@ -9,8 +11,42 @@ import torch
 
 from btc_model.config import load_config
 from btc_model.data.dataset import DataSources
-from btc_model.train import train
+from btc_model.train import default_workers, train
 from cli.errors import Command
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGINT, raised where the training process is, so that every cleanup on the way out runs (the
+    checkpoint's temp file, the output lock). A KeyboardInterrupt: DataLoader workers, which a Ctrl-C at the
+    terminal reaches too, end quietly on one."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGTERM and SIGINT raise Interrupted while the block runs; the handlers before it come back after it."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.received: int | None = None
+        self._before: dict = {}
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.received is not None:
+            return  # a second signal must not cut the cleanup the first one started
+        self.received = signum
+        raise Interrupted(signum)
+
+    def __enter__(self):
+        self._before = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._before.items():
+            signal.signal(s, handler)
 
 
 @click.command(cls=Command)
@@ -27,18 +63,35 @@ from cli.errors import Command
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for checkpoints and log.jsonl.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/latest.pt exactly where it stopped.")
-@click.option("--device", default="cuda" if torch.cuda.is_available() else "cpu", show_default=True)
-@click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader processes.")
+@click.option("--device", default="cuda" if torch.cuda.is_available() else "cpu", show_default=True,
+              help="Under torchrun, cuda means each process's own GPU, cuda:LOCAL_RANK.")
+@click.option("--workers", default=None, type=click.IntRange(min=0),
+              help="DataLoader processes; 0 loads in the training process. Default: the cores this process may use "
+                   "(under torchrun its share) less one, at most 4. Any count gives the same results.")
 @click.option("--threads", default=None, type=click.IntRange(min=1),
               help="torch CPU threads (default: torch's choice; 1 is fastest on a machine shared with other jobs).")
 @click.option("--max-steps", default=None, type=click.IntRange(min=1), help="Stop after this many optimizer steps.")
 def main(config_path, data_root, gtdb_dir, shapes_dir, split, out_dir, resume, device, workers, threads, max_steps):
-    """Train BtcDet (under torchrun for several processes: DistributedDataParallel)."""
-    if threads:
-        torch.set_num_threads(threads)
-    config = load_config(config_path)
-    result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
-                   device=device, workers=workers, max_steps=max_steps)
+    """Train BtcDet (under torchrun for several processes: DistributedDataParallel).
+
+    SIGTERM and SIGINT stop it with the line `interrupted` and exit status 143 and 130; OUT/latest.pt stays the
+    last checkpoint written, and --resume continues from it.
+    """
+    with _Signals() as signals:
+        try:
+            if threads:
+                torch.set_num_threads(threads)
+            config = load_config(config_path)
+            result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
+                           device=device, workers=default_workers() if workers is None else workers,
+                           max_steps=max_steps)
+        except BaseException:
+            # After a signal, whatever ends the run (also a DataLoader worker that the same signal killed) is
+            # the interruption.
+            if signals.received is None:
+                raise
+            click.echo("interrupted", err=True)
+            sys.exit(128 + signals.received)
     losses = ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.last_losses.items()))
     click.echo(f"trained {result.state.step} steps ({result.state.epoch} epochs); last losses: {losses}")
     click.echo(f"checkpoint {result.checkpoint}, log {result.log}")
