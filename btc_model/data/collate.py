@@ -41,7 +41,14 @@ class Batch:
         return OccupancyTargets(self.regions, self.occupancy_label, self.occupancy_weight)
 
     def to(self, device: torch.device | str) -> Batch:
-        move = lambda t: t.to(device, non_blocking=True)
+        return self._map(lambda t: t.to(device, non_blocking=True))
+
+    def pin_memory(self) -> Batch:
+        """Page-locked copies of the tensors. A DataLoader with pin_memory=True calls this (a type it does not
+        know is returned unpinned otherwise), so that `to` a CUDA device copies asynchronously."""
+        return self._map(torch.Tensor.pin_memory)
+
+    def _map(self, move) -> Batch:
         maybe = lambda t: None if t is None else move(t)
         return Batch(self.frame_ids, move(self.voxel_coords), move(self.voxel_features),
                      move(self.spherical_coords), move(self.spherical_features),
