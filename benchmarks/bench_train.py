@@ -2,6 +2,7 @@
 config) on a full-size real KITTI frame and on a synthetic one.
 
     python benchmarks/bench_train.py [--config kitti_car] [--threads 2] [--repeats 3] [--floor] [--against DIR]
+    python benchmarks/bench_train.py --syncs [--frame 000008]
 
 Stages: data (load, GT sampling, augmentation, labels, voxels, collate), omega, fusion, psi, bev, rpn,
 proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, refinement), loss, backward
@@ -16,6 +17,12 @@ what the step would cost if everything else were free and every product ran at t
 cannot be met at that precision. It also counts how much of the BEV network's arithmetic makes cells that equal
 the map's per-channel constant (far from every site and from the border: bev_support), and what the floor
 would be were only the rest computed.
+
+--syncs counts, instead of timing, the host-device synchronisations a GPU would wait on
+(btc_model/sync_count.py) in one training step on a batch of two KITTI frames (--frame and the split's next
+one: forward, loss, backward and the loss values read once) and one inference of --frame (forward and
+detect), run on CPU on the ops a CUDA run takes; it prints them by op and by calling line, and whether the
+targets (<= 100 per training step, <= 40 per inference) are met.
 
 --against DIR also times a baseline checkout DIR (say, a copy of the tree before a change) in subprocesses
 that run this script with DIR's btc_model first on the path, alternating with this tree's runs --rounds
@@ -47,6 +54,7 @@ from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
 from btc_model.detector import BtcDet
 from btc_model.sparse import conv as sparse_conv
+from btc_model.sync_count import SyncCounter, gpu_paths
 from btc_model.timing import StageTimer
 from btc_model.train import dataset_from_config
 from btc_prep.gtdb import build_gtdb
@@ -233,11 +241,77 @@ def print_floor(seconds: dict[str, float], flops: dict[str, float], bev_flops: t
           f"{(sum(flops.values()) - saved) / rate:.2f} s")
 
 
+SYNC_TARGETS = {"train": 100, "infer": 40}
+
+
+def count_syncs(model: BtcDet, train_ds, test_ds, index: int) -> dict[str, SyncCounter]:
+    """The SyncCounters of one training step (batch of frames index and index + 1) and one inference."""
+    train_batch = collate([train_ds[index], train_ds[(index + 1) % len(train_ds)]])
+    test_batch = collate([test_ds[index]])
+    counters = {"train": SyncCounter(), "infer": SyncCounter()}
+    with gpu_paths():
+        model.train()
+        with counters["train"]:
+            output = model(train_batch)
+            losses = model.loss(output, train_batch)
+            model.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            model.loss_values(losses)
+        model.eval()
+        with torch.no_grad(), counters["infer"]:
+            model.detect(model(test_batch))
+    return counters
+
+
+def _site_order(op_site: tuple[str, str]) -> tuple[str, int, str]:
+    op, site = op_site
+    file, _, line = site.rpartition(":")
+    return (file, int(line), op) if line.isdigit() else (site, 0, op)
+
+
+def print_syncs(counters: dict[str, SyncCounter]) -> None:
+    """Prints the counts by op and by calling line, and whether each target is met."""
+    names = list(counters)
+    print("host-device synchronisations (ops a GPU would wait on), by op")
+    print(f"{'op':<28}" + "".join(f"{n:>8}" for n in names))
+    for op in sorted(set().union(*(c.counts for c in counters.values()))):
+        print(f"{op:<28}" + "".join(f"{counters[n].counts[op]:>8}" for n in names))
+    print(f"{'total':<28}" + "".join(f"{counters[n].total:>8}" for n in names))
+    print("by calling line (the innermost btc_model frame; ? = inside autograd's backward)")
+    sites = sorted(set().union(*(c.sites for c in counters.values())), key=_site_order)
+    for op, site in sites:
+        print(f"{site:<40}{op:<28}" + "".join(f"{counters[n].sites[op, site]:>8}" for n in names))
+    for n in names:
+        met = "met" if counters[n].total <= SYNC_TARGETS[n] else "NOT met"
+        print(f"{n}: {counters[n].total} syncs, target <= {SYNC_TARGETS[n]}: {met}")
+
+
 def best(fn, repeats: int) -> dict[str, float]:
     fn()  # warm-up: JIT caches, allocator
     runs = [fn() for _ in range(repeats)]
     total = min(runs, key=lambda r: sum(r.values()))
     return total
+
+
+def kitti_datasets(config, kitti: Path, frame: str, tmp: Path):
+    """(training dataset, test dataset, index of `frame` in both) over the split of the KITTI sample that
+    holds `frame`, its GT database built under tmp."""
+    for split in ("train", "val"):
+        build_gtdb(kitti, split, tmp / "kitti_gtdb")
+    split = "train" if frame in (kitti / "ImageSets" / "train.txt").read_text().split() else "val"
+    sources = DataSources(kitti, tmp / "kitti_gtdb", split)
+    train_ds = dataset_from_config(config, sources, training=True)
+    return train_ds, dataset_from_config(config, sources, training=False), train_ds.frame_ids().index(frame)
+
+
+def syncs(args: argparse.Namespace) -> None:
+    """--syncs: prints the counts of count_syncs on the KITTI frame."""
+    config = load_config(args.config)
+    torch.manual_seed(0)
+    model = BtcDet(config)
+    with tempfile.TemporaryDirectory() as tmp:
+        train_ds, test_ds, index = kitti_datasets(config, Path(args.kitti), args.frame, Path(tmp))
+        print_syncs(count_syncs(model, train_ds, test_ds, index))
 
 
 def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
@@ -253,13 +327,7 @@ def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
         tmp = Path(tmp)
         kitti = Path(args.kitti)
         if (kitti / "ImageSets" / "train.txt").is_file():
-            for split in ("train", "val"):
-                build_gtdb(kitti, split, tmp / "kitti_gtdb")
-            split = "train" if args.frame in (kitti / "ImageSets" / "train.txt").read_text().split() else "val"
-            sources = DataSources(kitti, tmp / "kitti_gtdb", split)
-            train_ds = dataset_from_config(config, sources, training=True)
-            test_ds = dataset_from_config(config, sources, training=False)
-            index = train_ds.frame_ids().index(args.frame)
+            train_ds, test_ds, index = kitti_datasets(config, kitti, args.frame, tmp)
             columns[f"KITTI {args.frame} train"] = best(lambda: train_step(model, train_ds, index), args.repeats)
             columns[f"KITTI {args.frame} infer"] = best(lambda: infer_step(model, test_ds, index), args.repeats)
             if args.floor:
@@ -299,18 +367,27 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-synth", action="store_true", help="time the KITTI frame only")
     parser.add_argument("--floor", action="store_true", help="also print the training step's GEMM floor (see above)")
+    parser.add_argument("--syncs", action="store_true",
+                        help="count host-device synchronisations instead of timing (see above)")
     parser.add_argument("--against", help="a baseline checkout to time in the same run (see above)")
     parser.add_argument("--rounds", type=int, default=2, help="with --against: alternations of the two trees")
     parser.add_argument("--json", help=argparse.SUPPRESS)  # the baseline subprocess's answer
     args = parser.parse_args()
     if args.floor and args.against:
         parser.error("--floor measures this tree only; run it without --against")
+    if args.syncs and (args.floor or args.against):
+        parser.error("--syncs counts instead of timing; run it without --floor and --against")
+    if args.syncs and not (Path(args.kitti) / "ImageSets" / "train.txt").is_file():
+        parser.error(f"--syncs needs the KITTI sample, none at {args.kitti} (give --kitti)")
     if args.floor and not (Path(args.kitti) / "ImageSets" / "train.txt").is_file():
         parser.error(f"--floor needs the KITTI sample, none at {args.kitti} (give --kitti)")
     if args.no_synth and not (Path(args.kitti) / "ImageSets" / "train.txt").is_file():
         parser.error(f"--no-synth, and no KITTI sample at {args.kitti} (give --kitti)")
     if args.json:
         Path(args.json).write_text(json.dumps(measure(args)))
+        return
+    if args.syncs:
+        syncs(args)
         return
     baseline_runs, runs = [], []
     with tempfile.TemporaryDirectory() as tmp:

@@ -116,6 +116,13 @@ class BtcDet(nn.Module):
         terms["total"] = total
         return terms
 
+    @staticmethod
+    def loss_values(terms: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The loss terms as floats, copied to the host together: one synchronisation per step on a GPU, where a
+        float() per term waits for the device once per term."""
+        values = torch.stack([t.detach().reshape(()) for t in terms.values()]).tolist()
+        return dict(zip(terms, values))
+
     @torch.no_grad()
     def detect(self, output: DetectorOutput) -> list[Boxes]:
         """Final boxes per sample: the refined boxes (score threshold and per-class NMS of model.roi), or,
