@@ -23,10 +23,11 @@ import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+from btc_prep.jit import njit
 
 from .boxes import rotate_xy, unrotate_xy
 from .roi_pool import GRID_SHIFTS, uses_numba_kernels
@@ -128,7 +129,7 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
     return results
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _ball_query_kernel(points, cand, offsets, centres, radii2, nsamples, idx, found):
     """pointnet2's scan per centre: group g's candidates cand[offsets[g]:offsets[g + 1]] in point order, each
     radius r taking the first nsamples[r] with squared distance < radii2[r] into idx[r, g, s], until every

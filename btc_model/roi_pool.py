@@ -12,10 +12,11 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor
+
+from btc_prep.jit import njit
 
 from .boxes import rotate_xy
 from .data.voxelize import VoxelGrid
@@ -85,7 +86,7 @@ def local_grid_points(rois: Tensor, grid_size: tuple[int, int, int], shift_lambd
     return world + rois[:, None, None, None, None, :3]
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _weighted_row(table, rows, weights, p, out, n, lo, hi):
     """out[n, lo:hi] = the sum over point p's corners k with rows[p, k] >= 0, in corner order, of
     table[rows[p, k], lo:hi] * weights[p, k]."""
@@ -99,7 +100,7 @@ def _weighted_row(table, rows, weights, p, out, n, lo, hi):
                 out[n, c] += table[row, c] * w
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _gather_kernel(table, rows, weights, out, lo, hi):
     """out[p, lo:hi] = sum over the corners k with rows[p, k] >= 0, in corner order, of
     table[rows[p, k], lo:hi] * weights[p, k]: the torch loop's sums, bit for bit (no FMA contraction)."""
@@ -107,7 +108,7 @@ def _gather_kernel(table, rows, weights, out, lo, hi):
         _weighted_row(table, rows, weights, p, out, p, lo, hi)
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _scatter_kernel(grad, rows, weights, grad_table, lo, hi):
     """grad_table[rows[p, k], lo:hi] += grad[p, lo:hi] * weights[p, k]: corner by corner and, within a corner,
     point by point, the order in which the torch loop's index_add_ calls sum."""
@@ -176,7 +177,7 @@ class _WeightedGather(torch.autograd.Function):
         return grad_table, None, None
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _gather_nonzero_kernel(table, rows, weights, out, keep, start, stop):
     """_gather_kernel for points start..stop - 1, keeping only the rows that are not all zero: written to out
     from row 0 on, their points to keep; returns how many."""
@@ -221,7 +222,7 @@ class _WeightedGatherNonzero(torch.autograd.Function):
         return grad_table, None, None
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _corner_kernel(points, batch, origin, step, lut, one, rows, weights, start, stop):
     """The torch lookup of _corners for points start..stop - 1, with a dense site table lut (B, z, y, x)
     (-1 = no site) instead of the binary search; the same floats in the same order."""

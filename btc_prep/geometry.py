@@ -6,10 +6,10 @@ angle around +z measured from +x (counter-clockwise seen from above). See docs/c
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .jit import njit
 from .kitti import Calib
 
 
@@ -125,7 +125,7 @@ def from_canonical(points: np.ndarray, box: np.ndarray) -> np.ndarray:
 # Serial on purpose: numba's threads spin when the cores are shared with other work, which makes a threaded call
 # many times slower than a serial one there; callers parallelise over frames with processes instead
 # (docs/architecture.md).
-@numba.njit(cache=True)
+@njit()
 def _points_in_boxes(points: np.ndarray, boxes: np.ndarray, out: np.ndarray) -> None:
     n_boxes = boxes.shape[0]
     cos_yaw = np.cos(boxes[:, 6])

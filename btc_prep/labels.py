@@ -13,7 +13,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numba
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -22,6 +21,7 @@ from . import __version__
 from .errors import InputError
 from .geometry import from_canonical
 from .gtdb import open_split
+from .jit import njit
 from .kitti import DETECTION_CLASSES, require_object_classes
 from .parquet_io import METADATA_KEY, flat_list_column, list_column, read_table, table_metadata, table_writer
 from .provenance import ScanRecord, read_shapes, table_fingerprint
@@ -128,7 +128,7 @@ def label_and_weight(flags: np.ndarray, config: LabelConfig) -> tuple[np.ndarray
 
 # ----------------------------------------------------------------------------------------------
 # the numba path
-@numba.njit(cache=True)
+@njit()
 def _mark_objects(points: np.ndarray, idx: np.ndarray, boxes: np.ndarray, shape_pts: np.ndarray,
                   offsets: np.ndarray, num_own: np.ndarray, params, flags: np.ndarray) -> None:
     n_boxes = boxes.shape[0]
@@ -164,7 +164,7 @@ def _mark_objects(points: np.ndarray, idx: np.ndarray, boxes: np.ndarray, shape_
             if ir < 0:
                 continue
             flags[ir, ip, it] |= 16 if k - offsets[j] < num_own[j] else 32
-@numba.njit(cache=True)
+@njit()
 def _collect(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Listed voxels in linear-key order: occupied, or in the region with any of IN_BOX..OBSERVED."""
     _, n_phi, n_theta = flags.shape

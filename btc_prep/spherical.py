@@ -12,8 +12,9 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, replace
 
-import numba
 import numpy as np
+
+from .jit import njit
 
 # Region / voxel flag bits shared by the whole occupancy pipeline (labels.py adds bits 8..64).
 OCCLUDED = np.uint8(1)      # in R_OC: at or behind the first return of its (phi, theta) ray
@@ -126,7 +127,7 @@ def spherical_to_cartesian(rpt: np.ndarray) -> np.ndarray:
     return np.stack([r * np.cos(theta) * np.cos(phi), r * np.cos(theta) * np.sin(phi), r * np.sin(theta)], axis=1)
 
 
-@numba.njit(cache=True, inline="always")
+@njit(inline="always")
 def voxel_of(x: float, y: float, z: float, params) -> tuple[int, int, int]:
     """Voxel index of one Cartesian point, or (-1, -1, -1) when it is outside the grid."""
     r0, dr, p0, dp, t0, dt, n_r, n_phi, n_theta, wraps = params
@@ -146,7 +147,7 @@ def voxel_of(x: float, y: float, z: float, params) -> tuple[int, int, int]:
     return ir, ip, it
 
 
-@numba.njit(cache=True)
+@njit()
 def _voxel_indices(xyz: np.ndarray, params, out: np.ndarray) -> None:
     p0, dp, n_phi, wraps = params[2], params[3], params[7], params[9]
     # A narrow azimuth range (the KITTI camera FOV) rejects most of a full scan; a half-plane test with a
@@ -292,7 +293,7 @@ class Regions:
         return int(np.count_nonzero(self.flags & SIGNAL_MISS))
 
 
-@numba.njit(cache=True)
+@njit()
 def _fill_regions(idx: np.ndarray, n_r: int, n_phi: int, n_theta: int, wraps: bool, k: int, min_nb: int,
                   flags: np.ndarray, first_hit: np.ndarray, sm: np.ndarray) -> None:
     """idx: (N, 3) voxel indices (rows with -1 skipped). Fills the dense flags, first hits and R_SM rays."""
@@ -416,7 +417,7 @@ def surface_band(occupied: np.ndarray, grid: SphericalGrid, band: tuple[int, int
 
 # ----------------------------------------------------------------------------------------------
 # voxels whose centre lies in a box
-@numba.njit(cache=True)
+@njit()
 def _box_index_bounds(box: np.ndarray, params) -> tuple[int, int, int, int, int, int]:
     """Conservative (r_lo, r_hi, p_lo, p_hi, t_lo, t_hi) inclusive bin ranges containing the box; r_lo > r_hi
     when the box misses the grid. p_lo..p_hi may leave [0, n_phi) for a wrapping grid (take it modulo)."""
@@ -491,7 +492,7 @@ def centre_tables(grid: SphericalGrid) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return tables
 
 
-@numba.njit(cache=True)
+@njit()
 def _box_voxel_op(boxes: np.ndarray, params, tables, flags: np.ndarray, bit: np.uint8, values: np.ndarray,
                   out: np.ndarray) -> None:
     """For every voxel whose centre is in box b (faces inclusive): flags |= bit, and out[b] = max of values

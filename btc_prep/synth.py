@@ -20,6 +20,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
+from .jit import njit
 from .kitti import Calib, KittiLayout, Labels, write_calib, write_label, write_velodyne
 from .kitti_calib_pool import KITTI_CALIB_POOL, KITTI_GROUND_LINE, KITTI_RING_ELEVATIONS_DEG, LEVEL_RIG_ENTRY
 from .runtime import OutputStage, map_frames
@@ -245,7 +246,7 @@ def _ray_prim(ox, oy, oz, dx, dy, dz, prims, p):
     return _ray_cylinder(ox, oy, oz, dx, dy, dz, prims, p)
 
 
-@numba.njit(cache=True)
+@njit()
 def _ray_prims_kernel(origins, dirs, prims, t_out, cos_out, side_out):
     for i in range(origins.shape[0]):
         for p in range(prims.shape[0]):
@@ -290,7 +291,7 @@ def _keep_probability(cos_inc, side, drop, side_drop, random_drop, graze_start, 
     return keep
 
 
-@numba.njit(cache=True, parallel=True)
+@njit(parallel=True)
 def _cast_kernel(elev, az, prims, owner, n_labelled, col_ptr, col_idx, params, key,
                  out_points, out_owner, alone, ground_normal=None):
     """The ground is the plane ground_normal . p = params[0] (unit normal pointing up, the sensor above it);

@@ -15,14 +15,15 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from btc_prep.jit import njit
 
 # Intersection of two convex quadrilaterals has at most 8 vertices; clipping passes need one more slot each.
 _MAX_VERTS = 16
 
 
-@numba.njit(cache=True)
+@njit()
 def _image_overlap_one(a: np.ndarray, b: np.ndarray, criterion: int) -> float:
     """a, b: (left, top, right, bottom). The devkit's imageBoxOverlap."""
     w = min(a[2], b[2]) - max(a[0], b[0])
@@ -37,7 +38,7 @@ def _image_overlap_one(a: np.ndarray, b: np.ndarray, criterion: int) -> float:
     return inter / (area_a + area_b - inter)
 
 
-@numba.njit(cache=True)
+@njit()
 def _bev_corners(x: float, z: float, l: float, w: float, ry: float, out: np.ndarray) -> None:
     """Counter-clockwise corners in the (x, z) plane; rotation [[c, s], [-s, c]] as the devkit's toPolygon."""
     c = math.cos(ry)
@@ -51,7 +52,7 @@ def _bev_corners(x: float, z: float, l: float, w: float, ry: float, out: np.ndar
         out[k, 1] = -s * us[k] + c * vs[k] + z
 
 
-@numba.njit(cache=True)
+@njit()
 def _shoelace(poly: np.ndarray, n: int) -> float:
     acc = 0.0
     for k in range(n):
@@ -60,7 +61,7 @@ def _shoelace(poly: np.ndarray, n: int) -> float:
     return 0.5 * acc
 
 
-@numba.njit(cache=True)
+@njit()
 def _convex_intersection_area(p: np.ndarray, q: np.ndarray, buf_a: np.ndarray, buf_b: np.ndarray) -> float:
     """Area of p ∩ q for counter-clockwise quadrilaterals p, q (4, 2): Sutherland-Hodgman clipping.
 
@@ -111,7 +112,7 @@ def _convex_intersection_area(p: np.ndarray, q: np.ndarray, buf_a: np.ndarray, b
     return max(_shoelace(src, n), 0.0)
 
 
-@numba.njit(cache=True)
+@njit()
 def _footprint(w: float, l: float) -> tuple[float, float]:
     """(w, l) of the rectangle the devkit's toPolygon makes of a box. With both negative (the -1 of DontCare
     rows and 2D-only detections) its corners are those of the |w| x |l| rectangle in the same turning order,
@@ -123,7 +124,7 @@ def _footprint(w: float, l: float) -> tuple[float, float]:
     return w, l
 
 
-@numba.njit(cache=True)
+@njit()
 def _rotated_pair(a: np.ndarray, b: np.ndarray, ca: np.ndarray, cb: np.ndarray,
                   buf_a: np.ndarray, buf_b: np.ndarray) -> tuple[float, float, float, float, float, float]:
     """a, b: (x, y, z, h, w, l, ry). Returns BEV (inter, area_a, area_b) and 3D (inter, vol_a, vol_b).
@@ -154,7 +155,7 @@ def _rotated_pair(a: np.ndarray, b: np.ndarray, ca: np.ndarray, cb: np.ndarray,
     return inter, area_a, area_b, inter3, area_a * ha, area_b * hb
 
 
-@numba.njit(cache=True)
+@njit()
 def _ratio(inter: float, area_a: float, area_b: float, criterion: int) -> float:
     if inter <= 0.0:
         return 0.0
@@ -163,7 +164,7 @@ def _ratio(inter: float, area_a: float, area_b: float, criterion: int) -> float:
     return inter / (area_a + area_b - inter)
 
 
-@numba.njit(cache=True)
+@njit()
 def _pairwise_image(a: np.ndarray, b: np.ndarray, criterion: int) -> np.ndarray:
     out = np.zeros((a.shape[0], b.shape[0]))
     for i in range(a.shape[0]):
@@ -172,7 +173,7 @@ def _pairwise_image(a: np.ndarray, b: np.ndarray, criterion: int) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@njit()
 def _pairwise_rotated(a: np.ndarray, b: np.ndarray, criterion: int, three_d: bool) -> np.ndarray:
     out = np.zeros((a.shape[0], b.shape[0]))
     ca = np.empty((4, 2))
@@ -189,7 +190,7 @@ def _pairwise_rotated(a: np.ndarray, b: np.ndarray, criterion: int, three_d: boo
     return out
 
 
-@numba.njit(cache=True)
+@njit()
 def frame_overlaps(det_off: np.ndarray, gt_off: np.ndarray, pair_off: np.ndarray,
                    det_bbox: np.ndarray, gt_bbox: np.ndarray, det_box: np.ndarray, gt_box: np.ndarray,
                    gt_is_dontcare: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

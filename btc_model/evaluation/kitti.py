@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Mapping, Sequence
 
-import numba
 import numpy as np
 
 from btc_prep.errors import InputError
+from btc_prep.jit import njit
 from btc_prep.kitti import Labels, read_image_set, read_label
 
 from .iou import camera_boxes, frame_overlaps
@@ -116,7 +116,7 @@ class EvalResult:
 _NO_DETECTION = -10000000.0
 
 
-@numba.njit(cache=True)
+@njit()
 def _frame_statistics(ig_gt: np.ndarray, ig_det: np.ndarray, is_dc: np.ndarray, score: np.ndarray,
                       gt_alpha: np.ndarray, det_alpha: np.ndarray, iou: np.ndarray, ioa: np.ndarray,
                       base: int, min_overlap: float, thresh: float, compute_fp: bool, compute_aos: bool,
@@ -193,7 +193,7 @@ def _frame_statistics(ig_gt: np.ndarray, ig_det: np.ndarray, is_dc: np.ndarray, 
     return tp, fp, fn, similarity, n_tp_scores
 
 
-@numba.njit(cache=True)
+@njit()
 def _get_thresholds(scores: np.ndarray, n_gt: int) -> np.ndarray:
     """getThresholds: scores (descending) closest to recall 0, 1/40, 2/40, ... ."""
     v = np.sort(scores)[::-1]
@@ -212,7 +212,7 @@ def _get_thresholds(scores: np.ndarray, n_gt: int) -> np.ndarray:
     return out[:m]
 
 
-@numba.njit(cache=True)
+@njit()
 def _eval_curve(gt_off: np.ndarray, det_off: np.ndarray, pair_off: np.ndarray, ig_gt: np.ndarray,
                 ig_det: np.ndarray, is_dc: np.ndarray, score: np.ndarray, gt_alpha: np.ndarray,
                 det_alpha: np.ndarray, iou: np.ndarray, ioa: np.ndarray, min_overlap: float, n_gt: int,

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from btc_prep.jit import njit
 
 from .iou import _MAX_VERTS, _rotated_pair
 
@@ -31,7 +32,7 @@ def to_devkit_boxes(boxes: np.ndarray) -> np.ndarray:
                                           -b[:, 6]], axis=1))
 
 
-@numba.njit(cache=True)
+@njit()
 def _degenerate(box: np.ndarray) -> bool:
     # devkit layout: h, w, l at 3, 4, 5
     for k in range(3, 6):
@@ -40,7 +41,7 @@ def _degenerate(box: np.ndarray) -> bool:
     return False
 
 
-@numba.njit(cache=True)
+@njit()
 def _iou(a: np.ndarray, b: np.ndarray, ca, cb, buf_a, buf_b) -> float:
     if _degenerate(a) or _degenerate(b):
         return 0.0
@@ -52,7 +53,7 @@ def _iou(a: np.ndarray, b: np.ndarray, ca, cb, buf_a, buf_b) -> float:
     return min(max(inter / union, 0.0), 1.0)
 
 
-@numba.njit(cache=True)
+@njit()
 def pairwise_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, 7) x (M, 7) devkit-layout boxes (to_devkit_boxes) -> (N, M) float64 3D IoU."""
     out = np.zeros((a.shape[0], b.shape[0]))
@@ -66,7 +67,7 @@ def pairwise_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@njit()
 def max_weight_assignment(weight: np.ndarray) -> np.ndarray:
     """Rows matched to columns so the sum of (non-negative integer) weights is largest; (R,) column per row,
     -1 where a row is unmatched or only a zero-weight pair was left for it.
@@ -129,7 +130,7 @@ def max_weight_assignment(weight: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@njit()
 def heading_accuracy(pred_yaw: float, gt_yaw: float) -> float:
     """1 - |d|/pi with d the heading difference wrapped to [0, pi] (metrics_utils.cc ComputeHeadingAccuracy)."""
     d = abs((pred_yaw + math.pi) % (2.0 * math.pi) - (gt_yaw + math.pi) % (2.0 * math.pi))
@@ -138,7 +139,7 @@ def heading_accuracy(pred_yaw: float, gt_yaw: float) -> float:
     return min(1.0, max(0.0, 1.0 - d / math.pi))
 
 
-@numba.njit(cache=True)
+@njit()
 def _find(parent: np.ndarray, k: int) -> int:
     while parent[k] != k:
         parent[k] = parent[parent[k]]
@@ -146,7 +147,7 @@ def _find(parent: np.ndarray, k: int) -> int:
     return k
 
 
-@numba.njit(cache=True)
+@njit()
 def shard_counts(pred_off: np.ndarray, pred_box: np.ndarray, pred_score: np.ndarray, pred_yaw: np.ndarray,
                  gt_off: np.ndarray, gt_box: np.ndarray, gt_level: np.ndarray, gt_yaw: np.ndarray,
                  iou_threshold: np.float32, cutoffs: np.ndarray):

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import numba
 import numpy as np
 import torch
+
+from btc_prep.jit import njit
 
 _NUMBA_DTYPES = (torch.float32, torch.float64)
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _scatter_add_rows(out: np.ndarray, rows: np.ndarray, src: np.ndarray, row_offset: int) -> None:
     channels = src.shape[1]
     for p in range(rows.shape[0]):
@@ -27,7 +28,7 @@ def _scatter_add_rows(out: np.ndarray, rows: np.ndarray, src: np.ndarray, row_of
             out[o, c] += src[p, c]
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _gather_rows(dst: np.ndarray, src: np.ndarray, rows: np.ndarray) -> None:
     channels = src.shape[1]
     for p in range(rows.shape[0]):
@@ -71,7 +72,7 @@ def row_scatter(target: torch.Tensor, rows: torch.Tensor, row_offset: int) -> Ca
     return add
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _count_below(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, mid: int, cuts: np.ndarray) -> int:
     """Pairs whose row is < mid, each segment's first position at or above mid written to cuts (the segments'
     rows are increasing, so a binary search per segment)."""
@@ -89,7 +90,7 @@ def _count_below(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, mid: in
     return total
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _balanced_cuts(rows: np.ndarray, starts: np.ndarray, ends: np.ndarray, num_rows: int, rows_weight: int,
                    shares: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Row bounds mids[0] = 0 < mids[1] < ... < mids[blocks] = num_rows such that block j of rows gets about
@@ -147,7 +148,7 @@ def balanced_cuts(rows: torch.Tensor, segments: list[tuple[int, int, int]], num_
     return mids.tolist(), cuts.tolist()
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _gather_add_offsets(out: np.ndarray, products: np.ndarray, pin: np.ndarray, pout: np.ndarray,
                         seg_k: np.ndarray, seg_start: np.ndarray, seg_end: np.ndarray) -> None:
     channels = out.shape[1]
@@ -159,7 +160,7 @@ def _gather_add_offsets(out: np.ndarray, products: np.ndarray, pin: np.ndarray, 
                 out[o, c] += products[i, k, c]
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _scatter_offsets(spread: np.ndarray, grad: np.ndarray, pin: np.ndarray, pout: np.ndarray,
                      seg_k: np.ndarray, seg_start: np.ndarray, seg_end: np.ndarray) -> None:
     channels = grad.shape[1]

@@ -18,6 +18,8 @@ import numba
 import numpy as np
 import torch
 
+from btc_prep.jit import njit
+
 _N, _T = ord("N"), ord("T")
 
 
@@ -54,7 +56,7 @@ def available(dtype: torch.dtype) -> bool:
 _GEMM_NAMES = {torch.float32: "sgemm_", torch.float64: "dgemm_"}
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _gather(dst, src, rows, start, n):
     """dst[t] = src[rows[start + t]] for t < n."""
     for t in range(n):
@@ -63,7 +65,7 @@ def _gather(dst, src, rows, start, n):
             dst[t, c] = src[row, c]
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _scatter_add(dst, src, rows, start, n, row_offset):
     """dst[rows[start + t] - row_offset] += src[t] for t < n."""
     for t in range(n):

@@ -11,10 +11,11 @@ training) runs the modules themselves.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 import torch
 from torch import nn
+
+from btc_prep.jit import njit
 
 from .threads import run_two, single_intra_op_thread
 
@@ -32,7 +33,7 @@ def fusable(norm: nn.Module, activation: nn.Module) -> bool:
     return type(norm) is nn.BatchNorm1d and type(activation) is nn.ReLU
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _shifted_sums(x: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per channel, in float64: the sums of (x - pivot) and of its square. Shifting by a sample of the data keeps
     the one-pass variance free of cancellation when the mean is large against the spread."""
@@ -47,7 +48,7 @@ def _shifted_sums(x: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndar
     return s1, s2
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _affine_relu(x: np.ndarray, out: np.ndarray, scale: np.ndarray, shift: np.ndarray) -> None:
     n, channels = x.shape
     for i in range(n):
@@ -56,7 +57,7 @@ def _affine_relu(x: np.ndarray, out: np.ndarray, scale: np.ndarray, shift: np.nd
             out[i, c] = max(0, v)
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _masked_sums(grad: np.ndarray, x: np.ndarray, scale: np.ndarray,
                  shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per channel, in float64: the sums of dz and of dz * x, where dz is grad where the ReLU passed. Whether it
@@ -73,7 +74,7 @@ def _masked_sums(grad: np.ndarray, x: np.ndarray, scale: np.ndarray,
     return sum_dz, sum_dz_x
 
 
-@numba.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _masked_affine(grad: np.ndarray, x: np.ndarray, out: np.ndarray, scale: np.ndarray, shift: np.ndarray,
                    a: np.ndarray, b: np.ndarray, d: np.ndarray) -> None:
     """out = a * dz + b * x + d per channel (the input gradient, its coefficients folded per channel)."""

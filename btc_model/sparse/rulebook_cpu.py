@@ -8,11 +8,12 @@ sites come from a two-digit radix sort of the pairs' output keys (position in th
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from btc_prep.jit import njit
 
-@numba.njit(cache=True)
+
+@njit()
 def _row_matches(keys: np.ndarray, row_base: int, radius_x: int, first_k: int, min_dx: int, counts: np.ndarray,
                  starts: np.ndarray, pin: np.ndarray, pout: np.ndarray, fill: bool) -> None:
     """Pairs of the kernel row whose offsets k = first_k + dx + radius_x have key displacement row_base + dx:
@@ -36,7 +37,7 @@ def _row_matches(keys: np.ndarray, row_base: int, radius_x: int, first_k: int, m
             t += 1
 
 
-@numba.njit(cache=True)
+@njit()
 def subm_pairs(keys: np.ndarray, kernel: np.ndarray, row_stride: int, plane_stride: int):
     """SubM pairs of strictly increasing site keys in a grid padded by the kernel radius, where a site's
     neighbour at (dz, dy, dx) has key + dz * plane_stride + dy * row_stride + dx. Offsets z-major; the centre's
@@ -77,7 +78,7 @@ def subm_pairs(keys: np.ndarray, kernel: np.ndarray, row_stride: int, plane_stri
     return pin, pout, counts
 
 
-@numba.njit(cache=True)
+@njit()
 def _axis_table(size: int, k: int, s: int, p: int, out: int, transpose: bool) -> np.ndarray:
     """table[i, c]: the output coordinate along one axis of input coordinate c through kernel index i, or -1
     where that kernel tap gives none (a lookup instead of a division per site and tap)."""
@@ -95,7 +96,7 @@ def _axis_table(size: int, k: int, s: int, p: int, out: int, transpose: bool) ->
     return table
 
 
-@numba.njit(cache=True)
+@njit()
 def _counting_pass(keys: np.ndarray, order: np.ndarray, divisor: int, modulus: int) -> np.ndarray:
     """`order` stably re-sorted by the digit (keys // divisor) % modulus."""
     count = np.zeros(modulus + 1, np.int64)
@@ -112,7 +113,7 @@ def _counting_pass(keys: np.ndarray, order: np.ndarray, divisor: int, modulus: i
     return out
 
 
-@numba.njit(cache=True)
+@njit()
 def _order_by_rows(keys: np.ndarray, row_width: int, num_rows: int) -> np.ndarray:
     """Stable order of positions sorting `keys` (< num_rows * row_width): a two-digit radix sort, by the
     position in the grid row (key % row_width), then by the row. Faster than merging a strided layer's 27
@@ -121,7 +122,7 @@ def _order_by_rows(keys: np.ndarray, row_width: int, num_rows: int) -> np.ndarra
     return _counting_pass(keys, order, row_width, num_rows)
 
 
-@numba.njit(cache=True)
+@njit()
 def strided_pairs(indices: np.ndarray, in_shape: np.ndarray, kernel: np.ndarray, stride: np.ndarray,
                   padding: np.ndarray, out_shape: np.ndarray, transpose: bool):
     """Pairs of a strided (or transposed) conv of sites `indices` (n, 4) int64, offsets z-major, inputs in row
