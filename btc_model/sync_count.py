@@ -115,6 +115,10 @@ class SyncCounter(TorchDispatchMode):
         self._host.add(t)
         return t
 
+    def mark_device(self, t: torch.Tensor) -> torch.Tensor:
+        self._host.discard(t)
+        return t
+
     def count(self, op: str) -> None:
         self.counts[op] += 1
         site = next((f"{name}:{f.lineno}" for f in reversed(traceback.extract_stack()[:-1])
@@ -216,7 +220,7 @@ class _HostCalls(TorchFunctionMode):
                 return c.mark_host(out)
             if func in _FROM_DATA:
                 c.count("copy to device")
-            return out
+            return c.mark_device(out)  # its aten.lift_fresh marked it as fresh host data
         if self_tensor is None or name not in ("cpu", "to", "cuda", "tolist", "numpy", "new_tensor"):
             return func(*args, **kwargs)
         host = c.is_host(self_tensor)
@@ -242,11 +246,7 @@ class _HostCalls(TorchFunctionMode):
             out = out.clone()
         if not kwargs.get("non_blocking", False):
             c.count("copy to host" if target == "host" else "copy to device")
-        if target == "host":
-            c.mark_host(out)
-        else:
-            c._host.discard(out)
-        return out
+        return c.mark_host(out) if target == "host" else c.mark_device(out)
 
 
 @contextlib.contextmanager

@@ -10,6 +10,7 @@ import torch
 
 from btc_model.boxes import Boxes
 from btc_model.detector import BtcDet
+from btc_model.sparse import build_conv, build_subm, build_transpose
 from btc_model.sync_count import SyncCounter
 
 
@@ -82,8 +83,10 @@ def test_host_tensors_read_freely():
         np.asarray(torch.from_numpy(np.arange(3)).numpy())
         back = host.to(x.device)
         assert not c.is_host(back)
+        copied = torch.tensor([4, 5], device=x.device)
+        int(x[copied][0])
         int(x[0])  # x itself stays a device tensor
-    assert dict(c.counts) == {"copy to host": 1, "copy to device": 1, "item": 1}
+    assert dict(c.counts) == {"copy to host": 1, "copy to device": 2, "item": 2}
     assert host is not x and torch.equal(host, x) and c.is_host(host) and not c.is_host(x)
 
 
@@ -119,3 +122,19 @@ def test_non_blocking_copies_do_not_wait(non_blocking):
         host = c.mark_host(host.clone())
         host.to(torch.device("cpu"), non_blocking=non_blocking)
     assert c.total == (0 if non_blocking else 1)
+
+
+def test_a_gpu_rulebook_reads_the_host_once():
+    """The torch (GPU) rulebook builders read their pair counts (and a strided one its number of output
+    sites) to the host in one copy per rulebook."""
+    g = torch.Generator().manual_seed(0)
+    shape = (6, 7, 8)
+    flat = torch.randperm(2 * 6 * 7 * 8, generator=g)[:150]
+    indices = torch.stack([flat // 336, flat // 56 % 6, flat // 8 % 7, flat % 8], dim=1).int()
+    builds = [lambda: build_subm(indices, shape, (3, 3, 3), cpu_builder=False),
+              lambda: build_conv(indices, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), cpu_builder=False),
+              lambda: build_transpose(indices, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1), cpu_builder=False)]
+    for build in builds:
+        with SyncCounter() as c:
+            build()
+        assert dict(c.counts) == {"tolist": 1}
