@@ -100,62 +100,57 @@ def _build_subm(indices: torch.Tensor, spatial_shape: Shape3, kernel_size: Shape
     # In the grid padded by the kernel radius, a neighbour's key is the site's key plus a constant and
     # never wraps into another row, so neighbour search is a search for shifted keys.
     keys = flat_keys(indices, spatial_shape, radius)
-    perm = None
-    if n > 1 and not bool((keys[1:] > keys[:-1]).all()):
-        keys, perm = torch.sort(keys)
     yp = spatial_shape[1] + 2 * radius[1]
     xp = spatial_shape[2] + 2 * radius[2]
     if device.type == "cpu" and cpu_builder:
+        perm = None
+        if n > 1 and not bool((keys[1:] > keys[:-1]).all()):
+            keys, perm = torch.sort(keys)
         pin, pout, counts = rulebook_cpu.subm_pairs(keys.numpy(), np.array(kernel_size, np.int64), xp, yp * xp)
         pin, pout = torch.from_numpy(pin), torch.from_numpy(pout)
         if perm is not None:
             pin, pout = perm[pin], perm[pout]
         return Rulebook("subm", kernel_size, (1, 1, 1), radius, indices, indices, spatial_shape, spatial_shape,
                         pin, pout, tuple(counts.tolist()), centre)
+    if num_k == 1:
+        return Rulebook("subm", kernel_size, (1, 1, 1), radius, indices, indices, spatial_shape, spatial_shape,
+                        _empty_pairs(device), _empty_pairs(device), (0,), centre)
+    # Sorted even when sorted already: on a GPU, asking whether it is would wait for the device.
+    keys, perm = torch.sort(keys)
     rows = torch.arange(n, device=device)
     last = n - 1
-    found: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # offset -> (input pos, output pos), sorted order
-
-    # Offsets k > centre are searched; offset num_k - 1 - k is the negated displacement, whose pairs are the
-    # same pairs with roles swapped. Within one (dz, dy) row the kx neighbours have consecutive keys, so one
-    # sorted search finds the first candidate and the others follow at the next positions.
-    row_centre = centre // kx
-    for row in range(row_centre + 1, kz * ky):
+    # Every offset k > centre's candidate neighbour and whether it is one, row k - centre - 1 of (num_k // 2, n)
+    # tables: all offsets' pairs then come from one mask and one host read of the counts, not one each.
+    # Offset num_k - 1 - k is the negated displacement, whose pairs are the same pairs with roles swapped.
+    cands, hits = [], []
+    # Centre row, dx > 0: the candidates are the sites right after the site itself in key order.
+    step = torch.ones_like(rows)
+    for j in range(1, radius[2] + 1):
+        cands.append(torch.clamp(rows + step, max=last))
+        hits.append(keys[cands[-1]] == keys + j)
+        step += hits[-1]
+    # Within one (dz, dy) row the kx neighbours have consecutive keys, so one sorted search finds the first
+    # candidate and the others follow at the next positions.
+    for row in range(centre // kx + 1, kz * ky):
         dz, dy = row // ky - radius[0], row % ky - radius[1]
         base = keys + (dz * yp + dy) * xp - radius[2]
         pos = torch.searchsorted(keys, base)
         step = torch.zeros_like(pos)
         for j in range(kx):
-            cand = torch.clamp(pos + step, max=last)
-            hit = keys[cand] == base + j
-            found[row * kx + j] = (cand[hit], rows[hit])
-            step += hit
-    # Centre row, dx > 0: the candidates are the sites right after the site itself in key order.
-    step = torch.ones_like(rows)
-    for j in range(1, radius[2] + 1):
-        cand = torch.clamp(rows + step, max=last)
-        hit = keys[cand] == keys + j
-        found[centre + j] = (cand[hit], rows[hit])
-        step += hit
-
-    pair_in, pair_out, counts = [], [], []
-    for k in range(num_k):
-        if k == centre:
-            counts.append(0)
-            continue
-        if k > centre:
-            src, dst = found[k]
-        else:
-            dst, src = found[num_k - 1 - k]
-        pair_in.append(src)
-        pair_out.append(dst)
-        counts.append(int(src.numel()))
-    pin = torch.cat(pair_in) if pair_in else _empty_pairs(device)
-    pout = torch.cat(pair_out) if pair_out else _empty_pairs(device)
-    if perm is not None:
-        pin, pout = perm[pin], perm[pout]
+            cands.append(torch.clamp(pos + step, max=last))
+            hits.append(keys[cands[-1]] == base + j)
+            step += hits[-1]
+    cand, hit = torch.stack(cands), torch.stack(hits)
+    upper = hit.sum(dim=1).tolist()
+    total = sum(upper)
+    # nonzero of the flattened (offset, site) mask lists pairs by offset, then by site, as the pair order asks;
+    # the offsets below the centre are the upper ones in reverse order, so of the mask flipped.
+    above = torch.nonzero_static(hit.flatten(), size=total).squeeze(1)
+    below = torch.nonzero_static(hit.flip(0).flatten(), size=total).squeeze(1)
+    pin = torch.cat([below % n, cand.flatten()[above]])
+    pout = torch.cat([cand.flip(0).flatten()[below], above % n])
     return Rulebook("subm", kernel_size, (1, 1, 1), radius, indices, indices, spatial_shape, spatial_shape,
-                    pin, pout, tuple(counts), centre)
+                    perm[pin], perm[pout], (*reversed(upper), 0, *upper), centre)
 
 
 def _axis_candidates(coord: torch.Tensor, k: int, s: int, p: int, out: int, transpose: bool):
@@ -200,27 +195,28 @@ def _build_strided(
         _axis_candidates(idx[:, a + 1], kernel_size[a], stride[a], padding[a], out_shape[a], transpose)
         for a in range(3)
     ]
-    batch_base = idx[:, 0] * out_shape[0]
-    rows_all = torch.arange(n, device=device)
-    pair_in, keys, counts = [], [], []
-    for iz, (vz, oz) in enumerate(axes[0]):
-        kz_base = batch_base + oz
-        for iy, (vy, oy) in enumerate(axes[1]):
-            vzy = vz & vy
-            kzy = kz_base * out_shape[1] + oy
-            for ix, (vx, ox) in enumerate(axes[2]):
-                rows = rows_all[vzy & vx]
-                pair_in.append(rows)
-                keys.append((kzy[rows] * out_shape[2]) + ox[rows])
-                counts.append(rows.numel())
-    pin = torch.cat(pair_in)
-    # Sorted unique output keys give the output sites in canonical (b, z, y, x) order, and the inverse map is
-    # each pair's output row. The order depends only on the site set, so any two layers producing the same
-    # set (a max-pool and a conv of one input, say) line up exactly.
-    uniq, pout = torch.unique(torch.cat(keys), sorted=True, return_inverse=True)
-    out_indices = decode_keys(uniq, out_shape)
+    # (kz, ky, kx, n) tables of every offset's validity and output key, flattened to (num_k, n): all offsets'
+    # pairs come from one mask, and one host read gives the counts with the number of output sites.
+    (vz, oz), (vy, oy), (vx, ox) = ((torch.stack(v), torch.stack(o)) for v, o in (zip(*axis) for axis in axes))
+    valid = (vz[:, None, None] & vy[None, :, None] & vx[None, None, :]).reshape(num_k * n)
+    kz_base = idx[:, 0] * out_shape[0] + oz
+    keys = (((kz_base[:, None, None] * out_shape[1] + oy[None, :, None]) * out_shape[2]) + ox[None, None, :])
+    # Sorted output keys give the output sites in canonical (b, z, y, x) order, and each key's rank among the
+    # distinct ones is its pair's output row. The order depends only on the site set, so any two layers
+    # producing the same set (a max-pool and a conv of one input, say) line up exactly. Invalid candidates
+    # sort last, behind a key no site has.
+    beyond = torch.iinfo(torch.int64).max
+    sorted_keys, order = torch.sort(torch.where(valid, keys.reshape(num_k * n), beyond))
+    first = torch.ones_like(valid)
+    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    first &= sorted_keys != beyond
+    *counts, num_out = torch.cat([valid.view(num_k, n).sum(dim=1), first.sum().reshape(1)]).tolist()
+    out_row = torch.empty_like(order)
+    out_row[order] = torch.cumsum(first, 0) - 1
+    pairs = torch.nonzero_static(valid, size=sum(counts)).squeeze(1)  # by offset, then by input row
+    out_indices = decode_keys(sorted_keys[torch.nonzero_static(first, size=num_out).squeeze(1)], out_shape)
     return Rulebook(kind, kernel_size, stride, padding, indices, out_indices, in_shape, out_shape,
-                    pin, pout, tuple(int(c) for c in counts), None)
+                    pairs % n, out_row[pairs], tuple(counts), None)
 
 
 def build_conv(indices: torch.Tensor, in_shape: Shape3, kernel_size: Shape3, stride: Shape3, padding: Shape3,
