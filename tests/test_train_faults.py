@@ -1,12 +1,20 @@
-"""btc-train / btc-eval --checkpoint on bad input: corrupt checkpoints, empty splits and bad output paths are
-one error line naming the file, with no traceback and nothing written; a killed run resumes to the log of an
-uninterrupted one."""
+"""btc-train / btc-eval --checkpoint on bad input and faults: corrupt checkpoints, empty splits, bad output
+paths, a full disk while saving, an unreadable scan in a DataLoader worker and a diverging run are one error
+line naming the file (or the step), with no traceback and the last checkpoint kept; SIGTERM and SIGINT during a
+save exit cleanly; a killed run resumes to the log of an uninterrupted one."""
 
 from __future__ import annotations
 
+import errno
 import io
 import json
+import os
+import re
+import select
 import shutil
+import signal
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -22,6 +30,7 @@ from btc_model.detector import BtcDet
 from btc_model.train import TrainResult, TrainState, train
 from btc_prep.errors import InputError
 from btc_prep.parquet_io import read_table, write_table_atomic
+from btc_prep.scans import VelodyneScans
 from cli.eval import main as eval_cli
 from cli.train import main as train_cli
 from conftest import synth_sources
@@ -286,3 +295,195 @@ def test_batchnorm_warning_after_a_short_run(scenes, config_file, tmp_path):
         "warning: BatchNorm's running statistics still hold 90 % of their initial values after 1 steps at "
         "model.bn_momentum 0.1, so eval-mode results of this checkpoint are unreliable: train at least 29 steps, "
         "or raise model.bn_momentum")
+
+
+# ------------------------------------------------------------------------------------- faults while training
+
+def _resumable(uninterrupted: Path, run: Path) -> bytes:
+    """`run` as the uninterrupted run was after epoch 1 (latest.pt and the log of steps 1-2); latest.pt's bytes."""
+    run.mkdir()
+    shutil.copy(uninterrupted / "checkpoint_epoch_1.pt", run / "latest.pt")
+    lines = (uninterrupted / "log.jsonl").read_text().splitlines(keepends=True)
+    (run / "log.jsonl").write_text("".join(lines[:2]))
+    return (run / "latest.pt").read_bytes()
+
+
+def _train_args(config: Path, scenes: DataSources, out: Path, *more: str) -> list[str]:
+    return ["--config", str(config), "--data-root", str(scenes.data_root), "--gtdb", str(scenes.gtdb_dir),
+            "--out", str(out), "--device", "cpu", *more]
+
+
+def _untimed(log: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in _records(log)]
+
+
+class _FullDisk(io.FileIO):
+    """A file on a disk that is full once LIMIT bytes are in it."""
+
+    LIMIT = 4096
+
+    def write(self, data) -> int:
+        if self.tell() + len(memoryview(data)) > self.LIMIT:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return super().write(data)
+
+
+def _opening_checkpoints_as(kind: type[io.FileIO]):
+    """An `open` for btc_model.train that opens the files it writes in binary ("wb": checkpoints) as `kind`."""
+
+    def opener(path, mode="r", *args, **kwargs):
+        return kind(path, "wb") if mode == "wb" else open(path, mode, *args, **kwargs)
+
+    return opener
+
+
+def test_disk_full_while_saving_keeps_the_last_checkpoint(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    before = _resumable(uninterrupted, run)
+    monkeypatch.setattr(train_module, "open", _opening_checkpoints_as(_FullDisk), raising=False)
+    res = CliRunner().invoke(train_cli, _train_args(config_file, scenes, run, "--resume", "--workers", "0"))
+    assert _assert_input_error(res, run / "latest.pt") == (
+        f"error: {run / 'latest.pt'}: No space left on device (outputs of earlier runs are untouched; free space "
+        "and run again)")
+    assert (run / "latest.pt").read_bytes() == before
+    assert not [p.name for p in run.iterdir() if p.name.startswith(".")]  # no temp file, no lock
+    monkeypatch.delattr(train_module, "open")  # space freed
+    res = CliRunner().invoke(train_cli, _train_args(config_file, scenes, run, "--resume", "--workers", "0"))
+    assert res.exit_code == 0, res.output
+    assert _untimed(run / "log.jsonl") == _untimed(uninterrupted / "log.jsonl")
+
+
+def _assert_interrupted_cleanly(run: Path, before: bytes) -> None:
+    assert (run / "latest.pt").read_bytes() == before
+    assert train_module.load_checkpoint(run / "latest.pt")["step"] == 2
+    assert not [p.name for p in run.iterdir() if p.name.startswith(".")]  # no temp file, no lock
+
+
+# Runs btc-train (argv[1:]) with the checkpoint's file write blocking once the save has begun: it prints
+# "saving" and waits for a signal.
+_BLOCKING_SAVE = """
+import io, signal, sys
+import btc_model.train as train_module
+from cli.train import main
+
+class Blocking(io.FileIO):
+    def write(self, data):
+        if self.tell() > 0:
+            print("saving", flush=True)
+            signal.pause()
+        return super().write(data)
+
+train_module.open = lambda path, mode="r", *a, **k: Blocking(path, "wb") if mode == "wb" else open(path, mode, *a, **k)
+main(sys.argv[1:])
+"""
+
+
+def test_sigterm_during_a_save_exits_cleanly(scenes, config_file, uninterrupted, tmp_path):
+    run = tmp_path / "run"
+    before = _resumable(uninterrupted, run)
+    env = {k: v for k, v in os.environ.items() if k != "BTCDET_DEBUG"}
+    args = _train_args(config_file, scenes, run, "--resume", "--max-steps", "3", "--workers", "1", "--threads", "1")
+    proc = subprocess.Popen([sys.executable, "-c", _BLOCKING_SAVE, *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 300)  # the run prints "saving" once the save has begun
+        assert ready and proc.stdout.readline() == b"saving\n", proc.stderr.read().decode()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err.decode()
+    assert err.decode().strip().splitlines()[-1] == "interrupted" and b"Traceback" not in err
+    _assert_interrupted_cleanly(run, before)
+
+
+class _CtrlCWhileSaving(io.FileIO):
+    """A file that, once the save has begun, gets this process a SIGINT, as a Ctrl-C at the terminal would."""
+
+    def write(self, data) -> int:
+        if self.tell() > 0:
+            os.kill(os.getpid(), signal.SIGINT)
+        return super().write(data)
+
+
+def test_sigint_during_a_save_exits_cleanly(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    before = _resumable(uninterrupted, run)
+    monkeypatch.setattr(train_module, "open", _opening_checkpoints_as(_CtrlCWhileSaving), raising=False)
+    handler = signal.getsignal(signal.SIGINT)
+    res = CliRunner().invoke(train_cli, _train_args(config_file, scenes, run, "--resume", "--max-steps", "3",
+                                                    "--workers", "0"))
+    assert res.exit_code == 130, res.output
+    assert res.stderr.strip().splitlines()[-1] == "interrupted" and "Traceback" not in res.output
+    assert signal.getsignal(signal.SIGINT) is handler  # btc-train's handler is gone again
+    _assert_interrupted_cleanly(run, before)
+
+
+def test_unreadable_scan_in_a_worker_is_the_same_one_line(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
+    data = tmp_path / "data"
+    shutil.copytree(scenes.data_root, data)
+    copy = DataSources(data, data / "gtdb", "train")
+    scan = min((data / "training" / "velodyne").glob("*.bin"))
+    scan.write_bytes(scan.read_bytes()[:-8])
+    # Stands in for a scan damaged after btc-train's start check (which hashes every scan), so that the
+    # DataLoader reads it in the middle of an epoch.
+    monkeypatch.setattr(VelodyneScans, "verify_all", lambda self, records: None)
+    lines = []
+    for workers in ("0", "2"):
+        run = tmp_path / f"run{workers}"
+        before = _resumable(uninterrupted, run)
+        res = CliRunner().invoke(train_cli, _train_args(config_file, copy, run, "--resume", "--workers", workers))
+        lines.append(_assert_input_error(res, scan))
+        assert (run / "latest.pt").read_bytes() == before
+    assert lines[0] == lines[1] == (f"error: {scan}: size {scan.stat().st_size} bytes is not a multiple of 16 "
+                                    "(float32 x 4 per point): corrupt scan")
+
+
+def _config_with(tmp: Path, lr: str) -> Path:
+    """The tiny config (two epochs of one step over the two scenes) at learning rate `lr`."""
+    path = tmp / f"lr{lr}.toml"
+    text = TINY.read_text()
+    assert "lr = 0.003\n" in text
+    path.write_text(text.replace("lr = 0.003\n", f"lr = {lr}\n", 1))
+    return path
+
+
+def test_a_diverging_run_stops_at_the_first_non_finite_loss(scenes, tmp_path):
+    run = tmp_path / "run"
+    res = CliRunner().invoke(train_cli, _train_args(_config_with(tmp_path, "1e30"), scenes, run, "--workers", "0"))
+    last = _assert_input_error(res, "step 2: loss ")
+    # Step 1 overshoots with finite weights; step 2's forward overflows. Which term goes first is float detail.
+    assert re.fullmatch(r"error: step 2: loss \w+ is not finite \((nan|inf|-inf)\); the last good checkpoint is "
+                        + re.escape(str(run / "latest.pt")), last), last
+    ckpt = train_module.load_checkpoint(run / "latest.pt")
+    assert ckpt["step"] == 1 and all(torch.isfinite(t).all() for t in ckpt["model"].values() if t.is_floating_point())
+    assert [r["step"] for r in _records(run / "log.jsonl")] == [1]
+
+
+def test_an_overflowing_update_is_one_line_and_leaves_nothing(scenes, tmp_path):
+    run = tmp_path / "run"
+    res = CliRunner().invoke(train_cli, _train_args(_config_with(tmp_path, "1e39"), scenes, run, "--workers", "0"))
+    assert _assert_input_error(res, "step 1") == (
+        "error: step 1: the optimizer's update overflows float32 (value cannot be converted to type float without "
+        "overflow); lower optim.lr or optim.occ_lr; no checkpoint was written")
+    assert not run.exists()  # a new run that wrote no checkpoint leaves no log to block its rerun
+
+
+def test_non_finite_weights_are_never_saved(scenes, tmp_path, monkeypatch):
+    """Weights that overflow in a step whose loss and gradients were finite are caught before the save."""
+    real = train_module.build_optimizer
+    poisoned: list[str] = []
+
+    def poisoning(model, config, steps):
+        optimizer, scheduler = real(model, config, steps)
+        name, first = next(iter(model.named_parameters()))
+        poisoned.append(name)
+        optimizer.register_step_post_hook(lambda *_: first.data.fill_(float("inf")))
+        return optimizer, scheduler
+
+    monkeypatch.setattr(train_module, "build_optimizer", poisoning)
+    run = tmp_path / "run"
+    res = CliRunner().invoke(train_cli, _train_args(TINY, scenes, run, "--workers", "0"))
+    assert _assert_input_error(res, "step 1") == (
+        f"error: step 1: weight {poisoned[0]} is not finite after the update; no checkpoint was written")
+    assert not run.exists()
