@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One entry point for a fresh clone: `./run.sh demo` (end-to-end job on generated data), `./run.sh test`,
 # `./run.sh gpu-check` (every GPU measurement in one call, on a CUDA machine).
-# Each command first creates .venv and installs the package if that has not been done yet.
+# demo and test first create .venv and install the package if that has not been done yet; gpu-check never installs.
 set -euo pipefail
 cd "$(dirname "$0")"
 VENV=${BTCDET_VENV:-.venv}
@@ -37,7 +37,12 @@ case "$cmd" in
         exec "$VENV/bin/python" -m pytest -q tests "$@"
         ;;
     gpu-check)
-        setup
+        # No setup: a GPU machine may be offline, so gpu-check installs nothing. A python3 whose torch sees CUDA
+        # runs it as it is, the repository on its path; otherwise the venv's Python, if there is one, and then
+        # python3 (gpu_check.py says in one line what is missing: CUDA, or a package).
+        if python3 -c 'import torch; assert torch.cuda.is_available()' 2>/dev/null || [ ! -x "$VENV/bin/python" ]; then
+            PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" exec python3 benchmarks/gpu_check.py "$@"
+        fi
         exec "$VENV/bin/python" benchmarks/gpu_check.py "$@"
         ;;
     *)

@@ -55,8 +55,9 @@ def voxelize(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return coords.astype(np.int32), feats.astype(np.float32)
 
 
-def kitti_frame(frame_id: str) -> tuple[np.ndarray, np.ndarray]:
-    root = kitti_root() / "training"
+def kitti_frame(frame_id: str, root: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The voxelized FOV points of ROOT/training/*/<frame_id> (default: the KITTI sample)."""
+    root = (kitti_root() if root is None else root) / "training"
     points = read_velodyne(root / "velodyne" / f"{frame_id}.bin")
     calib = read_calib(root / "calib" / f"{frame_id}.txt")
     image = root / "image_2" / f"{frame_id}.png"
@@ -133,7 +134,7 @@ def site_probe(indices: torch.Tensor, channels: int) -> torch.Tensor:
     sum would give near-zero gradients after BatchNorm, and compare rounding noise only.)"""
     i = indices.long()
     key = (((i[:, 0] * SHAPE[0] + i[:, 1]) * SHAPE[1] + i[:, 2]) * SHAPE[2] + i[:, 3]).double()
-    return torch.sin(key[:, None] * 0.7071 + torch.arange(channels, dtype=torch.float64)).float()
+    return torch.sin(key[:, None] * 0.7071 + torch.arange(channels, dtype=torch.float64, device=i.device)).float()
 
 
 def run_once(net, lib_name, sp, coords, feats, batch, backward):
