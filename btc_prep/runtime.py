@@ -8,11 +8,15 @@ docs/reliability.md says what a user sees when each of these refuses or recovers
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import fcntl
 import multiprocessing
+import multiprocessing.pool
 import os
 import re
 import shutil
+import signal
+import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Self, TypeVar
@@ -275,14 +279,77 @@ class OutputStage:
 
 
 # ------------------------------------------------------------------------------------------------ pool
-def set_numba_one_thread() -> None:
-    """Pool initializer of every worker process (spawned or forked): numba at one thread.
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
-    The pool already runs one process per core; numba's own threads inside each worker would oversubscribe.
+
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux), and exit now if it already has.
+
+    A parent killed with -9 runs no cleanup, so its pool's workers would otherwise live on, finish their task
+    and (in assemble-shapes) commit work beside a rerun's."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def worker_init(parent: int) -> None:
+    """Initializer of every pool worker (spawned or forked).
+
+    - It never takes SIGINT (see process_pool), and SIGTERM (the pool's terminate) ends it at once: a forked
+      worker would otherwise run the parent's handlers, which turn both into exceptions.
+    - It dies with its parent (_die_with_parent).
+    - numba at one thread: the pool already runs one process per core, numba's threads would oversubscribe.
     """
     import numba
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+    _die_with_parent(parent)
     numba.set_num_threads(1)
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this thread (the one that forks the workers, which inherit its mask) and,
+    should one reach another thread of the process, only noted; the command's own handlers get what came
+    meanwhile at the end."""
+    held = (signal.SIGINT, signal.SIGTERM)
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        yield
+        return
+    came: list[int] = []
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    handlers = {s: signal.signal(s, lambda signum, frame: came.append(signum)) for s in held}
+    try:
+        yield
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        for s in dict.fromkeys(came):
+            signal.raise_signal(s)
+
+
+@contextlib.contextmanager
+def process_pool(workers: int, method: str = "spawn") -> Iterator[multiprocessing.pool.Pool]:
+    """The one process pool of every stage: `workers` processes started by `method`, each set up by
+    worker_init, terminated on leaving (on an error or an interrupt too, so none is left running).
+
+    The workers never take SIGINT: Ctrl-C reaches the whole process group, and only the parent is to answer it
+    (with one line, cli/errors.py), terminating its workers; a worker that took it would print a traceback.
+    While the pool starts, SIGINT and SIGTERM are held back (_signals_held): an interrupt must not cut the
+    parent off in the middle of starting a worker, which would then die reading half its start-up data, with a
+    traceback. The workers start with both blocked (a spawned one keeps the mask across its exec) until
+    worker_init."""
+    with _signals_held():
+        pool = multiprocessing.get_context(method).Pool(workers, initializer=worker_init, initargs=(os.getpid(),))
+    try:
+        yield pool
+    finally:
+        pool.terminate()
+        pool.join()
 
 
 def map_frames(fn: Callable[[T], R], tasks: Sequence[T], workers: int = 1, desc: str = "", progress: bool = False,
@@ -294,9 +361,8 @@ def map_frames(fn: Callable[[T], R], tasks: Sequence[T], workers: int = 1, desc:
     """
     with tqdm(total=len(tasks), desc=desc, unit="frame", disable=not progress) as bar:
         if workers > 1 and len(tasks) > 1:
-            ctx = multiprocessing.get_context("spawn")
             size = max(1, min(16, len(tasks) // (4 * workers))) if chunksize is None else chunksize
-            with ctx.Pool(min(workers, len(tasks)), initializer=set_numba_one_thread) as pool:
+            with process_pool(min(workers, len(tasks))) as pool:
                 for result in pool.imap(fn, tasks, chunksize=size):
                     bar.update()
                     yield result

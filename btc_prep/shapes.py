@@ -32,7 +32,7 @@ from .heuristic import Assembly, ObjectSet, PaperHeuristic, Selection, ShapeConf
 from .kitti import DETECTION_CLASSES, require_object_classes
 from .parquet_io import flat_list_column, list_column, read_verified, table_writer, with_metadata, write_table_atomic
 from .provenance import SHAPES_SCHEMA
-from .runtime import OutputStage, set_numba_one_thread, write_bytes_atomic
+from .runtime import OutputStage, process_pool, write_bytes_atomic
 
 __all__ = ["SHAPES_ARROW_SCHEMA", "SHAPES_SCHEMA", "Heuristic", "PaperHeuristic", "ShapeConfig", "SplitSummary",
            "assemble_shapes", "objects_from_table", "resolve_classes"]
@@ -296,11 +296,11 @@ def _map_chunks(todo: list[int], workers: int) -> Iterator[int]:
     Fork, unlike runtime.map_frames' spawn: the workers share the source pools and their KD-trees built by the
     parent (copy-on-write) instead of each rebuilding or unpickling them. The heuristics run no threaded
     kernels, so the threads a fork does not copy are never needed in a worker; numba is set to one thread
-    there as in every other pool.
+    there as in every other pool (runtime.worker_init).
     """
     if workers == 1 or len(todo) <= 1 or "fork" not in multiprocessing.get_all_start_methods():
         for i in todo:
             yield _run_chunk(i)
         return
-    with multiprocessing.get_context("fork").Pool(min(workers, len(todo)), initializer=set_numba_one_thread) as procs:
+    with process_pool(min(workers, len(todo)), "fork") as procs:
         yield from procs.imap_unordered(_run_chunk, todo)

@@ -1,11 +1,16 @@
 """The one error boundary of every command: bad input and OS failures become `error: PATH[:LINE]: reason` on
-stderr and exit status 1, with no traceback. `--debug` (or BTCDET_DEBUG=1) lets the exception through."""
+stderr and exit status 1, with no traceback; SIGINT (Ctrl-C) and SIGTERM (a scheduler's kill) become the line
+`interrupted` and exit status 130 and 143, after every cleanup on the way out has run (temp files, stage
+folders, the output lock, pool workers). `--debug` (or BTCDET_DEBUG=1) lets errors through as tracebacks."""
 
 from __future__ import annotations
 
 import errno
 import os
+import signal
 import sys
+import threading
+from typing import Self
 
 import click
 
@@ -40,14 +45,56 @@ def error_line(err: BaseException) -> str | None:
     return None
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGINT, raised in the main thread wherever the command is, so that every cleanup on the way
+    out runs. A KeyboardInterrupt, so that code that already stops cleanly on Ctrl-C (DataLoader workers, a
+    process pool) does on SIGTERM too."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGTERM and SIGINT raise Interrupted while the block runs; the handlers before it come back after it."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._before: dict = {}
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.received is not None:
+            return  # a second signal must not cut short the cleanup the first one started
+        self.received = signum
+        raise Interrupted(signum)
+
+    def __enter__(self) -> Self:
+        if threading.current_thread() is threading.main_thread():  # only the main thread may set handlers
+            self._before = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._before.items():
+            signal.signal(s, handler)
+
+
 def _guarded(ctx: click.Context, call):
-    try:
-        return call()
-    except (InputError, OSError) as err:
-        if ctx.meta.get(_META_KEY) or os.environ.get(DEBUG_ENV, "") not in ("", "0"):
-            raise
-        click.echo(f"error: {error_line(err)}", err=True)
-        sys.exit(1)
+    with _Signals() as signals:
+        try:
+            return call()
+        except BaseException as err:
+            # After a signal, whatever ends the command (also the error of a worker that the same signal stopped)
+            # is the interruption.
+            if signals.received is not None or isinstance(err, KeyboardInterrupt):
+                click.echo("interrupted", err=True)
+                sys.exit(128 + (signals.received or signal.SIGINT))
+            if not isinstance(err, (InputError, OSError)) or ctx.meta.get(_META_KEY) \
+                    or os.environ.get(DEBUG_ENV, "") not in ("", "0"):
+                raise
+            click.echo(f"error: {error_line(err)}", err=True)
+            sys.exit(1)
 
 
 class Command(click.Command):

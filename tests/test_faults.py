@@ -20,6 +20,7 @@ from btc_prep.runtime import LOCK_NAME
 from btc_prep.waymo.gtdb import build_waymo_gtdb
 from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 from cli.prep import main as prep_cli
+from processes import alive, pool_workers, require_proc, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -124,19 +125,26 @@ def test_second_writer_refused_then_dead_writer_cleaned_up(sample_gtdb, tmp_path
 
 
 def test_sigkill_during_build_then_rerun_gives_the_same_bytes(kitti_root, tmp_path):
-    """kill -9 while build-gtdb works (two spawned workers, so it runs long enough to be caught), then a
-    rerun: the tables equal an uninterrupted run's byte for byte and nothing of the killed run remains."""
+    """kill -9 while build-gtdb's two spawned workers run: the workers die with it (never to write beside a
+    rerun), and a rerun's tables equal an uninterrupted run's byte for byte with nothing of the killed run
+    left."""
+    require_proc()
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     build_gtdb(kitti_root, "train", whole)
     cmd = [sys.executable, "-m", "cli.prep", "build-gtdb", "--data-root", str(kitti_root), "--split", "train",
            "--out", str(killed), "--workers", "2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 60
-    while not (killed / LOCK_NAME).exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    assert not (killed / "frames_train.parquet").exists() or proc.returncode == 0
+    try:
+        workers = wait_for(lambda: pool_workers(proc.pid), "the pool's workers started", proc)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        wait_for(lambda: not any(alive(w) for w in workers), "the workers died with their parent", timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (killed / "frames_train.parquet").exists()
     result = CliRunner().invoke(prep_cli, cmd[3:])
     assert result.exit_code == 0, result.output
     for name in ("frames_train.parquet", "objects_train.parquet"):
