@@ -1,26 +1,30 @@
 """Counts the host-device synchronisations a run would force on a GPU, from a run on CPU tensors.
 
 A GPU runs queued kernels while Python goes on queueing; an op whose result the host needs (a value, or the
-size of a data-dependent output) or that copies between host and device memory without non_blocking waits
-until the queue has drained, and the GPU idles until Python queues the next kernel. `SyncCounter` counts such
-ops by name (and by the btc_model line that called them) while it is entered.
+size of a data-dependent output), or a copy between host and device memory, waits until the queue has
+drained, and the GPU idles until Python queues the next kernel. `SyncCounter` counts such ops by name (and by
+the btc_model line that called them) while it is entered.
 
 The rule that makes a CPU run count what CUDA would: every tensor stands for a device tensor, except host
 tensors, which are the results of
   - a torch factory (torch.tensor, as_tensor, zeros, arange, ...) called without a device, torch.from_numpy,
     and the scalars Python indexing wraps (aten.lift_fresh);
-  - .cpu(), .to("cpu") (the string: a torch.device argument is taken to be the run's device, as model code
-    passes x.device) and .tolist() / .numpy() of a device tensor, which also count as copies to the host;
+  - .cpu() and .to("cpu") (the string: a torch.device argument is taken to be the run's device, as model
+    code passes x.device);
   - an op whose tensor inputs are all host tensors.
-A copy to the host returns a clone on CPU, so the device tensor it came from stays a device tensor. Counted:
-  - value reads of a device tensor: aten._local_scalar_dense (.item(), bool(), int(), float()), aten.equal,
-    aten.allclose, masked_fill with a 0-dim device value (CUDA reads it back);
+A copy to the host returns a clone on CPU, so the device tensor it came from stays a device tensor. Counted,
+for device tensors:
+  - value reads: aten._local_scalar_dense (.item(), bool(), int(), float()), aten.equal, aten.allclose,
+    masked_fill with a 0-dim device value (CUDA reads it back), .tolist(), .numpy() (which CUDA refuses
+    without a .cpu() first);
   - data-dependent output sizes: nonzero, every unique variant, masked_select, index with a bool mask,
     index_put with a bool mask (except a 1-element host value: CUDA takes the masked_fill path then, which is
     what `x[mask] = 0.5` becomes), repeat_interleave without output_size, bincount;
-  - copies: device -> host as above, host -> device by .to(device) / .cuda() of a host tensor, torch.tensor
-    and as_tensor of Python or numpy data with a device, Tensor.new_tensor of a device tensor, and copy_
-    between a host and a device tensor; a copy with non_blocking=True does not wait and is not counted.
+  - copies: .cpu() / .to("cpu"), .to(device) / .cuda() of a host tensor, torch.tensor and as_tensor of
+    Python or numpy data given a device, Tensor.new_tensor, a host index tensor (a Python list, say) indexing
+    a device tensor (CUDA copies it over first), and copy_ between a host and a device tensor. Only a
+    non_blocking copy from or to pinned memory, which a CPU run has none of, goes uncounted: from pageable
+    memory the driver may wait.
 Ops that run in helper threads escape the (thread-local) modes, and the CPU engine has numba paths with no
 CUDA counterpart: `gpu_paths()` switches both off, so the counted run takes the ops a CUDA run takes.
 """
@@ -176,7 +180,7 @@ class SyncCounter(TorchDispatchMode):
             return "masked_fill (device value)" if not self.is_host(args[2]) else None
         if func is aten.copy_.default:
             dst, src = args[0], args[1]
-            if self.is_host(dst) != self.is_host(src) and not kwargs.get("non_blocking", False):
+            if self.is_host(dst) != self.is_host(src) and not _pinned_async(kwargs, dst, src):
                 return "copy to host" if self.is_host(dst) else "copy to device"
         return None
 
@@ -191,6 +195,10 @@ def _package_file(filename: str) -> str | None:
     if not path.is_relative_to(_PACKAGE) or path == Path(__file__).resolve():
         return None
     return str(path.relative_to(_PACKAGE.parent))
+
+
+def _pinned_async(kwargs: dict, *tensors: torch.Tensor) -> bool:
+    return bool(kwargs.get("non_blocking", False)) and any(t.is_pinned() for t in tensors)
 
 
 def _is_mask(index) -> bool:
@@ -244,7 +252,7 @@ class _HostCalls(TorchFunctionMode):
             return out
         if out is self_tensor:  # on CPU a move is no copy; a clone keeps the two tensors apart
             out = out.clone()
-        if not kwargs.get("non_blocking", False):
+        if not _pinned_async(kwargs, self_tensor, out):
             c.count("copy to host" if target == "host" else "copy to device")
         return c.mark_host(out) if target == "host" else c.mark_device(out)
 
@@ -252,9 +260,10 @@ class _HostCalls(TorchFunctionMode):
 @contextlib.contextmanager
 def gpu_paths():
     """The CPU engine on the ops a CUDA run takes: the torch rulebook builders and pair loops instead of the
-    numba ones, torch BatchNorm, the torch ROI pooling and ball query, and one intra-op thread (the engine's
-    two-way CPU splits would run half the ops in a helper thread, out of the counter's sight)."""
-    from . import point_pool, roi_pool
+    numba ones, torch BatchNorm, the torch ROI pooling and ball query, NMS's IoUs of all pairs at once, and one
+    intra-op thread (the engine's two-way CPU splits would run half the ops in a helper thread, out of the
+    counter's sight)."""
+    from . import boxes, point_pool, roi_pool
     from .sparse import conv, cpu_kernels, norm, rulebook
 
     subm, strided = rulebook._build_subm, rulebook._build_strided
@@ -268,7 +277,8 @@ def gpu_paths():
                 (cpu_kernels, "_NUMBA_DTYPES", ()),
                 (norm, "_DTYPES", ()),
                 (roi_pool, "uses_numba_kernels", lambda tensor: False),
-                (point_pool, "uses_numba_kernels", lambda tensor: False)):
+                (point_pool, "uses_numba_kernels", lambda tensor: False),
+                (boxes, "_iou_on_demand", lambda device: False)):
             stack.enter_context(mock.patch.object(target, name, value))
         torch.set_num_threads(1)
         stack.callback(torch.set_num_threads, threads)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import inspect
 
 import numpy as np
-import pytest
 import torch
 
 from btc_model.boxes import Boxes
@@ -115,13 +114,12 @@ def test_loss_values_read_every_term_in_one_copy():
     assert dict(c.counts) == {"tolist": 1}
 
 
-@pytest.mark.parametrize("non_blocking", [False, True])
-def test_non_blocking_copies_do_not_wait(non_blocking):
-    host = torch.ones(3)
+def test_non_blocking_copies_from_pageable_memory_count():
+    """Only pinned memory lets a copy skip the wait, and a CPU run has none."""
     with SyncCounter() as c:
-        host = c.mark_host(host.clone())
-        host.to(torch.device("cpu"), non_blocking=non_blocking)
-    assert c.total == (0 if non_blocking else 1)
+        host = c.mark_host(torch.ones(3))
+        host.to(torch.device("cpu"), non_blocking=True)
+    assert dict(c.counts) == {"copy to device": 1}
 
 
 def test_a_gpu_rulebook_reads_the_host_once():
