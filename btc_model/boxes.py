@@ -58,11 +58,11 @@ def unrotate_xy(x: Tensor, y: Tensor, angle: Tensor) -> tuple[Tensor, Tensor]:
 
 def bev_corners(boxes: Tensor) -> Tensor:
     """(N, 7) -> (N, 4, 2) BEV corners, counter-clockwise from front-left (+l/2, +w/2)."""
-    x, y, l, w, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6]
-    sx = torch.tensor([0.5, -0.5, -0.5, 0.5], dtype=boxes.dtype, device=boxes.device)
-    sy = torch.tensor([0.5, 0.5, -0.5, -0.5], dtype=boxes.dtype, device=boxes.device)
-    u = l[:, None] * sx
-    v = w[:, None] * sy
+    x, y, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 6]
+    # Built from the half sizes, not from a tensor of +-0.5: that would be a host -> device copy per call.
+    hl, hw = boxes[:, 3] * 0.5, boxes[:, 4] * 0.5
+    u = torch.stack([hl, -hl, -hl, hl], dim=1)
+    v = torch.stack([hw, hw, -hw, -hw], dim=1)
     c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
     return torch.stack([x[:, None] + c * u - s * v, y[:, None] + s * u + c * v], dim=-1)
 
@@ -104,21 +104,24 @@ def overlapping_pairs(boxes_a: Tensor, boxes_b: Tensor, upper_only: bool = False
     xa, ya = boxes_a[:, 0].contiguous(), boxes_a[:, 1].contiguous()
     exa, eya = ea_x + margin / 2, ea_y + margin / 2
     yb, exb, eyb = boxes_b[order, 1], eb_x[order] + margin / 2, eb_y[order] + margin / 2
-    ends_cpu = ends.cpu()
+    # The run ends on the host in one copy: chunk bounds and the sizes of the expansions below follow from them
+    # without a round trip each.
+    ends_host = ends.cpu().numpy()
     out_i, out_j = [], []
     r0 = 0
     while r0 < n:
-        before = int(ends_cpu[r0 - 1]) if r0 > 0 else 0
-        r1 = int(torch.searchsorted(ends_cpu, torch.tensor(before + _MASK_ELEMENTS), right=True))
-        r1 = min(n, max(r1, r0 + 1))
+        before = int(ends_host[r0 - 1]) if r0 > 0 else 0
+        r1 = min(n, max(int(np.searchsorted(ends_host, before + _MASK_ELEMENTS, side="right")), r0 + 1))
         rows = torch.arange(r0, r1, device=dev)
         seg = lens[r0:r1]
-        total = int(ends_cpu[r1 - 1]) - before
+        total = int(ends_host[r1 - 1]) - before
         if total > 0:
-            i = torch.repeat_interleave(rows, seg)
+            i = torch.repeat_interleave(rows, seg, output_size=total)
             first = ends[r0:r1] - seg - before  # where each row's run starts in the flat list
-            q = torch.repeat_interleave(lo[r0:r1] - first, seg) + torch.arange(total, device=dev)  # sorted pos.
+            q = (torch.repeat_interleave(lo[r0:r1] - first, seg, output_size=total)
+                 + torch.arange(total, device=dev))  # positions in x order
             keep = ((xa[i] - xb[q]).abs() < exa[i] + exb[q]) & ((ya[i] - yb[q]).abs() < eya[i] + eyb[q])
+            keep = torch.nonzero(keep).squeeze(1)  # one nonzero for both gathers (a bool mask is one each)
             i, j = i[keep], order[q[keep]]
             if upper_only:
                 i, j = torch.minimum(i, j), torch.maximum(i, j)
@@ -285,6 +288,13 @@ def nearest_bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     return _iou_from(iw * ih, area_a[:, None], area_b[None, :])
 
 
+def _iou_on_demand(device: torch.device) -> bool:
+    """Whether NMS computes exact IoUs block by block, only for boxes still alive (on CPU: most rows of a dense
+    proposal cluster are suppressed before their turn and cost nothing), instead of every candidate pair's at
+    once (on a GPU, whose arithmetic is cheaper than a round trip to the host per block)."""
+    return device.type == "cpu"
+
+
 def rotated_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, pre_max: int | None = None,
                 post_max: int | None = None) -> Tensor:
     """Greedy NMS on exact rotated BEV IoU. Returns int64 indices into `boxes`, by decreasing score.
@@ -302,32 +312,39 @@ def rotated_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, pre_max: in
         return order
     cand = boxes[order]
     i, j = overlapping_pairs(cand, cand, upper_only=True)
-    # CSR of the candidate pairs (rows in score order) on the CPU, where the sequential greedy pass runs.
+    # CSR of the candidate pairs (rows in score order) on the host, where the sequential greedy pass runs.
     perm = torch.argsort(i, stable=True)
-    i_np, j_np = i[perm].cpu().numpy(), j[perm].cpu().numpy()
-    starts = np.searchsorted(i_np, np.arange(k + 1))
+    i, j = i[perm], j[perm]
     area = cand[:, 3] * cand[:, 4]
+    on_demand = _iou_on_demand(cand.device)
+    if on_demand:
+        i_np, j_np = i.numpy(), j.numpy()
+    else:
+        over = _iou_from(paired_bev_intersection(cand[i], cand[j]), area[i], area[j]) > iou_threshold
+        i_np, j_np, over_np = torch.stack([i, j, over.long()]).cpu().numpy()  # one copy to the host
+        over_np = over_np.astype(bool)
+    starts = np.searchsorted(i_np, np.arange(k + 1))
     limit = k if post_max is None else post_max
     alive = np.ones(k, dtype=bool)
     kept: list[int] = []
-    pos, block_size = 0, 32
-    # Exact IoUs are computed lazily, for blocks of still-alive boxes against still-alive later boxes, so
-    # rows of boxes suppressed before their turn (most of them, in dense proposal clusters) cost nothing.
+    pos, block_size = 0, 32 if on_demand else k
+    # Blocks of still-alive boxes against still-alive later boxes, so that on demand the rows of boxes
+    # suppressed before their turn (most of them, in dense proposal clusters) cost nothing.
     while pos < k and len(kept) < limit:
         block = np.flatnonzero(alive[pos:])[:block_size] + pos
         if block.size == 0:
             break
         pos = int(block[-1]) + 1
-        block_size = min(block_size * 2, 4096)
+        block_size = min(block_size * 2, 4096) if on_demand else k
         lens = starts[block + 1] - starts[block]
         offs = np.repeat(starts[block] - np.cumsum(lens) + lens, lens) + np.arange(int(lens.sum()))
-        rows, cols = np.repeat(block, lens), j_np[offs]
-        live = alive[cols]
-        rows, cols = rows[live], cols[live]
-        ti = torch.from_numpy(rows).to(cand.device)
-        tj = torch.from_numpy(cols).to(cand.device)
-        iou = _iou_from(paired_bev_intersection(cand[ti], cand[tj]), area[ti], area[tj])
-        hit = (iou > iou_threshold).cpu().numpy()
+        offs = offs[alive[j_np[offs]]]
+        rows, cols = i_np[offs], j_np[offs]
+        if on_demand:
+            ti, tj = torch.from_numpy(rows), torch.from_numpy(cols)
+            hit = (_iou_from(paired_bev_intersection(cand[ti], cand[tj]), area[ti], area[tj]) > iou_threshold).numpy()
+        else:
+            hit = over_np[offs]
         rows, cols = rows[hit], cols[hit]
         row_starts = np.searchsorted(rows, block)
         row_ends = np.searchsorted(rows, block, side="right")
@@ -344,7 +361,11 @@ def rotated_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, pre_max: in
 def classwise_nms(boxes: Tensor, scores: Tensor, labels: Tensor, iou_threshold: float,
                   pre_max: int | None = None, post_max: int | None = None) -> Tensor:
     """rotated_nms within each label separately (pre/post counts per class); indices by decreasing score."""
-    kept = [torch.nonzero(labels == c, as_tuple=True)[0] for c in torch.unique(labels).tolist()]
+    # A stable sort by label lists each class's boxes in index order; the classes' bounds come from one copy
+    # of the labels to the host, not from a unique and a nonzero per class.
+    by_label = torch.sort(labels, stable=True).indices
+    bounds = np.flatnonzero(np.diff(np.sort(labels.cpu().numpy()), prepend=np.nan, append=np.nan))
+    kept = [by_label[lo:hi] for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist())]
     kept = [idx[rotated_nms(boxes[idx], scores[idx], iou_threshold, pre_max, post_max)] for idx in kept]
     if not kept:
         return torch.zeros(0, dtype=torch.long, device=boxes.device)

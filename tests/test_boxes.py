@@ -8,6 +8,7 @@ import random
 import pytest
 import torch
 
+import btc_model.boxes as boxes_module
 from btc_model.boxes import (Boxes, bev_intersection, bev_iou, classwise_nms, iou3d, nearest_bev_iou,
                              overlapping_pairs, paired_bev_iou, paired_iou3d, rotated_nms)
 
@@ -202,6 +203,14 @@ def test_nearest_bev_iou_hand_values():
     assert got.tolist()[0] == pytest.approx([1.0, 4 / 12, 6 / 10], abs=1e-6)
 
 
+@pytest.fixture(params=["on demand", "all pairs"])
+def nms_iou(request, monkeypatch):
+    """NMS both ways: exact IoUs block by block for the boxes still alive (the CPU's), or every candidate pair's
+    at once (a GPU's)."""
+    monkeypatch.setattr(boxes_module, "_iou_on_demand", lambda device: request.param == "on demand")
+
+
+@pytest.mark.usefixtures("nms_iou")
 @pytest.mark.parametrize("thr,pre_max,post_max", [(0.1, None, None), (0.5, None, None), (0.3, 40, None),
                                                    (0.2, None, 7), (0.7, 50, 20)])
 def test_nms_matches_reference(thr, pre_max, post_max):
@@ -216,6 +225,7 @@ def test_nms_matches_reference(thr, pre_max, post_max):
     assert bool((kept_scores[:-1] >= kept_scores[1:]).all())
 
 
+@pytest.mark.usefixtures("nms_iou")
 def test_nms_float32_and_duplicates():
     boxes = random_boxes(30, seed=9)
     boxes = boxes + [list(b) for b in boxes[:10]]  # exact duplicates: IoU 1, always suppressed
@@ -225,6 +235,7 @@ def test_nms_float32_and_duplicates():
     assert rotated_nms(torch.zeros(0, 7), torch.zeros(0), 0.5).numel() == 0
 
 
+@pytest.mark.usefixtures("nms_iou")
 def test_classwise_nms_matches_per_class_reference():
     boxes = random_boxes(60, seed=10, spread=5.0)
     rng = random.Random(11)
