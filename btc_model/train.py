@@ -546,7 +546,6 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
     net = torch.nn.parallel.DistributedDataParallel(model, **_ddp_options(device)) if world > 1 else model
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
-    groups = [g["name"] for g in optimizer.param_groups]
     last: dict[str, float] = {}
     skip = state.step - state.epoch * steps_per_epoch  # steps already done inside the current epoch
     for epoch in range(state.epoch, config.optim.epochs):
@@ -566,8 +565,9 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(losses["total"]).backward()
                 scaler.unscale_(optimizer)  # clip the true gradients, not the loss-scaled ones
-                norms = [torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip)
-                         for group in optimizer.param_groups]
+                # .to: clip_grad_norm_ returns a CPU zero for a group without gradients
+                norms = {group["name"]: torch.nn.utils.clip_grad_norm_(group["params"], config.optim.grad_clip).to(
+                    device) for group in optimizer.param_groups}
                 try:
                     scaler.step(optimizer)
                 except RuntimeError as err:
@@ -579,11 +579,11 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
                 scaler.update()
                 scheduler.step()
                 state.step += 1
-                # One copy to the host for the log's loss terms and the finiteness check's norms together (.to:
-                # clip_grad_norm_ returns a CPU zero for a group without gradients).
-                values = torch.stack([t.detach().float().to(device) for t in (*losses.values(), *norms)]).tolist()
-                last = dict(zip(losses, values))
-                _check_finite(state.step, last, dict(zip(groups, values[len(losses):])), scaler.is_enabled(), latest)
+                # One copy to the host for the log's loss terms and the finiteness check's norms together.
+                read = model.loss_values({**losses, **{f"gradient norm {g}": n for g, n in norms.items()}})
+                last = {k: read[k] for k in losses}
+                _check_finite(state.step, last, {g: read[f"gradient norm {g}"] for g in norms}, scaler.is_enabled(),
+                              latest)
                 if rank == 0:
                     _append_log(log_path, {"epoch": epoch, "step": state.step,
                                            "seconds": round(time.perf_counter() - t0, 4),

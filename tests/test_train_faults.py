@@ -469,21 +469,28 @@ def test_an_overflowing_update_is_one_line_and_leaves_nothing(scenes, tmp_path):
     assert not run.exists()  # a new run that wrote no checkpoint leaves no log to block its rerun
 
 
-def test_non_finite_weights_are_never_saved(scenes, tmp_path, monkeypatch):
-    """Weights that overflow in a step whose loss and gradients were finite are caught before the save."""
+@pytest.mark.parametrize("poison", ["gradient", "weight"])
+def test_a_non_finite_gradient_or_weight_is_never_saved(scenes, tmp_path, monkeypatch, poison):
+    """A gradient that overflows with a finite loss, or weights that overflow in a step whose loss and
+    gradients were finite, stop the run before the save."""
     real = train_module.build_optimizer
-    poisoned: list[str] = []
+    first: list[str] = []
 
     def poisoning(model, config, steps):
         optimizer, scheduler = real(model, config, steps)
-        name, first = next(iter(model.named_parameters()))
-        poisoned.append(name)
-        optimizer.register_step_post_hook(lambda *_: first.data.fill_(float("inf")))
+        name, param = next(iter(model.named_parameters()))
+        first.append(name)
+        if poison == "gradient":
+            param.register_hook(lambda grad: torch.full_like(grad, float("inf")))
+        else:
+            optimizer.register_step_post_hook(lambda *_: param.data.fill_(float("inf")))
         return optimizer, scheduler
 
     monkeypatch.setattr(train_module, "build_optimizer", poisoning)
     run = tmp_path / "run"
     res = CliRunner().invoke(train_cli, _train_args(TINY, scenes, run, "--workers", "0"))
-    assert _assert_input_error(res, "step 1") == (
-        f"error: step 1: weight {poisoned[0]} is not finite after the update; no checkpoint was written")
+    group = "occupancy" if first[0].startswith("occupancy_net.") else "detector"
+    what = (f"gradient norm of the {group} parameters is not finite (inf)" if poison == "gradient" else
+            f"weight {first[0]} is not finite after the update")
+    assert _assert_input_error(res, "step 1") == f"error: step 1: {what}; no checkpoint was written"
     assert not run.exists()
