@@ -11,13 +11,14 @@ from btc_prep.spherical import SphericalGrid
 from .boxes import rotate_xy
 from .data.voxelize import VoxelGrid
 from .sparse import SparseMaxPool3d, SparseTensor, flat_keys
+from .sync_count import device_constant
 
 
 def voxel_centres(indices: torch.Tensor, voxel_grid: VoxelGrid, dtype: torch.dtype) -> torch.Tensor:
     """(x, y, z) metres of the centres of Cartesian sites (N, 4) = (b, z, y, x) on `voxel_grid`."""
-    lo = torch.tensor(voxel_grid.point_range[:3], dtype=dtype, device=indices.device)
-    vs = torch.tensor(voxel_grid.voxel_size, dtype=dtype, device=indices.device)
-    return lo + (indices[:, [3, 2, 1]].to(dtype) + 0.5) * vs
+    lo = device_constant(voxel_grid.point_range[:3], dtype, indices.device)
+    vs = device_constant(voxel_grid.voxel_size, dtype, indices.device)
+    return lo + (indices[:, 1:].flip(1).to(dtype) + 0.5) * vs  # (x, y, z); a list index would be a host copy
 
 
 def spherical_centres(indices: torch.Tensor, grid: SphericalGrid) -> torch.Tensor:
@@ -43,18 +44,24 @@ def spherical_to_cartesian_max(prob: torch.Tensor, indices: torch.Tensor, grid: 
     centres = spherical_centres(indices, grid)
     x, y = rotate_xy(centres[:, 0], centres[:, 1], rotation.to(torch.float64)[indices[:, 0].long()])
     xyz = torch.stack([x, y, centres[:, 2]], dim=1)
-    lo = torch.tensor(voxel_grid.point_range[:3], dtype=torch.float64, device=device)
-    vs = torch.tensor(voxel_grid.voxel_size, dtype=torch.float64, device=device)
+    lo = device_constant(voxel_grid.point_range[:3], torch.float64, device)
+    vs = device_constant(voxel_grid.voxel_size, torch.float64, device)
     nx, ny, nz = voxel_grid.shape_xyz
     cell = torch.floor((xyz - lo) / vs).long()
     ok = (cell >= 0).all(dim=1) & (cell[:, 0] < nx) & (cell[:, 1] < ny) & (cell[:, 2] < nz)
-    cell, p, b = cell[ok], prob[ok], indices[ok, 0].long()
-    sites = torch.stack([b, cell[:, 2], cell[:, 1], cell[:, 0]], dim=1)
-    keys = flat_keys(sites, voxel_grid.spatial_shape)
+    sites = torch.stack([indices[:, 0].long(), cell[:, 2], cell[:, 1], cell[:, 0]], dim=1)
+    # Centres outside the grid share a key beyond every voxel's, and one more element always has it: the
+    # last unique key is theirs and is dropped, so the one unique is the only data-dependent size.
+    outside = torch.iinfo(torch.int64).max
+    keys = torch.cat([torch.where(ok, flat_keys(sites, voxel_grid.spatial_shape), outside),
+                      torch.full((1,), outside, device=device)])
     unique_keys, inverse = torch.unique(keys, return_inverse=True)
-    out = p.new_full((len(unique_keys),), -math.inf).scatter_reduce(0, inverse, p, reduce="amax", include_self=True)
-    first = torch.full((len(unique_keys),), len(keys), dtype=torch.long, device=device)
-    first = first.scatter_reduce(0, inverse, torch.arange(len(keys), device=device), reduce="amin")
+    inverse = inverse[:-1]
+    num = len(unique_keys)
+    out = prob.new_full((num,), -math.inf).scatter_reduce(0, inverse, prob, reduce="amax", include_self=True)
+    first = torch.full((num,), len(keys), dtype=torch.long, device=device)
+    first = first.scatter_reduce(0, inverse, torch.arange(len(inverse), device=device), reduce="amin")[:-1]
+    out = out[:-1]
     features = torch.stack([out, torch.ones_like(out)], dim=1)
     return SparseTensor(features, sites[first].to(torch.int32), voxel_grid.spatial_shape, batch_size)
 
@@ -70,8 +77,7 @@ def gather_at(sites: torch.Tensor, source: SparseTensor) -> torch.Tensor:
     query = flat_keys(sites, source.spatial_shape)
     pos = torch.searchsorted(sorted_keys, query).clamp(max=len(sorted_keys) - 1)
     hit = sorted_keys[pos] == query
-    out[hit] = source.features[order[pos[hit]]]
-    return out
+    return torch.where(hit[:, None], source.features[order[pos]], out)  # a bool-mask write would be a nonzero
 
 
 def merge_into_input(voxels: SparseTensor, occupancy: SparseTensor, voxel_grid: VoxelGrid) -> SparseTensor:

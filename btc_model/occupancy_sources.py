@@ -36,17 +36,25 @@ class OccupancyOutput:
     cartesian: SparseTensor | None
 
 
-def _top_sites(prob: torch.Tensor, batch_index: torch.Tensor, min_probability: float, max_per_sample: int,
-               batch_size: int) -> torch.Tensor:
-    """Indices of the sites fused into Psi: P >= min_probability, at most max_per_sample per sample."""
-    keep = torch.nonzero(prob >= min_probability).squeeze(1)
-    chosen = []
-    for b in range(batch_size):
-        mine = keep[batch_index[keep] == b]
-        if mine.numel() > max_per_sample:
-            mine = mine[torch.topk(prob[mine], max_per_sample, sorted=False).indices]
-        chosen.append(torch.sort(mine).values)
-    return torch.cat(chosen) if chosen else keep
+def _top_sites(prob: torch.Tensor, batch_index: torch.Tensor, min_probability: float,
+               max_per_sample: int) -> torch.Tensor:
+    """Indices of the sites fused into Psi: P >= min_probability, at most max_per_sample per sample (the most
+    probable; of equal probabilities the lower index), by sample and ascending within each.
+
+    All samples at once, with one data-dependent size (the chosen count): a rank within the sample, in order
+    of probability, instead of a selection and a top-k per sample."""
+    n = prob.shape[0]
+    rows = torch.arange(n, device=prob.device)
+    # below the threshold sorts after every kept site (probabilities and the threshold are >= 0)
+    key = torch.where(prob >= min_probability, prob, -1.0)
+    by_key = torch.sort(key, descending=True, stable=True).indices
+    order = by_key[torch.sort(batch_index[by_key], stable=True).indices]
+    in_order = batch_index[order].contiguous()
+    rank = rows - torch.searchsorted(in_order, in_order)  # place within the sample, most probable first
+    chosen = torch.zeros_like(key, dtype=torch.bool)
+    chosen[order] = (key[order] >= 0) & (rank < max_per_sample)
+    picked = torch.nonzero(chosen).squeeze(1)
+    return picked[torch.sort(batch_index[picked], stable=True).indices]
 
 
 class OccupancySource:
@@ -71,13 +79,13 @@ class OccupancySource:
     def loss(self, logits: SparseTensor | None, batch: Batch) -> torch.Tensor | None:
         return None
 
-    def fused(self, prob: torch.Tensor, sites: torch.Tensor, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def fused(self, prob: torch.Tensor, sites: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The sites (N, 4), and their values, that are fused: P >= fusion_min_probability, at most
         max_fused_voxels per sample (the most probable), as 1(P >= hard_threshold) under hard integration."""
         occ = self.config
         if occ.detach:
             prob = prob.detach()
-        chosen = _top_sites(prob, sites[:, 0], occ.fusion_min_probability, occ.max_fused_voxels, batch_size)
+        chosen = _top_sites(prob, sites[:, 0], occ.fusion_min_probability, occ.max_fused_voxels)
         prob, sites = prob[chosen], sites[chosen]
         if occ.integration == "hard":
             prob = (prob >= occ.hard_threshold).to(prob.dtype)
@@ -85,7 +93,7 @@ class OccupancySource:
 
     def _spherical_to_cartesian(self, prob: torch.Tensor, sites: torch.Tensor, batch: Batch) -> SparseTensor:
         """Eq. 9 on the fused spherical sites (b, i_theta, i_phi, i_r)."""
-        prob, sites = self.fused(prob, sites, batch.batch_size)
+        prob, sites = self.fused(prob, sites)
         return spherical_to_cartesian_max(prob, sites, self.spherical_grid, batch.rotation, self.voxel_grid,
                                           batch.batch_size)
 
@@ -144,7 +152,7 @@ class CartesianOmega(_Omega):
             region = CartesianRegionSites(batch.regions, self.voxel_grid, self.spherical_grid, batch.rotation)
             logits = keep_sites(self.network(voxels, region), region.fine)
         with timer("fusion"):
-            prob, sites = self.fused(torch.sigmoid(logits.features[:, 0]), logits.indices, batch.batch_size)
+            prob, sites = self.fused(torch.sigmoid(logits.features[:, 0]), logits.indices)
             cartesian = SparseTensor(torch.stack([prob, torch.ones_like(prob)], dim=1), sites,
                                      self.voxel_grid.spatial_shape, batch.batch_size)
         return OccupancyOutput(logits, cartesian)

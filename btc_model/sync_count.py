@@ -257,6 +257,12 @@ class _HostCalls(TorchFunctionMode):
         return c.mark_host(out) if target == "host" else c.mark_device(out)
 
 
+def device_constant(values, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """torch.tensor(values, dtype=dtype, device=device) for a few numbers, each written by a fill on the device
+    instead of copied from the host (a copy waits for the device queue)."""
+    return torch.stack([torch.full((), v, dtype=dtype, device=device) for v in values])
+
+
 @contextlib.contextmanager
 def gpu_paths():
     """The CPU engine on the ops a CUDA run takes: the torch rulebook builders and pair loops instead of the

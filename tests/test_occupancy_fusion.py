@@ -183,3 +183,19 @@ def test_spherical_index_of_cartesian_sites_matches_numpy():
     np.testing.assert_array_equal(valid.numpy(), ok)
     np.testing.assert_array_equal(sph[valid][:, 1:].numpy(), ref[ok])
     assert ok.sum() > 50 and (~ok).sum() > 50
+
+
+@pytest.mark.parametrize("cap", [1, 4, 9, 1000])
+def test_top_sites_match_a_per_sample_reference(cap):
+    """P >= the threshold, at most `cap` per sample, most probable first (ties to the lower index), by sample and
+    ascending within; coarse probabilities make ties at the cut, samples come interleaved."""
+    from btc_model.occupancy_sources import _top_sites
+
+    g = torch.Generator().manual_seed(3)
+    prob = torch.randint(0, 6, (60,), generator=g).double() / 5
+    batch = torch.randint(0, 3, (60,), generator=g).int()
+    want = []
+    for b in range(3):
+        mine = [i for i in range(60) if batch[i] == b and prob[i] >= 0.4]
+        want += sorted(sorted(mine, key=lambda i: (-float(prob[i]), i))[:cap])
+    assert _top_sites(prob, batch, 0.4, cap).tolist() == want
