@@ -214,7 +214,8 @@ def sparse_engine(ctx: Context) -> None:
         out_diff = _rel(out.features[sorted_rows(out.indices)].detach().cpu(),
                         out_r.features[sorted_rows(out_r.indices)].detach())
         grad_err = max(_rel(a.cpu(), r) for a, r in zip(_grads(net, f), _grads(ref, f_r)))
-        # float32 against float64 through 15 BatchNorm layers: on the CPU both stay near 1e-5 (docs/gpu.md).
+        # float32 against float64 through 11 BatchNorm layers: on the CPU float32 comes within 1e-6 (docs/gpu.md);
+        # the limit leaves room for other summation orders, not for a wrong rulebook.
         ok = out_diff < 1e-3 and grad_err < 1e-3
         ctx.row(f"sparse backbone {ctx.device} vs CPU float64", "pass" if ok else "FAIL",
                 f"max rel. diff: output {out_diff:.1e}, gradients {grad_err:.1e} (limit 1e-3)")
@@ -320,14 +321,18 @@ def learning_check(ctx: Context) -> None:
     run_dir, workers = ctx.work / "run", cpu_workers()
     t0 = time.perf_counter()
     run = train(config, sources, run_dir, device=ctx.device, workers=workers, progress=False, max_steps=1)
-    # Steps 2-5 give the pace (step 1 pays the warm-up); then as many steps as the time left allows, keeping
-    # room for the evaluation (about a step per frame, counted twice) and the processes' start.
+    # Steps 2-5 give the pace (step 1 pays the warm-up): their logged compute time, and the rest of the call's
+    # wall time as the cost of starting a train() call (data, model, loader workers, checkpoint). Then as many
+    # steps as the time left allows, keeping room for one more start, the evaluation (a frame costs less than
+    # a step; counted as one) and 15 s to spare.
     probe = min(planned, 5)
     t1 = time.perf_counter()
     run = train(config, sources, run_dir, resume=True, device=ctx.device, workers=workers, progress=False,
                 max_steps=probe)
-    per_step = (time.perf_counter() - t1) / (probe - 1)
-    reserve = 20.0 + 2 * per_step * ctx.sizes.frames
+    logged = [json.loads(line)["seconds"] for line in run.log.read_text().splitlines()][1:probe]
+    per_step = 1.5 * sorted(logged)[len(logged) // 2]  # 1.5: the log leaves out the waits for the loader
+    start_cost = max(0.0, time.perf_counter() - t1 - sum(logged))
+    reserve = 15.0 + 2 * start_cost + per_step * ctx.sizes.frames
     steps = min(planned, probe + int(max(0.0, ctx.seconds_left() - reserve) / per_step))
     if steps > probe:
         run = train(config, sources, run_dir, resume=True, device=ctx.device, workers=workers, progress=False,
