@@ -20,12 +20,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from btc_model.boxes import Boxes, bev_iou, nearest_bev_iou, rotated_nms
 from btc_model.config import AnchorClassConfig, BtcDetConfig, NmsConfig, RpnConfig, anchor_classes
+from btc_model.sync_count import device_constant
 
 
 def wrap_angle(angle: Tensor) -> Tensor:
@@ -151,22 +153,33 @@ def assign_targets(anchors: Anchors, gt_boxes: Sequence[Tensor], gt_labels: Sequ
     boxes_a, ids = anchors.boxes, anchors.class_ids
     n_anchor = boxes_a.shape[0]
     dev = boxes_a.device
+    n_cls = len(thresholds)
+    gt_labels = [lab.to(device=dev).long() for lab in gt_labels]
+    for gt, lab in zip(gt_boxes, gt_labels):
+        if gt.dim() != 2 or gt.shape[1] != 7 or lab.shape != gt.shape[:1]:
+            raise ValueError(f"GT boxes must be (G, 7) with labels (G,), got {tuple(gt.shape)}, {tuple(lab.shape)}")
+    # One copy to the host for the whole batch: the number of anchors of each class (a stable sort by class
+    # lists each class's anchors in index order) and whether some GT label is out of range.
+    by_class = torch.sort(ids, stable=True).indices
+    all_labels = torch.cat([ids.new_zeros(0), *gt_labels])
+    *per_class, bad = torch.cat([(ids[None, :] == torch.arange(n_cls, device=dev)[:, None]).sum(dim=1),
+                                 ((all_labels < 1) | (all_labels > n_cls)).any().reshape(1)]).tolist()
+    if bad:
+        lab = next(lab for lab in gt_labels if bool(((lab < 1) | (lab > n_cls)).any()))
+        raise ValueError(f"GT labels must be 1-based class labels in [1, {n_cls}], got {lab.tolist()}")
+    class_bounds = np.cumsum([0, *per_class]).tolist()
     out_labels, out_codes, out_bins, out_gt = [], [], [], []
     for gt, lab in zip(gt_boxes, gt_labels):
         gt = gt.to(device=dev, dtype=boxes_a.dtype)
-        lab = lab.to(device=dev).long()
-        if gt.dim() != 2 or gt.shape[1] != 7 or lab.shape != gt.shape[:1]:
-            raise ValueError(f"GT boxes must be (G, 7) with labels (G,), got {tuple(gt.shape)}, {tuple(lab.shape)}")
-        if lab.numel() and (lab.min() < 1 or lab.max() > len(thresholds)):
-            raise ValueError(f"GT labels must be 1-based class labels in [1, {len(thresholds)}], got {lab.tolist()}")
         labels = torch.zeros(n_anchor, dtype=torch.long, device=dev)
         matched = torch.full((n_anchor,), -1, dtype=torch.long, device=dev)
         for c, (thr_pos, thr_neg) in enumerate(thresholds):
-            a_idx = torch.nonzero(ids == c, as_tuple=True)[0]
-            g_idx = torch.nonzero(lab == c + 1, as_tuple=True)[0]
-            if a_idx.numel() == 0 or g_idx.numel() == 0:
+            a_idx = by_class[class_bounds[c]:class_bounds[c + 1]]
+            if a_idx.numel() == 0 or gt.shape[0] == 0:
                 continue  # every anchor of this class stays background
-            iou = _match_iou(boxes_a[a_idx], gt[g_idx], iou_mode)  # (A_c, G_c)
+            # Against every GT, the other classes' at IoU -1: never a match, and a class without GT leaves its
+            # anchors background, with no per-class selection of GT (a data-dependent size).
+            iou = torch.where(lab[None, :] == c + 1, _match_iou(boxes_a[a_idx], gt, iou_mode), -1.0)  # (A_c, G)
             best_iou, best_gt = iou.max(dim=1)
             gt_best = iou.max(dim=0).values
             forced = (iou == gt_best[None, :]) & (gt_best[None, :] > 0)
@@ -177,13 +190,12 @@ def assign_targets(anchors: Anchors, gt_boxes: Sequence[Tensor], gt_labels: Sequ
             lab_c = torch.full_like(a_idx, -1)
             lab_c[neg] = 0
             lab_c[pos | is_forced] = c + 1
-            gt_c = torch.where(pos, best_gt, torch.where(is_forced, forced_gt, torch.full_like(best_gt, -1)))
             labels[a_idx] = lab_c
-            matched[a_idx] = torch.where(gt_c >= 0, g_idx[gt_c.clamp(min=0)], gt_c)
-        fg = matched >= 0
+            matched[a_idx] = torch.where(pos, best_gt, torch.where(is_forced, forced_gt, torch.full_like(best_gt, -1)))
+        fg = torch.nonzero(matched >= 0).squeeze(1)
         codes = torch.zeros(n_anchor, 7, dtype=boxes_a.dtype, device=dev)
         bins = torch.zeros(n_anchor, dtype=torch.long, device=dev)
-        if fg.any():
+        if fg.numel():
             target = gt[matched[fg]]
             codes[fg] = encode_boxes(target, boxes_a[fg])
             bins[fg] = direction_bins(target[:, 6], dir_offset, num_dir_bins)
@@ -238,10 +250,11 @@ def rpn_loss(output: RPNOutput, targets: AnchorTargets, settings: RpnConfig) -> 
     norm = pos.sum(dim=1, keepdim=True).clamp(min=1).to(output.cls_logits.dtype)
     cls_w = (labels >= 0).to(norm.dtype) / norm
     reg_w = pos.to(norm.dtype) / norm
-    one_hot = F.one_hot(labels.clamp(min=0), n_cls + 1)[..., 1:].to(output.cls_logits.dtype)
+    # a comparison, not F.one_hot, which on CPU reads the labels' min and max back to check them
+    one_hot = (labels[..., None] == torch.arange(1, n_cls + 1, device=labels.device)).to(output.cls_logits.dtype)
     focal = sigmoid_focal_loss(output.cls_logits, one_hot, settings.focal_alpha, settings.focal_gamma)
     cls_loss = (focal.sum(dim=-1) * cls_w).sum() / b
-    code_w = torch.tensor(settings.code_weights, dtype=output.box_codes.dtype, device=output.box_codes.device)
+    code_w = device_constant(settings.code_weights, output.box_codes.dtype, output.box_codes.device)
     pred, tgt = sin_difference(output.box_codes, targets.box_codes.to(output.box_codes.dtype))
     reg = smooth_l1((pred - tgt) * code_w, settings.smooth_l1_beta).sum(dim=-1)
     loc_loss = (reg * reg_w).sum() / b
