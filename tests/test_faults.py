@@ -16,7 +16,6 @@ import pytest
 from click.testing import CliRunner
 
 from btc_prep.gtdb import Shard, build_gtdb
-from btc_prep.runtime import LOCK_NAME
 from btc_prep.waymo.gtdb import build_waymo_gtdb
 from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 from cli.prep import main as prep_cli

@@ -50,7 +50,10 @@ def test_demo_and_train_by_config_name(installed, tmp_path):
     assert demo.returncode == 0, demo.stderr[-2000:]
     assert "Car AP" in demo.stdout
     data = tmp_path / "demo" / "data"
-    train = _run(["btc-train", "--config", "kitti_car", "--data-root", str(data), "--gtdb", str(tmp_path / "demo" / "gtdb"),
-                  "--out", str(tmp_path / "car"), "--max-steps", "1", "--threads", "2"], env, tmp_path)
+    # A packaged config by its name (the cheapest one: the console script and the name lookup are what is tested;
+    # test_imports_come_from_the_install loads kitti_car by name too).
+    train = _run(["btc-train", "--config", "synth_tiny", "--data-root", str(data), "--gtdb",
+                  str(tmp_path / "demo" / "gtdb"), "--out", str(tmp_path / "run"), "--max-steps", "1", "--threads", "2",
+                  "--workers", "0"], env, tmp_path)
     assert train.returncode == 0, train.stderr[-2000:]
-    assert (tmp_path / "car" / "latest.pt").is_file()
+    assert (tmp_path / "run" / "latest.pt").is_file()
