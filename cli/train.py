@@ -1,9 +1,7 @@
-"""`btc-train`: train BtcDet from a TOML config. Argument parsing and signals only; the loop is btc_model.train."""
+"""`btc-train`: train BtcDet from a TOML config. Argument parsing only; the loop is btc_model.train."""
 
 from __future__ import annotations
 
-import signal
-import sys
 from pathlib import Path
 
 import click
@@ -13,40 +11,6 @@ from btc_model.config import load_config
 from btc_model.data.dataset import DataSources
 from btc_model.train import default_workers, train
 from cli.errors import Command
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGTERM or SIGINT, raised where the training process is, so that every cleanup on the way out runs (the
-    checkpoint's temp file, the output lock). A KeyboardInterrupt: DataLoader workers, which a Ctrl-C at the
-    terminal reaches too, end quietly on one."""
-
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
-
-
-class _Signals:
-    """SIGTERM and SIGINT raise Interrupted while the block runs; the handlers before it come back after it."""
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT)
-
-    def __init__(self):
-        self.received: int | None = None
-        self._before: dict = {}
-
-    def _handle(self, signum: int, frame) -> None:
-        if self.received is not None:
-            return  # a second signal must not cut the cleanup the first one started
-        self.received = signum
-        raise Interrupted(signum)
-
-    def __enter__(self):
-        self._before = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, handler in self._before.items():
-            signal.signal(s, handler)
 
 
 @click.command(cls=Command)
@@ -77,21 +41,11 @@ def main(config_path, data_root, gtdb_dir, shapes_dir, split, out_dir, resume, d
     SIGTERM and SIGINT stop it with the line `interrupted` and exit status 143 and 130; OUT/latest.pt stays the
     last checkpoint written, and --resume continues from it.
     """
-    with _Signals() as signals:
-        try:
-            if threads:
-                torch.set_num_threads(threads)
-            config = load_config(config_path)
-            result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
-                           device=device, workers=default_workers() if workers is None else workers,
-                           max_steps=max_steps)
-        except BaseException:
-            # After a signal, whatever ends the run (also a DataLoader worker that the same signal killed) is
-            # the interruption.
-            if signals.received is None:
-                raise
-            click.echo("interrupted", err=True)
-            sys.exit(128 + signals.received)
+    if threads:
+        torch.set_num_threads(threads)
+    config = load_config(config_path)
+    result = train(config, DataSources(data_root, gtdb_dir, split, shapes_dir), out_dir, resume=resume,
+                   device=device, workers=default_workers() if workers is None else workers, max_steps=max_steps)
     losses = ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.last_losses.items()))
     click.echo(f"trained {result.state.step} steps ({result.state.epoch} epochs); last losses: {losses}")
     click.echo(f"checkpoint {result.checkpoint}, log {result.log}")
