@@ -4,7 +4,8 @@ output directory as it was (or absent) and its inputs untouched.
 
 Each case builds its inputs from the real KITTI sample, or (WAYMO_CASES) from a small synthetic Waymo v2 root
 and the stages' outputs made of it (a private copy where it damages them), and returns the command to run, the
-path (and line) the error must name, and the directories that must not change.
+path (and line) the error must name, a part of the reason it must give, and the directories that must not
+change.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ class Case:
     watch: list[Path] = field(default_factory=list)  # must be byte-identical afterwards (or stay absent)
     code: int = 1
     hold_lock: Path | None = None  # a directory another writer holds
-    says: str | None = None  # a part of the reason the error line must give
+    says: str | None = None  # a part of the reason the error line must give (every case sets it)
 
 
 CASES: dict[str, Callable[[Env, Path], Case]] = {}
@@ -100,7 +101,7 @@ def _gtdb(data: Path, out: Path, split: str = "train") -> list[str]:
     return ["build-gtdb", "--data-root", str(data), "--split", split, "--out", str(out)]
 
 
-def _label_case(env: Env, tmp: Path, line_no: int, make_line: Callable[[str], str]) -> Case:
+def _label_case(env: Env, tmp: Path, line_no: int, make_line: Callable[[str], str], says: str) -> Case:
     """build-gtdb where line `line_no` of frame 000000's label file is replaced by make_line(old line)."""
     data = _copy_data(env, tmp)
     path = data / "training" / "label_2" / "000000.txt"
@@ -108,7 +109,7 @@ def _label_case(env: Env, tmp: Path, line_no: int, make_line: Callable[[str], st
     lines[line_no - 1] = make_line(lines[line_no - 1])
     path.write_text("\n".join(lines) + "\n")
     out = tmp / "out"
-    return Case(prep_cli, _gtdb(data, out), path, line_no, [out, data])
+    return Case(prep_cli, _gtdb(data, out), path, line_no, [out, data], says=says)
 
 
 def _set_field(index: int, value: str) -> Callable[[str], str]:
@@ -122,32 +123,35 @@ def _set_field(index: int, value: str) -> Callable[[str], str]:
 # ---------------------------------------------------------------------------------------- label_2 files
 @case
 def label_zero_dimension(env, tmp):
-    return _label_case(env, tmp, 1, _set_field(9, "0.00"))  # w of a Pedestrian/Car line
+    return _label_case(env, tmp, 1, _set_field(9, "0.00"),  # w of the Pedestrian line
+                       "Pedestrian with non-positive dimensions h 1.89, w 0, l 1.2")
 
 
 @case
 def label_negative_dimension(env, tmp):
-    return _label_case(env, tmp, 1, _set_field(10, "-1.5"))
+    return _label_case(env, tmp, 1, _set_field(10, "-1.5"),
+                       "Pedestrian with non-positive dimensions h 1.89, w 0.48, l -1.5")
 
 
 @case
 def label_too_few_fields(env, tmp):
-    return _label_case(env, tmp, 1, lambda line: " ".join(line.split()[:14]))
+    return _label_case(env, tmp, 1, lambda line: " ".join(line.split()[:14]),
+                       "14 fields, expected 15")
 
 
 @case
 def label_non_numeric(env, tmp):
-    return _label_case(env, tmp, 1, _set_field(3, "abc"))
+    return _label_case(env, tmp, 1, _set_field(3, "abc"), "non-numeric field")
 
 
 @case
 def label_unknown_class(env, tmp):
-    return _label_case(env, tmp, 1, _set_field(0, "Bus"))
+    return _label_case(env, tmp, 1, _set_field(0, "Bus"), "unknown class 'Bus'")
 
 
 @case
 def label_nan(env, tmp):
-    return _label_case(env, tmp, 1, _set_field(11, "nan"))
+    return _label_case(env, tmp, 1, _set_field(11, "nan"), "NaN/inf field")
 
 
 @case
@@ -156,15 +160,16 @@ def label_not_utf8(env, tmp):
     path = data / "training" / "label_2" / "000003.txt"
     path.write_bytes(path.read_bytes() + b"Car 0.00 0 1.9 \xff\xfe\n")
     line = path.read_bytes().count(b"\n")
-    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data])
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data],
+                says="not UTF-8 text (byte 0xff at offset 249)")
 
 
 # ------------------------------------------------------------------------------------------ calib files
-def _calib_case(env: Env, tmp: Path, edit: Callable[[list[str]], list[str]], line: int | None) -> Case:
+def _calib_case(env: Env, tmp: Path, edit: Callable[[list[str]], list[str]], line: int | None, says: str) -> Case:
     data = _copy_data(env, tmp)
     path = data / "training" / "calib" / "000003.txt"
     path.write_text("\n".join(edit(path.read_text().splitlines())) + "\n")
-    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data])
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data], says=says)
 
 
 def _calib_line(lines: list[str], key: str) -> int:
@@ -173,7 +178,8 @@ def _calib_line(lines: list[str], key: str) -> int:
 
 @case
 def calib_missing_key(env, tmp):
-    return _calib_case(env, tmp, lambda lines: [ln for ln in lines if not ln.startswith("P2:")], None)
+    return _calib_case(env, tmp, lambda lines: [ln for ln in lines if not ln.startswith("P2:")], None,
+                       "missing calib key(s): P2")
 
 
 @case
@@ -184,7 +190,7 @@ def calib_non_numeric(env, tmp):
     def edit(ls):
         ls[i] = "R0_rect: 1 0 0 0 x 0 0 0 1"
         return ls
-    return _calib_case(env, tmp, edit, i + 1)
+    return _calib_case(env, tmp, edit, i + 1, "non-numeric value in R0_rect")
 
 
 @case
@@ -195,7 +201,7 @@ def calib_wrong_count(env, tmp):
     def edit(ls):
         ls[i] = " ".join(ls[i].split()[:-1])
         return ls
-    return _calib_case(env, tmp, edit, i + 1)
+    return _calib_case(env, tmp, edit, i + 1, "Tr_velo_to_cam has 11 values, expected 12")
 
 
 @case
@@ -203,71 +209,77 @@ def calib_not_utf8(env, tmp):
     data = _copy_data(env, tmp)
     path = data / "training" / "calib" / "000003.txt"
     path.write_bytes(b"\xc3\x28" + path.read_bytes())
-    return Case(prep_cli, _gtdb(data, tmp / "out"), path, 1, [tmp / "out", data])
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, 1, [tmp / "out", data],
+                says="not UTF-8 text (byte 0xc3 at offset 0)")
 
 
 # ------------------------------------------------------------------------------------------- velodyne
-def _scan_case(env: Env, tmp: Path, damage: Callable[[bytes], bytes]) -> Case:
+def _scan_case(env: Env, tmp: Path, damage: Callable[[bytes], bytes], says: str) -> Case:
     data = _copy_data(env, tmp)
     path = data / "training" / "velodyne" / "000007.bin"
     path.write_bytes(damage(path.read_bytes()))
-    return Case(prep_cli, _gtdb(data, tmp / "out"), path, None, [tmp / "out", data])
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, None, [tmp / "out", data], says=says)
 
 
 @case
 def scan_truncated(env, tmp):
-    return _scan_case(env, tmp, lambda b: b[:-7])
+    return _scan_case(env, tmp, lambda b: b[:-7],
+                      "bytes is not a multiple of 16 (float32 x 4 per point): corrupt scan")
 
 
 @case
 def scan_empty(env, tmp):
-    return _scan_case(env, tmp, lambda b: b"")
+    return _scan_case(env, tmp, lambda b: b"", "empty point cloud")
 
 
 @case
 def scan_nan(env, tmp):
-    return _scan_case(env, tmp, lambda b: np.full(8, np.nan, "<f4").tobytes() + b[32:])
+    return _scan_case(env, tmp, lambda b: np.full(8, np.nan, "<f4").tobytes() + b[32:],
+                      "2 points with NaN/inf values (first at point index 0)")
 
 
 # ----------------------------------------------------------------------------------- ImageSets, images
-def _image_set_case(env: Env, tmp: Path, text: bytes, line: int | None, remove: str | None = None) -> Case:
+def _image_set_case(env: Env, tmp: Path, text: bytes, line: int | None, says: str, remove: str | None = None
+                    ) -> Case:
     data = _copy_data(env, tmp)
     path = data / "ImageSets" / "train.txt"
     path.write_bytes(text)
     if remove:
         (data / "training" / "velodyne" / f"{remove}.bin").unlink()
-    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data])
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, line, [tmp / "out", data], says=says)
 
 
 @case
 def image_set_missing_scan(env, tmp):
-    return _image_set_case(env, tmp, b"000000\n000003\n", 2, remove="000003")
+    return _image_set_case(env, tmp, b"000000\n000003\n", 2, f"frame 000003: missing {tmp / 'data' / 'training' / 'velodyne' / '000003.bin'}",
+                           remove="000003")
 
 
 @case
 def image_set_duplicate(env, tmp):
-    return _image_set_case(env, tmp, b"000000\n000003\n000000\n", 3)
+    return _image_set_case(env, tmp, b"000000\n000003\n000000\n", 3, "frame 000000 listed twice (first on line 1)")
 
 
 @case
 def image_set_not_a_number(env, tmp):
-    return _image_set_case(env, tmp, b"000000\nframe7\n", 2)
+    return _image_set_case(env, tmp, b"000000\nframe7\n", 2, "frame id 'frame7' is not a number")
 
 
 @case
 def image_set_not_utf8(env, tmp):
-    return _image_set_case(env, tmp, b"000000\n\x80\x81\n", 2)
+    return _image_set_case(env, tmp, b"000000\n\x80\x81\n", 2, "not UTF-8 text (byte 0x80 at offset 7)")
 
 
 @case
 def image_set_empty(env, tmp):
-    return _image_set_case(env, tmp, b"\n", None)
+    return _image_set_case(env, tmp, b"\n", None, "lists no frames: an empty split would give empty tables")
 
 
 @case
 def image_set_absent(env, tmp):
     out = tmp / "out"
-    return Case(prep_cli, _gtdb(env.data, out, "test"), env.data / "ImageSets" / "test.txt", None, [out, env.data])
+    return Case(prep_cli, _gtdb(env.data, out, "test"), env.data / "ImageSets" / "test.txt", None, [out, env.data],
+                says="ImageSets file not found")
 
 
 @case
@@ -275,7 +287,7 @@ def image_not_png(env, tmp):
     data = _copy_data(env, tmp)
     path = data / "training" / "image_2" / "000000.png"
     path.write_bytes(b"GIF89a not a png at all")
-    return Case(prep_cli, _gtdb(data, tmp / "out"), path, None, [tmp / "out", data])
+    return Case(prep_cli, _gtdb(data, tmp / "out"), path, None, [tmp / "out", data], says="not a PNG file")
 
 
 # ----------------------------------------------------------------------------------- output locations
@@ -284,39 +296,45 @@ def gtdb_out_under_a_file(env, tmp):
     blocker = tmp / "file"
     blocker.write_text("x")
     out = blocker / "gtdb"
-    return Case(prep_cli, _gtdb(env.data, out), out, None, [tmp, env.data])
+    return Case(prep_cli, _gtdb(env.data, out), out, None, [tmp, env.data],
+                says=f"cannot create the output directory: {blocker} is a file")
 
 
 @case
 def gtdb_out_inside_scans(env, tmp):
     data = _copy_data(env, tmp)
     out = data / "training" / "velodyne" / "gtdb"
-    return Case(prep_cli, _gtdb(data, out), out / "frames_train.parquet", None, [data])
+    return Case(prep_cli, _gtdb(data, out), out / "frames_train.parquet", None, [data],
+                says=f"output lies inside the input {data / 'training' / 'velodyne'}; choose another output path")
 
 
 @case
 def gtdb_second_writer(env, tmp):
     out = tmp / "out"
     out.mkdir()
-    return Case(prep_cli, _gtdb(env.data, out), out, None, [out, env.data], hold_lock=out)
+    return Case(prep_cli, _gtdb(env.data, out), out, None, [out, env.data], hold_lock=out,
+                says="is writing here; wait for it to finish or choose another output directory")
 
 
 @case
 def gtdb_unknown_class(env, tmp):
     out = tmp / "out"
-    return Case(prep_cli, _gtdb(env.data, out) + ["--classes", "Car,Bus"], Path("classes"), None, [out])
+    return Case(prep_cli, _gtdb(env.data, out) + ["--classes", "Car,Bus"], Path("classes"), None, [out],
+                says="class 'Bus' is not a KITTI class")
 
 
 @case
 def gtdb_mirror_tolerance_out_of_range(env, tmp):
     out = tmp / "out"
-    return Case(prep_cli, _gtdb(env.data, out) + ["--mirror-tolerance", "2"], Path("mirror-tolerance"), None, [out])
+    return Case(prep_cli, _gtdb(env.data, out) + ["--mirror-tolerance", "2"], Path("mirror-tolerance"), None, [out],
+                says="must be in [0, 1) m, got 2.0")
 
 
 @case
 def synth_over_real_data(env, tmp):
     data = _copy_data(env, tmp)
-    return Case(prep_cli, ["synth", "--out", str(data), "--frames", "2", "--quiet"], data, None, [data])
+    return Case(prep_cli, ["synth", "--out", str(data), "--frames", "2", "--quiet"], data, None, [data],
+                says="holds a dataset that btc-prep synth did not write (no synth.json); refusing to write over it")
 
 
 @case
@@ -324,7 +342,7 @@ def synth_out_under_a_file(env, tmp):
     blocker = tmp / "file"
     blocker.write_text("x")
     return Case(prep_cli, ["synth", "--out", str(blocker / "d"), "--frames", "2", "--quiet"], blocker / "d", None,
-                [tmp])
+                [tmp], says=f"cannot create the output directory: {blocker} is a file")
 
 
 # ------------------------------------------------------------------------------------- assemble-shapes
@@ -342,7 +360,7 @@ def _gtdb_copy(env: Env, tmp: Path) -> Path:
 def shapes_unknown_class(env, tmp):
     out = tmp / "shapes"
     return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Bus"), env.gtdb / "objects_train.parquet",
-                None, [out, env.gtdb])
+                None, [out, env.gtdb], says="class 'Bus' is not a KITTI class")
 
 
 @case
@@ -350,7 +368,7 @@ def shapes_class_absent_from_gtdb(env, tmp):
     out = tmp / "shapes"
     shutil.copytree(env.shapes, out)  # an earlier table must survive
     return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Tram"), env.gtdb / "objects_train.parquet",
-                None, [out, env.gtdb])
+                None, [out, env.gtdb], says="holds no Tram objects (it holds Car, Cyclist, Pedestrian, Van)")
 
 
 @case
@@ -358,7 +376,7 @@ def shapes_missing_objects_table(env, tmp):
     gtdb = _gtdb_copy(env, tmp)
     (gtdb / "objects_train.parquet").unlink()
     return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
-                [tmp / "shapes", gtdb])
+                [tmp / "shapes", gtdb], says="Parquet file not found")
 
 
 def _damage_parquet(path: Path, damage: Callable[[bytearray], bytearray]) -> None:
@@ -377,7 +395,7 @@ def shapes_corrupt_data_page(env, tmp):
     gtdb = _gtdb_copy(env, tmp)
     _damage_parquet(gtdb / "objects_train.parquet", _flip_data_page)
     return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
-                [tmp / "shapes", gtdb])
+                [tmp / "shapes", gtdb], says="corrupt Parquet file")
 
 
 @case
@@ -385,7 +403,7 @@ def shapes_truncated_table(env, tmp):
     gtdb = _gtdb_copy(env, tmp)
     _damage_parquet(gtdb / "objects_val.parquet", lambda d: d[: len(d) // 2])
     return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_val.parquet", None,
-                [tmp / "shapes", gtdb])
+                [tmp / "shapes", gtdb], says="not a readable Parquet file")
 
 
 @case
@@ -393,7 +411,8 @@ def shapes_table_of_other_split(env, tmp):
     gtdb = _gtdb_copy(env, tmp)
     shutil.copy(gtdb / "objects_val.parquet", gtdb / "objects_train.parquet")
     return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
-                [tmp / "shapes", gtdb])
+                [tmp / "shapes", gtdb], says="expected the gtdb objects table of split 'train', found "
+                                             "'btcdet.gtdb/1' table 'objects' of split 'val'")
 
 
 @case
@@ -401,14 +420,15 @@ def shapes_text_file_as_table(env, tmp):
     gtdb = _gtdb_copy(env, tmp)
     (gtdb / "objects_train.parquet").write_text("frame_id,class\n000000,Car\n")
     return Case(prep_cli, _shapes_args(gtdb, tmp / "shapes"), gtdb / "objects_train.parquet", None,
-                [tmp / "shapes", gtdb])
+                [tmp / "shapes", gtdb], says="not a readable Parquet file")
 
 
 @case
 def shapes_second_writer(env, tmp):
     out = tmp / "shapes"
     shutil.copytree(env.shapes, out)
-    return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Car"), out, None, [out], hold_lock=out)
+    return Case(prep_cli, _shapes_args(env.gtdb, out, "--classes", "Car"), out, None, [out], hold_lock=out,
+                says="is writing here; wait for it to finish or choose another output directory")
 
 
 # ----------------------------------------------------------------------------------------- bake-labels
@@ -424,7 +444,8 @@ def bake_scan_changed_since_gtdb(env, tmp):
     points = np.fromfile(scan, "<f4")
     points[0] += 0.25  # same size, other content
     points.tofile(scan)
-    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels", data])
+    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels", data],
+                says=f"differs in content from the scan {env.gtdb / 'frames_val.parquet'} was built from")
 
 
 @case
@@ -432,7 +453,8 @@ def bake_scan_of_other_size(env, tmp):
     data = _copy_data(env, tmp)
     scan = data / "training" / "velodyne" / "000001.bin"
     scan.write_bytes(scan.read_bytes()[:-16])
-    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels", data])
+    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels", data],
+                says=f"differs in size from the scan {env.gtdb / 'frames_val.parquet'} was built from")
 
 
 @case
@@ -440,13 +462,15 @@ def bake_wrong_data_root(env, tmp):
     data = tmp / "elsewhere"
     (data / "training" / "velodyne").mkdir(parents=True)
     scan = data / "training" / "velodyne" / "000001.bin"
-    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels"])
+    return Case(prep_cli, _bake_args(data, env.gtdb, tmp / "labels"), scan, None, [tmp / "labels"],
+                says=f"missing: {env.gtdb / 'frames_val.parquet'} lists frame 000001")
 
 
 @case
 def bake_shapes_from_other_gtdb(env, tmp):
     return Case(prep_cli, _bake_args(env.data, env.other_gtdb, tmp / "labels", "--shapes", str(env.shapes)),
-                env.shapes / "shapes_val.parquet", None, [tmp / "labels", env.shapes])
+                env.shapes / "shapes_val.parquet", None, [tmp / "labels", env.shapes],
+                says=f"was assembled from another gtdb than {env.other_gtdb / 'objects_val.parquet'}")
 
 
 @case
@@ -454,7 +478,8 @@ def bake_frames_and_objects_from_two_builds(env, tmp):
     gtdb = _gtdb_copy(env, tmp)
     shutil.copy(env.other_gtdb / "objects_val.parquet", gtdb / "objects_val.parquet")
     return Case(prep_cli, _bake_args(env.data, gtdb, tmp / "labels"), gtdb / "objects_val.parquet", None,
-                [tmp / "labels", gtdb])
+                [tmp / "labels", gtdb],
+                says=f"comes from another build-gtdb run than {gtdb / 'frames_val.parquet'}; rebuild the split")
 
 
 @case
@@ -466,20 +491,21 @@ def bake_gtdb_without_fingerprint(env, tmp):
         del meta["fingerprint"]
         write_table_atomic(with_metadata(table, meta), gtdb / name)
     return Case(prep_cli, _bake_args(env.data, gtdb, tmp / "labels"), gtdb / "frames_val.parquet", None,
-                [tmp / "labels", gtdb])
+                [tmp / "labels", gtdb], says="has no provenance fingerprint")
 
 
 @case
 def bake_out_inside_scans(env, tmp):
     data = _copy_data(env, tmp)
     out = data / "training" / "velodyne"
-    return Case(prep_cli, _bake_args(data, env.gtdb, out), out / "labels_val.parquet", None, [data])
+    return Case(prep_cli, _bake_args(data, env.gtdb, out), out / "labels_val.parquet", None, [data],
+                says=f"output lies inside the input {out}; choose another output path")
 
 
 @case
 def bake_classes_unknown(env, tmp):
     return Case(prep_cli, _bake_args(env.data, env.gtdb, tmp / "labels", "--classes", "Bus"),
-                env.gtdb / "objects_val.parquet", None, [tmp / "labels"])
+                env.gtdb / "objects_val.parquet", None, [tmp / "labels"], says="class 'Bus' is not a KITTI class")
 
 
 # -------------------------------------------------------------------------------------- recover-shapes
@@ -488,7 +514,8 @@ def recover_out_is_data_root(env, tmp):
     data = _copy_data(env, tmp)
     args = ["recover-shapes", "--data-root", str(data), "--gtdb", str(env.gtdb), "--split", "val", "--out", str(data),
             "--mode", "eo", "--quiet"]
-    return Case(prep_cli, args, data / "ImageSets", None, [data])
+    return Case(prep_cli, args, data / "ImageSets", None, [data],
+                says=f"output would hold the input {data / 'ImageSets' / 'val.txt'}")
 
 
 @case
@@ -499,7 +526,8 @@ def recover_scan_changed_since_gtdb(env, tmp):
     out = tmp / "recovered"
     args = ["recover-shapes", "--data-root", str(data), "--gtdb", str(env.gtdb), "--split", "val", "--out", str(out),
             "--mode", "eo", "--quiet"]
-    return Case(prep_cli, args, scan, None, [data, out])
+    return Case(prep_cli, args, scan, None, [data, out],
+                says=f"differs in content from the scan {env.gtdb / 'frames_val.parquet'} was built from")
 
 
 # -------------------------------------------------------------------------------------------- btc-train
@@ -517,20 +545,24 @@ def _config(tmp: Path, text: str) -> Path:
 @case
 def train_negative_lr(env, tmp):
     path = tmp / "bad.toml"
-    path.write_text(TINY.read_text().replace("[optim]\n", "[optim]\nlr = -1.0\n", 1))
-    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"])
+    text, n = re.subn(r"(?m)^lr = .*$", "lr = -1.0", TINY.read_text())
+    assert n == 1, "synth_tiny.toml has no single top-level lr line to make negative"
+    path.write_text(text)
+    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"],
+                says="optim.lr: must be > 0, got -1.0")
 
 
 @case
 def train_config_key_no_code_reads(env, tmp):
     path = _config(tmp, "\n[extra]\nmax_voxels_train = 16000\n")
-    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"])
+    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"], says="unknown key extra")
 
 
 @case
 def train_config_not_toml(env, tmp):
     path = _config(tmp, "\nthis is = = not toml\n")
-    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"])
+    return Case(train_cli, _train_args(env, path, tmp / "run"), path, None, [tmp / "run"],
+                says="invalid TOML: Expected '=' after a key")
 
 
 @case
@@ -538,7 +570,8 @@ def train_resume_random_bytes(env, tmp):
     out = tmp / "run"
     out.mkdir()
     (out / "latest.pt").write_bytes(np.random.default_rng(0).bytes(4096))
-    return Case(train_cli, _train_args(env, TINY, out, "--resume"), out / "latest.pt", None, [out])
+    return Case(train_cli, _train_args(env, TINY, out, "--resume"), out / "latest.pt", None, [out],
+                says="not a readable torch checkpoint (UnpicklingError)")
 
 
 @case
@@ -546,7 +579,8 @@ def train_resume_truncated_checkpoint(env, tmp):
     out = tmp / "run"
     out.mkdir()
     (out / "latest.pt").write_bytes(env.checkpoint.read_bytes()[:5000])
-    return Case(train_cli, _train_args(env, TINY, out, "--resume"), out / "latest.pt", None, [out])
+    return Case(train_cli, _train_args(env, TINY, out, "--resume"), out / "latest.pt", None, [out],
+                says="not a readable torch checkpoint")
 
 
 @case
@@ -555,7 +589,8 @@ def train_fresh_run_over_a_run(env, tmp):
     out.mkdir()
     shutil.copy(env.checkpoint, out / "latest.pt")
     (out / "log.jsonl").write_text('{"step": 1}\n')
-    return Case(train_cli, _train_args(env, TINY, out), out, None, [out])
+    return Case(train_cli, _train_args(env, TINY, out), out, None, [out],
+                says="holds a training run (latest.pt, log.jsonl): continue it with --resume")
 
 
 @case
@@ -565,21 +600,24 @@ def train_scan_changed_since_gtdb(env, tmp):
     points = np.fromfile(scan, "<f4")
     points[-1] = 7.0
     points.tofile(scan)
-    return Case(train_cli, _train_args(env, TINY, tmp / "run", data=data), scan, None, [tmp / "run", data])
+    return Case(train_cli, _train_args(env, TINY, tmp / "run", data=data), scan, None, [tmp / "run", data],
+                says=f"differs in content from the scan {env.gtdb / 'frames_train.parquet'} was built from")
 
 
 @case
 def train_shapes_from_other_gtdb(env, tmp):
     args = _train_args(env, TINY, tmp / "run") + ["--shapes", str(env.shapes)]
     args[args.index("--gtdb") + 1] = str(env.other_gtdb)
-    return Case(train_cli, args, env.shapes / "shapes_train.parquet", None, [tmp / "run"])
+    return Case(train_cli, args, env.shapes / "shapes_train.parquet", None, [tmp / "run"],
+                says=f"was assembled from another gtdb than {env.other_gtdb / 'objects_train.parquet'}")
 
 
 @case
 def train_out_inside_data(env, tmp):
     data = _copy_data(env, tmp)
     out = data / "training" / "runs"
-    return Case(train_cli, _train_args(env, TINY, out, data=data), out / "latest.pt", None, [data])
+    return Case(train_cli, _train_args(env, TINY, out, data=data), out / "latest.pt", None, [data],
+                says=f"output lies inside the input {data / 'training'}; choose another output path")
 
 
 # --------------------------------------------------------------------------------------------- btc-eval
@@ -603,13 +641,18 @@ def _predictions(env: Env, tmp: Path, skip: int = 0) -> Path:
 def eval_empty_pred_dir(env, tmp):
     pred = tmp / "pred"
     pred.mkdir()
-    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), pred, None, [pred])
+    ids = (env.data / "ImageSets" / "val.txt").read_text().split()
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), pred, None, [pred],
+                says=f"no prediction file for any of the {len(ids)} frames (looked for {ids[0]}.txt, ...); "
+                     "the directory holds 0 *.txt files")
 
 
 @case
 def eval_some_predictions_missing(env, tmp):
     pred = _predictions(env, tmp, skip=2)
-    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), pred, None, [pred])
+    ids = (env.data / "ImageSets" / "val.txt").read_text().split()
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), pred, None, [pred],
+                says=f"no prediction file for 2 of {len(ids)} frames: {ids[0]}, {ids[1]} (--allow-missing")
 
 
 @case
@@ -619,7 +662,8 @@ def eval_prediction_without_score(env, tmp):
     lines = path.read_text().splitlines()
     lines[0] = " ".join(lines[0].split()[:15])
     path.write_text("\n".join(lines) + "\n")
-    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), path, 1, [pred])
+    return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred), path, 1, [pred],
+                says="15 fields, expected 16")
 
 
 @case
@@ -629,7 +673,7 @@ def eval_gt_malformed(env, tmp):
     fid = (data / "ImageSets" / "val.txt").read_text().split()[0]
     (gt / f"{fid}.txt").write_text("Car 0.00 0 1.0 1 2 3\n")
     pred = _predictions(env, tmp)
-    return Case(eval_cli, _eval_args(gt, pred), gt / f"{fid}.txt", 1, [pred, data])
+    return Case(eval_cli, _eval_args(gt, pred), gt / f"{fid}.txt", 1, [pred, data], says="7 fields, expected 15")
 
 
 @case
@@ -638,7 +682,7 @@ def eval_json_under_a_file(env, tmp):
     blocker = tmp / "file"
     blocker.write_text("x")
     return Case(eval_cli, _eval_args(env.data / "training" / "label_2", pred, "--out-json", str(blocker / "r.json")),
-                blocker / "r.json", None, [tmp])
+                blocker / "r.json", None, [tmp], says=f"cannot be created: {blocker} is not a directory")
 
 
 @case
@@ -646,7 +690,8 @@ def eval_json_into_gt_dir(env, tmp):
     data = _copy_data(env, tmp)
     gt = data / "training" / "label_2"
     pred = _predictions(env, tmp)
-    return Case(eval_cli, _eval_args(gt, pred, "--out-json", str(gt / "r.json")), gt / "r.json", None, [data, pred])
+    return Case(eval_cli, _eval_args(gt, pred, "--out-json", str(gt / "r.json")), gt / "r.json", None, [data, pred],
+                says=f"output lies inside the input {gt}; choose another output path")
 
 
 @case
@@ -655,7 +700,7 @@ def eval_checkpoint_not_torch(env, tmp):
     ckpt.write_text("not a checkpoint\n")
     args = ["--checkpoint", str(ckpt), "--data-root", str(env.data), "--gtdb", str(env.gtdb), "--out-dir",
             str(tmp / "pred")]
-    return Case(eval_cli, args, ckpt, None, [tmp / "pred"])
+    return Case(eval_cli, args, ckpt, None, [tmp / "pred"], says="not a readable torch checkpoint (UnpicklingError)")
 
 
 @case
@@ -664,7 +709,7 @@ def eval_checkpoint_truncated(env, tmp):
     ckpt.write_bytes(env.checkpoint.read_bytes()[: env.checkpoint.stat().st_size // 2])
     args = ["--checkpoint", str(ckpt), "--data-root", str(env.data), "--gtdb", str(env.gtdb), "--out-dir",
             str(tmp / "pred")]
-    return Case(eval_cli, args, ckpt, None, [tmp / "pred"])
+    return Case(eval_cli, args, ckpt, None, [tmp / "pred"], says="not a readable torch checkpoint")
 
 
 @case
@@ -673,7 +718,8 @@ def eval_checkpoint_predictions_into_labels(env, tmp):
     out = data / "training" / "label_2"
     args = ["--checkpoint", str(env.checkpoint), "--data-root", str(data), "--gtdb", str(env.gtdb), "--out-dir",
             str(out)]
-    return Case(eval_cli, args, out, None, [data])
+    return Case(eval_cli, args, out, None, [data],
+                says=f"output lies inside the input {data / 'training'}; choose another output path")
 
 
 # ------------------------------------------------------------------------------------------------- demo
@@ -681,14 +727,16 @@ def eval_checkpoint_predictions_into_labels(env, tmp):
 def demo_bad_config(env, tmp):
     path = tmp / "bad.toml"
     path.write_text(TINY.read_text().replace("epochs = 2\n", "epochs = 0\n", 1))
-    return Case(demo_cli, ["--out", str(tmp / "demo"), "--config", str(path)], path, None, [tmp / "demo"])
+    return Case(demo_cli, ["--out", str(tmp / "demo"), "--config", str(path)], path, None, [tmp / "demo"],
+                says="optim.epochs: must be >= 1, got 0")
 
 
 @case
 def demo_out_under_a_file(env, tmp):
     blocker = tmp / "file"
     blocker.write_text("x")
-    return Case(demo_cli, ["--out", str(blocker / "demo"), "--frames", "4"], blocker / "demo" / "data", None, [tmp])
+    return Case(demo_cli, ["--out", str(blocker / "demo"), "--frames", "4"], blocker / "demo" / "data", None, [tmp],
+                says=f"cannot create the output directory: {blocker} is a file")
 
 
 # ------------------------------------------------------------------------------------------------ Waymo
@@ -1085,7 +1133,8 @@ def _check(c: Case) -> None:
     last = result.stderr.strip().splitlines()[-1]
     where = f"{c.names}:{c.line}:" if c.line is not None else f"{c.names}"
     assert last.startswith("error: ") and where in last, last
-    assert c.says is None or c.says in last, last
+    assert c.says, "a case must give the reason its error line states"
+    assert c.says in last, (c.says, last)
     for w in c.watch:
         assert _snapshot(w) == before[w], f"{w} changed"
 
