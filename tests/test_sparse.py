@@ -436,10 +436,10 @@ def test_two_thread_split_equals_single_pass(monkeypatch, mode):
 
 @pytest.mark.parametrize("shares", [(1, 1), (7, 3, 3, 7)])
 def test_row_blocks_do_not_depend_on_thread_timing(monkeypatch, shares):
-    """The two threads take the row blocks from either end; when the helper starts late the calling thread
-    takes more of them, and the outputs and all gradients stay bitwise the same."""
+    """The two threads take the row blocks from either end; whichever thread starts late, the other takes more
+    of them (at the extremes: all of them), and the outputs and all gradients stay bitwise the same. The extremes
+    are made by events: one thread starts its share only once the other has finished its own."""
     import threading
-    import time
 
     import btc_model.sparse.conv as conv_module
 
@@ -452,11 +452,28 @@ def test_row_blocks_do_not_depend_on_thread_timing(monkeypatch, shares):
     run_two, run_parts = conv_module.run_two, conv_module._run_parts
     runners = []  # the thread of every part run
 
-    def late_helper(first, second):
-        def second_late():
-            time.sleep(0.05)
-            return second()
-        return run_two(first, second_late)
+    def one_after_the_other(caller_first: bool):
+        """run_two where one thread waits until the other has run every block it could take."""
+        def ordered(first, second):
+            done = threading.Event()
+
+            def leading(fn):
+                def run():
+                    try:
+                        return fn()
+                    finally:
+                        done.set()
+                return run
+
+            def following(fn):
+                def run():
+                    assert done.wait(timeout=120), "the leading thread never finished"
+                    return fn()
+                return run
+            if caller_first:
+                return run_two(leading(first), following(second))
+            return run_two(following(first), leading(second))
+        return ordered
 
     def recording_run_parts(work, parts):
         def logged(part):
@@ -468,9 +485,12 @@ def test_row_blocks_do_not_depend_on_thread_timing(monkeypatch, shares):
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     results = []
+    me = threading.get_ident()
     try:
-        for late in (False, True):
-            monkeypatch.setattr(conv_module, "run_two", late_helper if late else run_two)
+        # as timed, the helper late (this thread runs every block), this thread late (the helper runs them all)
+        for runner, blocks_here in ((run_two, None), (one_after_the_other(True), 2 * len(shares)),
+                                    (one_after_the_other(False), 0)):
+            monkeypatch.setattr(conv_module, "run_two", runner)
             runners.clear()
             layer.zero_grad()
             feats = x.features.clone().requires_grad_(True)
@@ -478,11 +498,13 @@ def test_row_blocks_do_not_depend_on_thread_timing(monkeypatch, shares):
             (out * probe).sum().backward()
             results.append([out.detach(), feats.grad, layer.weight.grad.clone(), layer.bias.grad.clone()])
             assert len(runners) == 2 * len(shares)  # every block, forward and backward
-        assert runners.count(threading.get_ident()) > len(shares)  # late helper: this thread ran more blocks
+            if blocks_here is not None:
+                assert runners.count(me) == blocks_here, runners
     finally:
         torch.set_num_threads(threads)
-    for timed, late in zip(*results):
-        assert torch.equal(timed, late)
+    for timed, *ordered in zip(*results):
+        for other in ordered:
+            assert torch.equal(timed, other)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
