@@ -8,7 +8,7 @@ several seeds on heavily occluded synthetic scenes; plus the full model's infere
 A seed fixes both the scenes (the synthetic writer's seed) and the run (the config's seed: initialisation, data
 order, augmentation), so seed S of every variant trains on the same frames in the same order. Each variant uses
 the same config apart from its occupancy fields. Runs go to --jobs spawned processes at --threads torch threads
-each. With --out DIR the sweep can be stopped and continued, in another session too: DIR keeps the scenes, each
+each. With --out DIR the sweep can be stopped and continued, at any later time: DIR keeps the scenes, each
 run's checkpoints (DIR/train/VARIANT-seedS, one per epoch) and each finished run's record
 (DIR/runs/VARIANT-seedS.json). A rerun skips the finished runs and resumes the others from their last epoch's
 checkpoint, exactly: a resumed run's record equals an uninterrupted one's. DIR/settings.json holds the settings

@@ -6,7 +6,7 @@ false positives), both overlap sets like OpenPCDet's log. Timed:
   - btc-eval in a fresh process with an empty numba cache (cold: JIT compile) and again (cache hit);
   - evaluate() in-process, first call and warm;
   - the numpy baseline (same semantics, no numba) in-process; both must give identical APs.
-Target (issue 3): <= ~19 s warm for 3769 frames, i.e. >= 3x faster than OpenPCDet's python evaluator
+Target: <= ~19 s warm for 3769 frames, i.e. >= 3x faster than OpenPCDet's python evaluator
 (about 15 s per 1000 frames after JIT on this machine).
 
     .venv/bin/python benchmarks/bench_eval.py [--frames 3769] [--seed 0]

@@ -5,7 +5,7 @@
 The baseline does the same work (read the files, find each box's points, canonical frame, mirror, write
 Parquet) but tests points against one box at a time with numpy and builds the table row by row through
 Python lists. Both run in this process on the same frames; the ratio is what to read (absolute seconds on
-shared machines are noise). Target (issue 2): >= 100 frames/s on 2 cores.
+shared machines are noise). Target: >= 100 frames/s on 2 cores.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ one) is printed beside it.
 Augmentation is off (the point is memorising these frames, not generalising). The baseline measured in the same
 run is the untrained model (step 0) on the same frames. Training runs in pieces of --eval-every steps, each
 resumed from the last one's checkpoint (which equals an uninterrupted run, schedule included), with an evaluation
-between pieces; it stops early once the target is met. Issue 17's target: 3D AP >= 90 (Car moderate, R40, on
+between pieces; it stops early once the target is met. Target: 3D AP >= 90 (Car moderate, R40, on
 the repeated frames).
 """
 

@@ -10,7 +10,7 @@ rectified camera frame where KITTI's labels are, the measured rings). Both run o
 ../shared/kitti_sample (a gtdb of its train and val splits); per variant the table gives the median box-bottom
 height error (prediction minus GT, LiDAR z of the box bottom) over the GT cars matched by a Car detection whose
 BEV centre is within 1 m (greedy by score, one detection per car), the number matched, and the KITTI Car
-moderate 3D / BEV AP (R40, IoU 0.7) on those 13 frames. Target (issue 17): |median| <= 3 cm with KittiRig.
+moderate 3D / BEV AP (R40, IoU 0.7) on those 13 frames. Target: |median| <= 3 cm with KittiRig.
 The two trainings run in two processes side by side (one torch thread each by default).
 """
 

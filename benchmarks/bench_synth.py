@@ -7,7 +7,7 @@ labels) and the full dataset writer (files included) in one process and with --w
 casts the same scenes with numpy: every ray against every primitive, one primitive at a time, first hit
 only (no dropout, noise or per-object unoccluded counts, so it does less work than the caster). Its
 first-hit owners are compared with the caster's on a noise-free, dropout-free config as a sanity check.
-Target (issue 2): >= 10 frames/s on 2 cores at 64 x 1125 rays per frame (90 deg FOV, 0.08 deg step).
+Target: >= 10 frames/s on 2 cores at 64 x 1125 rays per frame (90 deg FOV, 0.08 deg step).
 """
 
 from __future__ import annotations

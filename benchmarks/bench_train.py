@@ -7,8 +7,7 @@ config) on a full-size real KITTI frame and on a synthetic one.
 Stages: data (load, GT sampling, augmentation, labels, voxels, collate), omega, fusion, psi, bev, rpn,
 proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, refinement), loss, backward
 (training) and detect (final score threshold + per-class NMS, inference). Best of --repeats after one warm-up.
-Issue 7's target for the finished detector's inference: <= 1.5 s per frame on 2 cores; issue 17's for a
-training step: <= 3 s.
+Targets: an inference <= 1.5 s per frame on 2 cores; a training step <= 3 s.
 
 --floor adds the step's GEMM floor: the multiply-add work of every dense conv, linear layer and sparse-conv pair
 product in one training step on the KITTI frame (forward per stage, backward as the gradients the layers need),

@@ -89,7 +89,7 @@ class BEVBackbone(nn.Module):
             raise ValueError(f"BEV map {h} x {w} is not divisible by the network's stride {self.total_stride}")
         outs = []
         # The default (NCHW) layout, not channels-last: oneDNN's channels-last conv backward took twice as long
-        # on this CPU for a forward that was no faster (benchmarks/bench_train.py, issue 17).
+        # on this CPU for a forward that was no faster (benchmarks/bench_train.py).
         x = features.contiguous()
         for block, deblock in zip(self.blocks, self.deblocks):
             x = block(x)

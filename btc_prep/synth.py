@@ -96,7 +96,7 @@ class Rig:
 
 
 class LevelRig(Rig):
-    """The scene before issue 17: KITTI's 2011_09_26 calibration for every frame, the ground level in the LiDAR
+    """The baseline scene: KITTI's 2011_09_26 calibration for every frame, the ground level in the LiDAR
     frame at z = -sensor_height, the beams of config.beam_layout. Explicit scenes (cast_scene,
     frame_from_scene without a geometry) use it, and bench_sim2real measures it as the baseline."""
 

@@ -1,6 +1,6 @@
 """numba rulebook builders for CPU tensors; the same pairs, in the same order, as the torch builders.
 
-The torch builders issue 3-5 vectorised ops per kernel offset (searchsorted, gathers, compares, a unique over
+The torch builders run 3-5 vectorised ops per kernel offset (searchsorted, gathers, compares, a unique over
 all pairs); on CPU the overhead of those ~100 small ops per layer dominates. Here a SubM neighbour search
 is one merge per kernel row (dz, dy) of the sorted keys with themselves shifted, and a strided layer's output
 sites come from a two-digit radix sort of the pairs' output keys (position in the grid row, then the row).
