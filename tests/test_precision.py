@@ -76,13 +76,45 @@ def test_cpu_ignores_the_switch():
     assert not grad_scaler("bf16", "cuda").is_enabled()  # bf16 has fp32's exponent range: nothing underflows
 
 
-def test_bf16_on_cpu_trains_bitwise_as_fp32(scenes, tmp_path):
-    runs = {}
-    for name in ("fp32", "bf16"):
-        result = train(tiny(precision=name), scenes, tmp_path / name, max_steps=3, progress=False)
-        runs[name] = _losses(result.log)
-    assert len(runs["fp32"]) == 3
-    assert runs["bf16"] == runs["fp32"]
+def test_train_runs_forward_and_loss_under_the_configs_autocast(scenes, tmp_path, monkeypatch):
+    """train() asks btc_model.precision for the autocast context and the gradient scaler with the config's
+    precision and its device, once per run for the scaler and once per step for the context, and computes the
+    forward and the loss inside that context (test_cpu_ignores_the_switch covers what the context is on CPU)."""
+    calls = {"autocast": [], "grad_scaler": [], "forward": [], "loss": []}
+    depth = [0]  # how many spied autocast contexts are open
+
+    def spy_autocast(precision, device):
+        calls["autocast"].append((precision, torch.device(device)))
+
+        @contextlib.contextmanager
+        def entered():
+            with autocast(precision, device):
+                depth[0] += 1
+                try:
+                    yield
+                finally:
+                    depth[0] -= 1
+        return entered()
+
+    def spy_grad_scaler(precision, device):
+        calls["grad_scaler"].append((precision, torch.device(device)))
+        return grad_scaler(precision, device)
+
+    def inside(name, method):
+        def run(self, *args, **kwargs):
+            calls[name].append(depth[0])
+            return method(self, *args, **kwargs)
+        return run
+
+    monkeypatch.setattr(train_module, "autocast", spy_autocast)
+    monkeypatch.setattr(train_module, "grad_scaler", spy_grad_scaler)
+    monkeypatch.setattr(BtcDet, "forward", inside("forward", BtcDet.forward))
+    monkeypatch.setattr(BtcDet, "loss", inside("loss", BtcDet.loss))
+    train(tiny(precision="bf16"), scenes, tmp_path / "run", max_steps=1, progress=False)
+    cpu = torch.device("cpu")
+    assert calls["autocast"] == [("bf16", cpu)]
+    assert calls["grad_scaler"] == [("bf16", cpu)]
+    assert calls["forward"] == [1] and calls["loss"] == [1]
 
 
 # ------------------------------------------------------------------------------------- autocast safety
