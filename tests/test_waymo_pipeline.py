@@ -190,7 +190,9 @@ def test_pipeline_end_to_end(v2_root, tmp_path, torch_one_thread):
         {"data": {"dataset": "waymo", "classes": ["Vehicle"], "fov_only": False,
                   "point_cloud_range": [-25.6, -25.6, -4.2, 25.6, 25.6, 1.8], "voxel_size": [0.16, 0.16, 0.15]},
          "optim": {"epochs": 1, "batch_size": 1}},
-        **{"data.augment.gt_sample_counts": [["Vehicle", 2]], "model.occupancy.grid": "waymo",
+        # Omega on the coarse Waymo grid: the paper's grid costs 8x the voxels and checks nothing more here (the
+        # baked labels above use it).
+        **{"data.augment.gt_sample_counts": [["Vehicle", 2]], "model.occupancy.grid": "waymo_coarse",
            "model.rpn.anchors": [{"name": "Vehicle", "size": [4.7, 2.1, 1.7], "bottom_height": -2.2,
                                   "matched_threshold": 0.55, "unmatched_threshold": 0.4}]}))
     run = train(config, DataSources(None, gtdb, "training", shapes), tmp_path / "run", max_steps=2, progress=False)
