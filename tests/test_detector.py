@@ -119,13 +119,87 @@ def test_resume_refuses_another_config(scenes, tmp_path):
         train(other, scenes, tmp_path, resume=True, progress=False)
 
 
+# The rows of the paper's Tables 4 and 5: (what P(O_S)_perp is made of: "learned" by Omega, the binary
+# R_OC u R_SM "region_map" or "none"; the grid Omega learns on; the fused values: "soft" P, "hard"
+# 1(P >= 0.5) or "binary" 1 on every region voxel; the layers of Psi that take it; whether f_geo takes it).
+VARIANT_ROWS = {
+    "BtcDet": ("learned", "spherical", "soft", (1, 2), True),
+    "BtcDet_1": ("none", None, None, (), False),
+    "BtcDet_2": ("region_map", None, "binary", (1, 2), True),
+    "BtcDet_3": ("learned", "cartesian", "soft", (1, 2), True),
+    "BtcDet_4": ("learned", "spherical", "hard", (1, 2), True),
+    "BtcDet_5": ("learned", "spherical", "soft", (), True),
+    "BtcDet_6": ("learned", "spherical", "soft", (1, 2), False),
+    "BtcDet_7": ("learned", "spherical", "soft", (1,), True),
+    "BtcDet_8": ("learned", "spherical", "soft", (1, 2, 3), True),
+}
+
+
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_variants_build_and_train_one_step(scenes, tmp_path, variant):
+def test_variants_build_and_train_one_step(scenes, tmp_path, variant, monkeypatch):
+    """Each ablation variant trains one step and builds and runs what its row of Tables 4 / 5 says: Omega and
+    L_shape only where P(O_S) is learned, on the row's grid; soft, hard or binary fused values; the two
+    occupancy channels (probability, has-value) on the inputs of exactly the row's layers of Psi and of f_geo."""
+    from btc_model.roi_head import RoiHead
+    from btc_prep.spherical import SphericalGrid
+
+    assert set(VARIANT_ROWS) == set(VARIANTS)
+    source, omega_grid, values, layers, fgeo = VARIANT_ROWS[variant]
+    outputs, roi_occupancy = [], []  # what the training step's forward gave, and what f_geo was given
+    forward, roi_forward = BtcDet.forward, RoiHead.forward
+
+    def spy_forward(self, batch, *args, **kwargs):
+        outputs.append(forward(self, batch, *args, **kwargs))
+        return outputs[-1]
+
+    def spy_roi_forward(self, features, occupancy, *args, **kwargs):
+        roi_occupancy.append(occupancy)
+        return roi_forward(self, features, occupancy, *args, **kwargs)
+
+    monkeypatch.setattr(BtcDet, "forward", spy_forward)
+    monkeypatch.setattr(RoiHead, "forward", spy_roi_forward)
     config = _config(variant=variant, **{"data.augment": NO_AUGMENT})
     result = train(dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=1)), scenes,
                    tmp_path, progress=False)
     assert math.isfinite(result.last_losses["total"])
-    assert ("shape" in result.last_losses) == (config.model.occupancy.source == "learned")
+    (output,), (fgeo_map,) = outputs, roi_occupancy  # one step
+    model, occ = result.model, config.model.occupancy
+    learned = source == "learned"
+    assert set(result.last_losses) == {"rpn_cls", "rpn_loc", "rpn_dir", "rpn", "roi_cls", "roi_reg", "roi",
+                                       "total"} | ({"shape"} if learned else set())
+    # Omega: its parameters and its logits only where P(O_S) is learned, on the spherical or the Cartesian grid
+    assert any(n.startswith("occupancy_net.") for n, _ in model.named_parameters()) == learned
+    if learned:
+        n_r, n_phi, n_theta = SphericalGrid.named(occ.grid).shape
+        expected = config.data.voxel_grid().spatial_shape if omega_grid == "cartesian" else (n_theta, n_phi, n_r)
+        assert tuple(output.occupancy_logits.spatial_shape) == tuple(expected)
+    else:
+        assert output.occupancy_logits is None
+    # the fused map P(O_S)_perp on the detection voxels
+    fused = output.occupancy_cartesian
+    if source == "none":
+        assert fused is None
+    else:
+        assert tuple(fused.spatial_shape) == tuple(config.data.voxel_grid().spatial_shape) and fused.num_sites > 0
+        prob, has_value = fused.features[:, 0], fused.features[:, 1]
+        assert bool((has_value == 1).all())
+        zero_one = (prob == 0) | (prob == 1)
+        if values == "soft":
+            assert float(prob.min()) >= occ.fusion_min_probability and float(prob.max()) <= 1
+            assert not bool(zero_one.all())
+        elif values == "hard":
+            assert bool(zero_one.all())
+        else:
+            assert bool((prob == 1).all())
+    # Psi: the map fused at exactly the row's layers, two more input channels there (4 point features at layer 1)
+    assert tuple(i + 1 for i, m in enumerate(output.backbone.occupancy_per_stage) if m is not None) == layers
+    channels = config.model.backbone.channels
+    assert model.backbone.layer1[0].in_channels == 4 + 2 * (1 in layers)
+    for i in (2, 3, 4):
+        assert model.backbone.blocks[str(i)][0].in_channels == channels[i - 1] + 2 * (i in layers)
+    # f_geo: stage 2 brought to stage 3's width, stage 3, stage 4, and the map's two channels where it fuses
+    assert (fgeo_map is fused) if fgeo else (fgeo_map is None)
+    assert model.roi_head.geometry.in_channels == 2 * channels[2] + channels[3] + 2 * fgeo
 
 
 @pytest.mark.parametrize("layout, point_branches, aggregation", [("released", False, "dense"), ("paper", True, "sparse")])
