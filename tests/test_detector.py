@@ -235,7 +235,9 @@ def _ddp_worker(rank: int, world: int, port: int, config_dict: dict, sources: Da
 
 def test_ddp_two_cpu_processes_gloo(scenes, tmp_path):
     config = config_to_dict(_config(**{"data.augment": NO_AUGMENT, "optim.batch_size": 2}))
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), config, scenes, str(tmp_path)), nprocs=2)
+    # fork: the ranks start with this process's imports (spawn spends most of the test importing torch again)
+    torch.multiprocessing.start_processes(_ddp_worker, args=(2, _free_port(), config, scenes, str(tmp_path)),
+                                          nprocs=2, start_method="fork")
     log = _log(tmp_path / "run")
     assert [r["step"] for r in log] == [1, 2]  # 2 frames / (2 ranks x 1 each): one step per epoch; rank 0 logs
     a, b = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
