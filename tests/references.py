@@ -224,6 +224,12 @@ class DenseLabels:
         return ((self.flags & OCCUPIED) != 0) | (self.region & ((self.flags & (IN_BOX | OWN | BORROWED | OBSERVED))
                                                                != 0))
 
+    def sparse(self, grid: SphericalGrid, config: LabelConfig) -> OccupancyLabels:
+        """The listed voxels, in linear-key order, as OccupancyLabels."""
+        listed = self.listed
+        return OccupancyLabels(grid=grid, config=config, coords=np.argwhere(listed).astype(np.int16),
+                               flags=self.flags[listed], label=self.label[listed], weight=self.weight[listed])
+
 
 def dense_labels_numpy(points: np.ndarray, boxes: np.ndarray, shapes: Sequence[np.ndarray],
                        num_own: Sequence[int] | np.ndarray, grid: SphericalGrid = SphericalGrid(),
@@ -294,7 +300,4 @@ def compute_labels_numpy(points: np.ndarray, boxes: np.ndarray, shapes: Sequence
                          num_own: Sequence[int] | np.ndarray, grid: SphericalGrid = SphericalGrid(),
                          config: LabelConfig = LabelConfig()) -> OccupancyLabels:
     """The listed voxels of dense_labels_numpy, in linear-key order, as OccupancyLabels."""
-    dense = dense_labels_numpy(points, boxes, shapes, num_own, grid, config)
-    listed = dense.listed
-    return OccupancyLabels(grid=grid, config=config, coords=np.argwhere(listed).astype(np.int16),
-                           flags=dense.flags[listed], label=dense.label[listed], weight=dense.weight[listed])
+    return dense_labels_numpy(points, boxes, shapes, num_own, grid, config).sparse(grid, config)

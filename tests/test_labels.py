@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -19,7 +17,7 @@ from btc_prep.recover import parse_mode, recover_scene, shape_miss_kinds
 from btc_prep.spherical import (OCCLUDED, OCCUPIED, SIGNAL_MISS, RegionConfig, SphericalGrid, compute_regions,
                                 voxel_centres_cartesian, voxel_indices)
 from cli.prep import main
-from references import compute_labels_numpy
+from references import compute_labels_numpy, dense_labels_numpy
 
 KITTI = SphericalGrid.kitti()
 
@@ -222,7 +220,9 @@ def write_shapes_table(gtdb_dir, split, out_dir, rng) -> dict:
                                                   rows["num_own"])}
 
 
-def test_baked_labels_equal_on_the_fly(kitti_root, sample_gtdb, tmp_path):
+def test_baked_labels_equal_the_dense_reference(kitti_root, sample_gtdb, tmp_path):
+    """Every baked row, its count columns and its dense arrays equal the dense numpy labels of the frame's scan,
+    boxes and shapes-table S-bar; the bytes do not depend on the number of workers."""
     shapes_dir = tmp_path / "shapes"
     expected_shapes = write_shapes_table(sample_gtdb, "val", shapes_dir, np.random.default_rng(2))
     summary = bake_labels(kitti_root, sample_gtdb, "val", tmp_path / "a", shapes_dir=shapes_dir)
@@ -237,12 +237,17 @@ def test_baked_labels_equal_on_the_fly(kitti_root, sample_gtdb, tmp_path):
             pts, n = expected_shapes[(task.frame_id, int(oi))]
             np.testing.assert_array_equal(task.shapes[j], pts)
             assert task.num_own[j] == n
-        on_the_fly = compute_labels(read_velodyne(task.velodyne_path), task.boxes, task.shapes, task.num_own, KITTI)
+        dense = dense_labels_numpy(read_velodyne(task.velodyne_path), task.boxes, task.shapes, task.num_own, KITTI)
         baked = table_labels(table, i)
-        assert_labels_equal(baked, on_the_fly)
-        for x, y in zip(baked.dense(), on_the_fly.dense()):
+        assert_labels_equal(baked, dense.sparse(KITTI, LabelConfig()))
+        for x, y in zip(baked.dense(), (dense.region, dense.label, dense.weight)):
             np.testing.assert_array_equal(x, y)
-        assert table.column("num_occluded")[i].as_py() == on_the_fly.region().num_occluded
+        listed = dense.listed
+        assert table.column("num_objects")[i].as_py() == len(task.boxes)
+        assert table.column("num_occluded")[i].as_py() == np.count_nonzero(dense.flags & OCCLUDED)
+        assert table.column("num_signal_miss")[i].as_py() == np.count_nonzero(dense.flags & SIGNAL_MISS)
+        assert table.column("num_positive")[i].as_py() == dense.label[listed].sum()
+        assert table.column("num_delta")[i].as_py() == np.count_nonzero((dense.weight > 0) & (dense.weight < 1))
         assert (baked.flags & BORROWED).any()
     # same bytes on a rerun and with two workers
     again = bake_labels(kitti_root, sample_gtdb, "val", tmp_path / "b", shapes_dir=shapes_dir, workers=2)
@@ -261,8 +266,8 @@ def test_bake_cli_fallback_shapes_and_errors(kitti_root, sample_gtdb, tmp_path):
     source = SceneSource(kitti_root, sample_gtdb, "train")
     task = source.task(0)
     assert not task.from_shapes_table.any()
-    ref = compute_labels(read_velodyne(task.velodyne_path), task.boxes, task.shapes, task.num_own, KITTI,
-                         labels.config)
+    ref = compute_labels_numpy(read_velodyne(task.velodyne_path), task.boxes, task.shapes, task.num_own, KITTI,
+                               labels.config)
     assert_labels_equal(labels, ref)
     # a missing table: one line naming the file, exit 1, no output
     bad = tmp_path / "nothing"
@@ -320,7 +325,10 @@ def test_recover_cli_writes_kitti_layout(kitti_root, sample_gtdb, tmp_path):
                 (kitti_root / "training" / sub / f"{fid}.{ext}").read_bytes()
     assert grew >= 3
     assert not any(p.name.startswith(".recover") for p in out.iterdir())
+    # an unknown kind is a usage error that names it, before anything is written: the earlier output stays
+    before = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
     res = CliRunner().invoke(main, ["recover-shapes", "--data-root", str(kitti_root), "--gtdb", str(sample_gtdb),
                                     "--split", "val", "--out", str(out), "--mode", "xx"])
     assert res.exit_code == 2
-    assert math.isfinite(len(ids))
+    assert "mode 'xx': expected '+'-joined kinds from" in res.output, res.output
+    assert {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} == before
