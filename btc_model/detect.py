@@ -1,5 +1,5 @@
 """Detection with a trained model on scans without labels or a GT database: btc-detect's KITTI result files
-and Parquet table, and btc-viz's per-frame figures.
+and Parquet table, and btc-viz's per-frame figures (whose occlusion view does need a GT database).
 
 Frames come from a KITTI layout (ROOT/ImageSets/SPLIT.txt, ROOT/testing/...) or from a folder of .bin scans
 sharing one calib. Every input file is checked (calib parsed, scan present) before the model runs; a scan
@@ -24,18 +24,22 @@ from btc_prep.errors import InputError
 from btc_prep.geometry import camera_to_lidar_boxes
 from btc_prep.kitti import (DEFAULT_IMAGE_SIZE, OBJECT_CLASSES, Calib, KittiLayout, Labels, fov_mask, png_size,
                             read_calib, read_image_set, read_label, read_velodyne, write_label)
+from btc_prep.occupancy_metrics import dense_probability
 from btc_prep.parquet_io import with_metadata, write_table
 from btc_prep.runtime import OutputStage, atomic_path, check_output_files
 
 from .config import BtcDetConfig
-from .data.dataset import BtcDataset
+from .data.collate import collate
+from .data.dataset import BtcDataset, DataSources
 from .data.scene import Scene
 from .detector import BtcDet
 from .evaluation.pr_plot import PrCurves, write_curves_png
 from .infer import detections_to_labels, sample_batches
+from .occupancy_sources import SphericalOmega
 from .precision import autocast, float_outputs
-from .train import dataset_settings, model_from_checkpoint
+from .train import dataset_from_config, dataset_settings, model_from_checkpoint
 from .viz import bev_figure, camera_figure, read_image, save_png
+from .viz_occlusion import object_occlusions, occlusion_figure
 
 DETECTIONS_SCHEMA = "btcdet.detections/1"
 
@@ -243,30 +247,87 @@ def run_detect(checkpoint: str | Path, frames: Sequence[ScanFrame], out_dir: str
                          Path(out_dir) if out_dir is not None else None, Path(parquet) if parquet is not None else None)
 
 
+VIEWS = ("bev", "camera", "occlusion")
+
+
+@dataclass(frozen=True)
+class OcclusionView:
+    """btc-viz's occlusion figure: the frames' split in a GT database (objects, their shapes from
+    `sources.shapes_dir`, an assemble-shapes output, or own + mirrored points without one), how many objects per
+    frame, and the P(O_S) at which Omega's voxel counts as occupied."""
+
+    sources: DataSources
+    objects: int = 3
+    threshold: float = 0.5
+
+
+@torch.no_grad()
+def _draw_occlusion(model: BtcDet, dataset: BtcDataset, index: int, view: OcclusionView, device: str, path: Path):
+    """The occlusion figure of the dataset's frame `index`: the test-time sample's R_OC / R_SM and Omega's
+    P(O_S) on it (models without Omega on spherical voxels draw no prediction)."""
+    sample, scene = dataset[index], dataset.scene(index)
+    grid = dataset.spherical_grid
+    probability = None
+    if isinstance(model.occupancy_source, SphericalOmega):
+        with autocast(model.config.precision, device):
+            logits = model.occupancy(collate([sample]).to(device)).logits
+        prob = torch.sigmoid(logits.features[:, 0].float()).cpu().numpy()
+        idx = logits.indices.long().cpu().numpy()  # (b, i_theta, i_phi, i_r)
+        probability = dense_probability(idx[:, [3, 2, 1]], prob, grid)
+    objects = object_occlusions(scene.points, scene.boxes, scene.names, scene.shapes, scene.shape_num_own,
+                                sample.regions, probability, view.threshold, view.objects)
+    classes = ", ".join(dataset.classes)
+    which = "the object" if len(objects) == 1 else f"the {len(objects)} objects"
+    return occlusion_figure(path, objects, grid, view.threshold, missing=f"no {classes} objects in this frame",
+                            title=f"frame {scene.frame_id}: occlusion of {which} with most points\n"
+                                  "bird's-eye view, LiDAR frame")
+
+
 def visualize_frames(model: BtcDet | None, frames: Sequence[ScanFrame], out_dir: str | Path,
                      pr_curves: PrCurves | None = None, device: str = "cpu", batch_size: int = 1,
-                     progress: bool = False, inputs: Sequence[str | Path] = ()) -> list[Path]:
-    """btc-viz: OUT/<frame>_bev.png per frame, OUT/<frame>_camera.png where image_2 exists, OUT/pr_curves.png
-    with `pr_curves`; committed together. `model` may be None when there are no frames. Returns the files
-    written."""
+                     progress: bool = False, inputs: Sequence[str | Path] = (), views: Sequence[str] = VIEWS[:2],
+                     min_score: float | None = None, occlusion: OcclusionView | None = None) -> list[Path]:
+    """btc-viz: per frame, of `views`, OUT/<frame>_bev.png, OUT/<frame>_camera.png where image_2 exists and
+    OUT/<frame>_occlusion.png (which needs `occlusion`); OUT/pr_curves.png with `pr_curves`; committed together.
+    The bird's-eye and camera views leave out boxes scoring below `min_score` (None: the model's
+    model.roi.score_threshold). `model` may be None when there are no frames. Returns the files written."""
     out_dir = Path(out_dir)
+    unknown = set(views) - set(VIEWS)
+    if unknown or ("occlusion" in views and occlusion is None):
+        raise ValueError(f"views must be of {VIEWS}, the occlusion view with an OcclusionView; got {views}")
     written = []
-    with OutputStage(out_dir, inputs=[*inputs, *frame_inputs(frames)]) as stage:
+    tables = [p for p in (occlusion.sources.gtdb_dir, occlusion.sources.shapes_dir) if p is not None] \
+        if occlusion is not None else []
+    with OutputStage(out_dir, inputs=[*inputs, *frame_inputs(frames), *tables]) as stage:
         if pr_curves is not None:
             written.append(out_dir / "pr_curves.png")
             write_curves_png(stage.file(written[-1]), pr_curves)
-        for det in detect_frames(model, frames, device, batch_size, progress) if frames else ():
-            fid, gt = det.frame.frame_id, det.ground_truth()
-            point_range = model.config.data.point_cloud_range
-            written.append(out_dir / f"{fid}_bev.png")
-            occ = det.occupancy
-            fig, _ = bev_figure(written[-1], det.points, point_range, det.boxes, det.scores, gt,
-                                None if occ is None else occ.probability, None if occ is None else occ.extent,
-                                title=f"frame {fid}: bird's-eye view")
-            save_png(fig, stage.file(written[-1]))
-            if det.frame.image is not None:
-                written.append(out_dir / f"{fid}_camera.png")
-                fig, _ = camera_figure(written[-1], read_image(det.frame.image), det.frame.calib, det.boxes,
-                                       det.scores, gt, title=f"frame {fid}: camera 2")
+        if {"bev", "camera"} & set(views) and frames:
+            threshold = model.config.model.roi.score_threshold if min_score is None else min_score
+            for det in detect_frames(model, frames, device, batch_size, progress):
+                fid, gt = det.frame.frame_id, det.ground_truth()
+                shown = det.scores >= threshold
+                boxes, scores = det.boxes[shown], det.scores[shown]
+                if "bev" in views:
+                    written.append(out_dir / f"{fid}_bev.png")
+                    occ = det.occupancy
+                    fig, _ = bev_figure(written[-1], det.points, model.config.data.point_cloud_range, boxes, scores,
+                                        gt, None if occ is None else occ.probability,
+                                        None if occ is None else occ.extent, title=f"frame {fid}: bird's-eye view")
+                    save_png(fig, stage.file(written[-1]))
+                if "camera" in views and det.frame.image is not None:
+                    written.append(out_dir / f"{fid}_camera.png")
+                    fig, _ = camera_figure(written[-1], read_image(det.frame.image), det.frame.calib, boxes, scores,
+                                           gt, title=f"frame {fid}: camera 2")
+                    save_png(fig, stage.file(written[-1]))
+        if occlusion is not None and "occlusion" in views and frames:
+            dataset = dataset_from_config(model.config, occlusion.sources, training=False)
+            index = {fid: i for i, fid in enumerate(dataset.frame_ids())}
+            for frame in frames:
+                if frame.frame_id not in index:
+                    raise InputError(occlusion.sources.gtdb_dir, f"holds no frame {frame.frame_id} in split "
+                                                                 f"{occlusion.sources.split} (from {frame.scan})")
+                written.append(out_dir / f"{frame.frame_id}_occlusion.png")
+                fig, _ = _draw_occlusion(model, dataset, index[frame.frame_id], occlusion, device, written[-1])
                 save_png(fig, stage.file(written[-1]))
     return written

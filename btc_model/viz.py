@@ -49,7 +49,7 @@ def save_png(fig, path: str | Path) -> None:
     pyplot(path).close(fig)
 
 
-def _bev_outline(box: np.ndarray) -> np.ndarray:
+def bev_outline(box: np.ndarray) -> np.ndarray:
     """(8, 2): the closed footprint of a LiDAR box, a NaN row (matplotlib's pen-up), then a tick from the
     centre to the front face showing the heading."""
     corners = box_corners(np.asarray(box, np.float64).reshape(1, 7))[0][:, :2]
@@ -81,11 +81,11 @@ def bev_figure(path: str | Path, points: np.ndarray, point_range: Sequence[float
     ax.scatter(pts[:, 0], pts[:, 1], s=1.0, c=POINT_COLOR, marker=".", linewidths=0, zorder=2, rasterized=True)
     if ground_truth is not None:
         for k, box in enumerate(ground_truth):
-            outline = _bev_outline(box)
+            outline = bev_outline(box)
             ax.plot(outline[:, 0], outline[:, 1], color=GT_COLOR, lw=2.0, zorder=3,
                     label="ground truth" if k == 0 else None)
     for k, (box, score) in enumerate(zip(predictions, scores)):
-        outline = _bev_outline(box)
+        outline = bev_outline(box)
         ax.plot(outline[:, 0], outline[:, 1], color=PRED_COLOR, lw=1.5, zorder=4,
                 label="prediction (score)" if k == 0 else None)
         ax.text(outline[:4, 0].max() + 0.3, outline[:4, 1].max(), f"{score:.2f}", color=PRED_COLOR, fontsize=7,

@@ -1,6 +1,8 @@
-"""btc-viz and btc_model/viz.py: the figures are valid PNGs whose pixels show what they claim: box outlines in
-their colours where the axes put them, the P(O_S) colour scale, the background; the command writes a bird's-eye
-and a camera view per frame and the PR curves of a btc-eval JSON, and refuses bad input as one line."""
+"""btc-viz, btc_model/viz.py and btc_model/viz_occlusion.py: the figures are valid PNGs whose pixels show what
+they claim: box outlines in their colours where the axes put them, the P(O_S) colour scale, an object's points,
+R_OC voxels, Omega's voxels and label shape, the background; the command writes a bird's-eye, a camera and an
+occlusion view per frame and the PR curves of a btc-eval JSON, leaves out boxes below --min-score, and refuses
+bad input as one line."""
 
 from __future__ import annotations
 
@@ -10,7 +12,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from btc_model.viz import GT_COLOR, OCCUPANCY_CMAP, PRED_COLOR, bev_figure, camera_figure, pyplot, save_png
+from btc_model import viz_occlusion as occlusion
+from btc_model.viz import (GT_COLOR, OCCUPANCY_CMAP, POINT_COLOR, PRED_COLOR, bev_figure, camera_figure, pyplot,
+                           save_png)
 from btc_prep.geometry import box_corners, camera_to_lidar_boxes
 from btc_prep.kitti import read_calib, read_image_set
 from cli.eval import main as eval_cli
@@ -159,6 +163,133 @@ def test_no_torch_for_pr_curves():
     import subprocess
     import sys
 
-    code = "import sys; import btc_model.viz, btc_model.evaluation.pr_plot; sys.exit('torch' in sys.modules)"
+    code = ("import sys; import btc_model.viz, btc_model.viz_occlusion, btc_model.evaluation.pr_plot; "
+            "sys.exit('torch' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], check=False)
     assert done.returncode == 0
+
+
+def _occlusion_objects(kitti_root, count: int = 2):
+    """The cars of frame 000004 with most points, with their real R_OC / R_SM, S-bar = own + mirrored points
+    and Omega's P(O_S) = 1 in one occluded voxel of the first car: the one farthest from its points and box
+    outline, so that the figure shows it unobstructed."""
+    from btc_prep.gtdb import frame_objects
+    from btc_prep.kitti import KittiLayout
+    from btc_prep.spherical import SphericalGrid, compute_regions
+
+    grid = SphericalGrid.kitti_coarse()
+    objects = frame_objects(KittiLayout(kitti_root, "training"), "000004")
+    points = objects.points
+    regions = compute_regions(points, grid)
+    first = occlusion.object_occlusions(points, objects.boxes, objects.labels.names, objects.shapes(),
+                                        [len(s) for s in objects.shapes()], regions, None, 0.5, count)[0]
+    centres = occlusion.voxel_footprints(first.occluded, grid).mean(axis=1)
+    clutter = np.concatenate([first.points[:, :2], _outline_samples(first.box)])
+    far = first.occluded[np.argmax(np.linalg.norm(centres[:, None] - clutter[None], axis=2).min(axis=1))]
+    probability = np.zeros(grid.shape, np.float32)
+    probability[tuple(far)] = 1.0
+    found = occlusion.object_occlusions(points, objects.boxes, objects.labels.names, objects.shapes(),
+                                        [len(s) for s in objects.shapes()], regions, probability, 0.5, count)
+    return grid, regions, objects, found, far
+
+
+def test_occlusion_objects(kitti_root):
+    from btc_prep.geometry import points_in_boxes
+    from btc_prep.spherical import voxel_centres_cartesian
+
+    grid, regions, objects, found, far = _occlusion_objects(kitti_root, count=3)
+    counts = points_in_boxes(objects.points, objects.boxes).sum(axis=0)
+    assert [len(o.points) for o in found] == sorted(counts, reverse=True)[:3] and len(found[0].points) > 50
+    n_r = grid.shape[0]
+    for obj in found:
+        for voxels in (obj.occluded, obj.signal_miss):
+            assert points_in_boxes(voxel_centres_cartesian(voxels, grid), obj.box[None]).all()
+        rays = regions.first_hit[obj.occluded[:, 1], obj.occluded[:, 2]]
+        assert len(obj.occluded) > 10 and (obj.occluded[:, 0] >= rays).all()  # at or behind the first return
+        sm = regions.first_hit[obj.signal_miss[:, 1], obj.signal_miss[:, 2]]
+        assert (sm == n_r).all() and regions.signal_miss[obj.signal_miss[:, 1], obj.signal_miss[:, 2]].all()
+        # S-bar placed at the box: its first points are the scan's own points of the object, back where they were.
+        assert np.allclose(obj.shape_own[:len(obj.points)], obj.points, atol=1e-3)
+        assert len(obj.shape_own) > len(obj.points) and len(obj.shape_borrowed) == 0
+    assert found[0].predicted.tolist() == [far.tolist()] and len(found[1].predicted) == 0
+
+
+def _away_from(xy: np.ndarray, others: np.ndarray, distance: float) -> np.ndarray:
+    """The rows of xy farther than `distance` from every row of others."""
+    if not len(others):
+        return xy
+    d = np.linalg.norm(xy[:, None, :] - others[None, :, :2], axis=2).min(axis=1)
+    return xy[d > distance]
+
+
+def _outline_samples(box: np.ndarray) -> np.ndarray:
+    """Points every few centimetres along a box's drawn outline: its footprint and the heading tick."""
+    c = box_corners(box[None])[0][:4, :2]
+    t = np.linspace(0.0, 1.0, 100)[:, None]
+    ends = [(c[k], c[(k + 1) % 4]) for k in range(4)] + [(box[:2], (c[0] + c[3]) / 2)]
+    return np.concatenate([a + t * (b - a) for a, b in ends])
+
+
+def test_occlusion_pixels(kitti_root, tmp_path):
+    grid, _, _, found, far = _occlusion_objects(kitti_root)
+    path = tmp_path / "occlusion.png"
+    fig, axes = occlusion.occlusion_figure(path, found, grid, 0.5, title="frame 000004")
+    save_png(fig, path)
+    image = _read(path)
+    assert axes.shape == (2, 2) and image.shape[:2] == (round(fig.get_figheight() * 100),
+                                                       round(fig.get_figwidth() * 100))
+    obj = found[0]
+    top, bottom = axes[:, 0]
+    outline = _outline_samples(obj.box)
+    # An observed point away from the box outline is drawn in the point colour, above the voxels.
+    point = _away_from(obj.points[:, :2], outline, 0.15)[:1]
+    assert _share_close(image, _pixels(fig, top, point), _rgb(POINT_COLOR)) == 1.0
+    # The centres of column footprints away from points and outline carry their kind's colour.
+    footprints, kind = occlusion.bev_columns(obj, grid)
+    centres = footprints.mean(axis=1)
+    for k, color in ((occlusion.COLUMN_OCCLUDED, occlusion.OCCLUDED_COLOR),
+                     (occlusion.COLUMN_PREDICTED, occlusion.OMEGA_COLOR)):
+        free = _away_from(_away_from(centres[kind == k], obj.points, 0.12), outline, 0.12)
+        assert len(free), k
+        assert _share_close(image, _pixels(fig, top, free), _rgb(color)) > 0.9, color
+    assert (kind == occlusion.COLUMN_PREDICTED).sum() == 1
+    predicted = occlusion.voxel_footprints(far[None], grid)[0].mean(axis=0)
+    assert np.linalg.norm(centres[kind == occlusion.COLUMN_PREDICTED][0] - predicted) < 0.3
+    # The label panel: S-bar's points; background away from everything (off the 1 m grid lines) stays white.
+    label = _away_from(obj.shape_own[:, :2], outline, 0.15)[:5]
+    assert _share_close(image, _pixels(fig, bottom, label), _rgb(POINT_COLOR)) > 0.9
+    x0, x1 = top.get_xlim()
+    y0, y1 = top.get_ylim()
+    blank = np.array([[np.floor(x0) + 1.5, np.floor(y1) - 0.5], [np.floor(x1) - 0.5, np.floor(y0) + 1.5]])
+    for ax in (top, bottom):
+        assert _share_close(image, _pixels(fig, ax, blank), np.ones(3), tol=0.02) == 1.0
+    # Metres on both axes, a 1 m scale bar, the sensor's direction, a legend naming every layer.
+    assert top.get_xlabel().startswith("x (m") and bottom.get_ylabel().startswith("y (m")
+    assert "to sensor" in [t.get_text() for t in top.texts]
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert legend[:4] == ["scan points (observed)", "R_OC (occluded)", "R_SM (signal miss)", "Ω: P(O_S) ≥ 0.5"]
+    assert "Car at" in top.get_title() and fig.get_suptitle() == "frame 000004"
+
+
+@pytest.mark.usefixtures("torch_one_thread")
+def test_btc_viz_occlusion_and_min_score(checkpoint, kitti_root, sample_gtdb, tmp_path):
+    out = tmp_path / "figures"
+    res = CliRunner().invoke(viz_cli, ["--checkpoint", str(checkpoint), "--data-root", str(kitti_root),
+                                       "--split", "val", "--subset", "training", "--limit", "1", "--view", "bev",
+                                       "--view", "occlusion", "--gtdb", str(sample_gtdb), "--objects", "2",
+                                       "--min-score", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output + res.stderr
+    fid = read_image_set(kitti_root / "ImageSets" / "val.txt")[0]
+    assert {p.name for p in out.iterdir()} == {f"{fid}_bev.png", f"{fid}_occlusion.png"}
+    # test_btc_viz_command draws the untrained model's boxes (scores below 1) on this frame; at --min-score 1
+    # none is left, and the ground truth is still drawn.
+    bev = _read(out / f"{fid}_bev.png")
+    assert (np.abs(bev - _rgb(PRED_COLOR)).max(axis=2) < 0.1).sum() == 0
+    assert (np.abs(bev - _rgb(GT_COLOR)).max(axis=2) < 0.1).sum() > 30
+    figure = _read(out / f"{fid}_occlusion.png")
+    assert figure.shape[1] == 700  # one column: the frame holds one car
+    assert (np.abs(figure - _rgb(occlusion.OCCLUDED_COLOR)).max(axis=2) < 0.02).sum() > 2000
+    res = CliRunner().invoke(viz_cli, ["--checkpoint", str(checkpoint), "--data-root", str(kitti_root),
+                                       "--split", "val", "--subset", "training", "--view", "occlusion",
+                                       "--out", str(tmp_path / "other")])
+    assert res.exit_code == 2 and "--gtdb" in res.output
