@@ -31,7 +31,7 @@ from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 from .config import BtcDetConfig, load_config
 from .data.collate import collate
 from .data.dataset import DataSources
-from .detect import kitti_frames, visualize_frames
+from .detect import VIEWS, OcclusionView, kitti_frames, visualize_frames
 from .evaluation import format_table
 from .evaluation.pr_plot import curves_from_result
 from .infer import evaluate_model, evaluate_waymo_checkpoint
@@ -44,7 +44,7 @@ DEFAULT_CONFIG = "synth_tiny"  # packaged: btc_model/configs/synth_tiny.toml
 # model to score visibly (3D AP ~5, 2D box AP ~35 at IoU 0.7 on the val half); 2 epochs scored ~0.
 DEMO_FRAMES = 128
 DEMO_EPOCHS = 8
-DEMO_FIGURES = 3  # val frames drawn by btc-viz at the end
+DEMO_FIGURES = 3  # val frames drawn by btc-viz at the end (bird's-eye, camera and occlusion views)
 
 WAYMO_CONFIG = "waymo_tiny"  # packaged: btc_model/configs/waymo_tiny.toml
 # A Waymo frame carries ~275k points all around, so a step costs several times a synth_tiny one (Omega on a
@@ -127,8 +127,9 @@ class KittiDemo:
                 progress: bool) -> list[Path]:
         assert sources.data_root is not None
         frames = kitti_frames(sources.data_root, self.eval_split, "training")[:DEMO_FIGURES]
+        occlusion = OcclusionView(dataclasses.replace(sources, split=self.eval_split))
         return visualize_frames(run.model.eval(), frames, out_dir / "figures", curves_from_result(result),
-                                progress=progress)
+                                progress=progress, views=VIEWS, occlusion=occlusion)
 
 
 @dataclass(frozen=True)
