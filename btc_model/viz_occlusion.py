@@ -70,8 +70,8 @@ def object_occlusions(points: np.ndarray, boxes: np.ndarray, names: Sequence[str
 
 def voxel_footprints(coords: np.ndarray, grid: SphericalGrid) -> np.ndarray:
     """(K, 4, 2): the bird's-eye outline of each voxel (i_r, i_phi, i_theta; i_theta may be fractional), its r
-    and phi bounds at the elevation of its centre (the horizontal distance r cos(theta) shrinks by up to 4 %
-    over KITTI's elevations, a voxel's width at 20 m)."""
+    and phi bounds at the elevation of its centre: the horizontal distance r cos(theta) is up to 4 % shorter
+    than r over KITTI's elevations, 0.8 m at 20 m, more than a voxel."""
     r0, dr, p0, dp, t0, dt, *_ = grid.params
     c = np.asarray(coords, np.float64).reshape(-1, 3)
     rho = (r0 + (c[:, :1] + [0, 1, 1, 0]) * dr) * np.cos(t0 + (c[:, 2:] + 0.5) * dt)
@@ -171,8 +171,8 @@ def occlusion_figure(path: str | Path, objects: Sequence[ObjectOcclusion], grid:
                      xycoords="axes fraction", arrowprops=dict(arrowstyle="->", color="#555555", lw=1.5))
         top.text(SENSOR_ARROW[0], SENSOR_ARROW[1] + 0.09, "to sensor", fontsize=8, ha="center", va="bottom",
                  transform=top.transAxes)
-    fig.legend(handles=_legend_handles(with_omega, threshold), loc="outside lower center", ncol=min(4, n + 2), fontsize=9,
-               frameon=False)
+    fig.legend(handles=_legend_handles(with_omega, threshold), loc="outside lower center", ncol=min(4, n + 2),
+               fontsize=9, frameon=False)
     if title:
         fig.suptitle(title)
     return fig, axes

@@ -118,6 +118,7 @@ def checkpoint(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("torch_one_thread")
 def test_btc_viz_command(checkpoint, kitti_root, tmp_path):
     ids = read_image_set(kitti_root / "ImageSets" / "val.txt")
@@ -271,6 +272,20 @@ def test_occlusion_pixels(kitti_root, tmp_path):
     assert "Car at" in top.get_title() and fig.get_suptitle() == "frame 000004"
 
 
+def test_occlusion_without_omega_or_objects(kitti_root, tmp_path):
+    grid, _, _, found, _ = _occlusion_objects(kitti_root)
+    for obj in found:
+        obj.predicted = None  # what a model without Omega on spherical voxels gives
+    fig, axes = occlusion.occlusion_figure(tmp_path / "a.png", found, grid, 0.5)
+    assert "Ω: P(O_S) ≥ 0.5" not in [t.get_text() for t in fig.legends[0].get_texts()]
+    assert axes[0, 0].get_title().endswith("scan and regions")
+    plt.close(fig)
+    fig, axes = occlusion.occlusion_figure(tmp_path / "b.png", [], grid, 0.5, missing="no Car")
+    save_png(fig, tmp_path / "b.png")
+    assert axes.shape == (1, 1) and [t.get_text() for t in axes[0, 0].texts] == ["no Car"]
+    assert (_read(tmp_path / "b.png").min(axis=2) < 0.5).sum() > 50  # the message is drawn
+
+
 @pytest.mark.usefixtures("torch_one_thread")
 def test_btc_viz_occlusion_and_min_score(checkpoint, kitti_root, sample_gtdb, tmp_path):
     out = tmp_path / "figures"
@@ -293,3 +308,14 @@ def test_btc_viz_occlusion_and_min_score(checkpoint, kitti_root, sample_gtdb, tm
                                        "--split", "val", "--subset", "training", "--view", "occlusion",
                                        "--out", str(tmp_path / "other")])
     assert res.exit_code == 2 and "--gtdb" in res.output
+    # A frame the GT database does not hold is named, and nothing is written.
+    root = tmp_path / "kitti"
+    (root / "ImageSets").mkdir(parents=True)
+    (root / "ImageSets" / "val.txt").write_text("000003\n")  # a train frame
+    (root / "training").symlink_to(kitti_root / "training")
+    res = CliRunner().invoke(viz_cli, ["--checkpoint", str(checkpoint), "--data-root", str(root), "--split", "val",
+                                       "--subset", "training", "--view", "occlusion", "--gtdb", str(sample_gtdb),
+                                       "--out", str(tmp_path / "other")])
+    assert res.exit_code == 1 and "Traceback" not in res.output + res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith(f"error: {sample_gtdb}: holds no frame 000003 in split val")
+    assert not (tmp_path / "other").exists()
