@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from btc_prep.jit import njit
 
 from .boxes import rotate_xy, unrotate_xy
-from .roi_pool import GRID_SHIFTS, uses_numba_kernels
+from .roi_pool import grid_shifts, uses_numba_kernels
 
 # Candidate (proposal, point) distances computed at once: bounds the (R, 27, M) temporaries.
 _DISTANCES_PER_CHUNK = 1 << 23
@@ -57,7 +57,7 @@ class PointSet:
 
 def grid_centres(rois: Tensor, shift_lambda: float) -> Tensor:
     """Centres of the 27 shifted local grids of each RoI (N, 7) -> (N, 27, 3), in GRID_SHIFTS order."""
-    shifts = torch.tensor(GRID_SHIFTS, dtype=rois.dtype, device=rois.device) * shift_lambda
+    shifts = grid_shifts(rois.dtype, rois.device) * shift_lambda
     local = shifts[None] * rois[:, None, 3:6]
     x, y = rotate_xy(local[..., 0], local[..., 1], rois[:, 6:7])
     return torch.stack([x, y, local[..., 2]], dim=-1) + rois[:, None, :3]
@@ -77,27 +77,16 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
                 torch.zeros(num_groups, per_group, dtype=torch.long, device=dev)) for k in nsamples]
     if num_groups == 0 or points.shape[0] == 0:
         return results
-    # Candidates: points of the group's sample within its reach, in point order, sample by sample.
-    groups, cands = [], []
-    for b in torch.unique(centre_batch).tolist():
-        g_of_b = torch.nonzero(centre_batch == b, as_tuple=True)[0]
-        p_of_b = torch.nonzero(point_batch == b, as_tuple=True)[0]
-        if p_of_b.numel() == 0:
-            continue
-        d2 = torch.cdist(reach_from[g_of_b].double(), points[p_of_b].double()).pow(2)  # (R_b, P_b)
-        g, p = torch.nonzero(d2 <= reach[g_of_b].double()[:, None].pow(2), as_tuple=True)  # row-major
-        groups.append(g_of_b[g])
-        cands.append(p_of_b[p])
-    if not groups:
-        return results
-    group, order = torch.sort(torch.cat(groups), stable=True)  # point order kept within each group
-    cand = torch.cat(cands)[order]
-    counts = torch.bincount(group, minlength=num_groups)
-    width = int(counts.max()) if counts.numel() else 0
-    if width == 0:
-        return results
-    if uses_numba_kernels(points):
-        offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+    # Candidates: the points of the group's sample within its reach, in one (group, point) mask for the whole
+    # batch, whose size is then read once instead of once per sample.
+    step = max(1, _DISTANCES_PER_CHUNK // points.shape[0])
+    mask = torch.cat([(torch.cdist(reach_from[lo:lo + step].double(), points.double(),
+                                   compute_mode="donot_use_mm_for_euclid_dist") <= reach[lo:lo + step, None].double())
+                      & (centre_batch[lo:lo + step, None] == point_batch[None])
+                      for lo in range(0, num_groups, step)])
+    if uses_numba_kernels(points):  # on the host nonzero waits for nothing, and beats nonzero_static there
+        group, cand = torch.nonzero(mask, as_tuple=True)  # row-major: point order within each group
+        offsets = torch.cat([group.new_zeros(1), torch.cumsum(torch.bincount(group, minlength=num_groups), 0)])
         kmax = max(nsamples)
         idx = torch.empty(len(nsamples), num_groups, per_group, kmax, dtype=torch.long)
         found = torch.empty(len(nsamples), num_groups, per_group, dtype=torch.long)
@@ -105,9 +94,13 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
         _ball_query_kernel(points.contiguous().numpy(), cand.numpy(), offsets.numpy(), centres.contiguous().numpy(),
                            radii2.numpy(), torch.tensor(nsamples).numpy(), idx.numpy(), found.numpy())
         return [(idx[r, :, :, :k], found[r]) for r, k in enumerate(nsamples)]
-    slot = torch.arange(group.numel(), device=dev) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+    counts = mask.sum(dim=1)
+    total, width = torch.stack([counts.sum(), counts.max()]).tolist()
+    if width == 0:
+        return results
+    group, cand = torch.nonzero_static(mask, size=total).unbind(1)
     table = torch.full((num_groups, width), -1, dtype=torch.long, device=dev)
-    table[group, slot] = cand
+    table[group, torch.arange(total, device=dev) - (torch.cumsum(counts, 0) - counts)[group]] = cand
     step = max(1, _DISTANCES_PER_CHUNK // max(1, per_group * width))
     for lo in range(0, num_groups, step):
         hi = min(num_groups, lo + step)
@@ -116,16 +109,15 @@ def ball_query(points: Tensor, point_batch: Tensor, centres: Tensor, centre_batc
         cand_xyz = points[rows.clamp(min=0)]  # (G, M, 3)
         dist2 = (centres[lo:hi, :, None, :] - cand_xyz[:, None, :, :]).pow(2).sum(-1)  # (G, S, M)
         for (idx, found), radius, k in zip(results, radii, nsamples):
-            inside = (dist2 < radius * radius) & valid[:, None, :]
-            rank = torch.cumsum(inside, dim=-1)
-            g, s, m = torch.nonzero(inside & (rank <= k), as_tuple=True)
-            chosen = torch.full((hi - lo, per_group, k), -1, dtype=torch.long, device=dev)
-            chosen[g, s, rank[g, s, m] - 1] = rows[g, m]
-            n = rank[..., -1].clamp(max=k)
-            first = chosen[..., :1].clamp(min=0)
-            chosen = torch.where(chosen >= 0, chosen, first)
-            idx[lo:hi] = chosen
-            found[lo:hi] = n
+            # rank[..., m] counts the in-ball candidates up to m, so hit j is where it first reaches j + 1: a
+            # search instead of a nonzero, whose size the host would wait for.
+            rank = torch.cumsum((dist2 < radius * radius) & valid[:, None, :], dim=-1)
+            hit = torch.searchsorted(rank, torch.arange(1, k + 1, device=dev).repeat(hi - lo, per_group, 1))
+            got = hit < width
+            chosen = torch.gather(rows[:, None, :].expand(-1, per_group, -1), 2, hit.clamp(max=width - 1))
+            first = torch.where(got[..., :1], chosen[..., :1], 0)
+            idx[lo:hi] = torch.where(got, chosen, first)
+            found[lo:hi] = rank[..., -1].clamp(max=k)
     return results
 
 

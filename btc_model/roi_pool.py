@@ -9,7 +9,6 @@ trilinear interpolation; absent sites and sites outside the map count as zeros (
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,9 +21,18 @@ from .boxes import rotate_xy
 from .data.voxelize import VoxelGrid
 from .sparse import SparseTensor, flat_keys
 from .sparse.threads import run_two
+from .sync_count import device_constant
 
-# The 27 grid shifts (i, j, k) along local (x, y, z) in units of lambda x (l, w, h); z varies slowest.
-GRID_SHIFTS = tuple((i, j, k) for k, j, i in itertools.product((-1, 0, 1), repeat=3))
+
+def grid_shifts(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """The 27 grid shifts (i, j, k) along local (x, y, z) in units of lambda x (l, w, h), i varying fastest and
+    k slowest: (27, 3). Made from an arange on `device`, where a table from the host would be a copy to wait
+    for."""
+    n = torch.arange(27, device=device)
+    return (torch.stack([n % 3, n // 3 % 3, n // 9], dim=1) - 1).to(dtype)
+
+
+GRID_SHIFTS = tuple(tuple(shift) for shift in grid_shifts(torch.long, torch.device("cpu")).tolist())
 # Points whose 8 corner keys trilinear_sample looks up at once; bounds the (points, 8, 4) int64 temporaries.
 _LOOKUP_POINTS = 1 << 16
 
@@ -73,7 +81,7 @@ def local_grid_points(rois: Tensor, grid_size: tuple[int, int, int], shift_lambd
     gx, gy, gz = grid_size
     dtype, dev = rois.dtype, rois.device
     size = rois[:, 3:6]  # (N, 3) = (l, w, h) along local (x, y, z)
-    shifts = torch.tensor(GRID_SHIFTS, dtype=dtype, device=dev) * shift_lambda  # (27, 3)
+    shifts = grid_shifts(dtype, dev) * shift_lambda  # (27, 3)
 
     def centres(n: int) -> Tensor:
         return (torch.arange(n, dtype=dtype, device=dev) + 0.5) / n - 0.5
@@ -145,8 +153,8 @@ class _WeightedGather(torch.autograd.Function):
     """out[p] = sum_k weights[p, k] * table[rows[p, k]] over the corners k with rows >= 0 (-1 = absent).
 
     On CPU one numba pass over the points writes each output row once (no (P, C) temporaries); elsewhere
-    corner by corner, only the hits are gathered and scattered. The two give the same bits: the same products,
-    summed in the same order. The backward keeps only rows and weights (no (P, 8, C) gathered copy).
+    corner by corner over every point, a miss adding an exact zero. The two give the same bits: the same
+    products, summed in the same order. The backward keeps only rows and weights (no (P, 8, C) gathered copy).
     """
 
     @staticmethod
@@ -158,23 +166,24 @@ class _WeightedGather(torch.autograd.Function):
             _by_channel_halves(_gather_kernel, table.detach().contiguous(), rows, weights, out)
             return out
         out = table.new_zeros(rows.shape[0], table.shape[1])
-        for k in range(rows.shape[1]):
-            point = torch.nonzero(rows[:, k] >= 0, as_tuple=True)[0]
-            row, w = rows[point, k], weights[point, k:k + 1]
-            out.index_add_(0, point, table.index_select(0, row) * w)  # each point once per corner: no clash
+        for k in range(rows.shape[1]):  # all points: selecting the hits would need their count on the host
+            hit = rows[:, k:k + 1] >= 0
+            out += torch.where(hit, table.index_select(0, rows[:, k].clamp(min=0)) * weights[:, k:k + 1], 0)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         rows, weights = ctx.saved_tensors
-        grad_table = grad.new_zeros(ctx.table_rows, grad.shape[1])
         if uses_numba_kernels(grad):
+            grad_table = grad.new_zeros(ctx.table_rows, grad.shape[1])
             _by_channel_halves(_scatter_kernel, grad.contiguous(), rows, weights, grad_table)
             return grad_table, None, None
+        # A miss goes to an extra last row, dropped after: no selection, whose size the host would wait for.
+        grad_table = grad.new_zeros(ctx.table_rows + 1, grad.shape[1])
         for k in range(rows.shape[1]):
-            point = torch.nonzero(rows[:, k] >= 0, as_tuple=True)[0]
-            grad_table.index_add_(0, rows[point, k], grad.index_select(0, point) * weights[point, k:k + 1])
-        return grad_table, None, None
+            row = torch.where(rows[:, k] >= 0, rows[:, k], ctx.table_rows)
+            grad_table.index_add_(0, row, grad * weights[:, k:k + 1])
+        return grad_table[:-1], None, None
 
 
 @njit(nogil=True)
@@ -253,8 +262,8 @@ def _corners(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index:
     itertools.product((0, 1), repeat=3) order of (dx, dy, dz)."""
     n_points = points.shape[0]
     dev = points.device
-    origin = torch.tensor(frame.origin, dtype=points.dtype, device=dev)
-    step = torch.tensor(frame.step, dtype=points.dtype, device=dev)
+    origin = device_constant(frame.origin, points.dtype, dev)
+    step = device_constant(frame.step, points.dtype, dev)
     zs, ys, xs = source.spatial_shape
     if uses_numba_kernels(points) and uses_numba_kernels(source.features):
         # A dense table of site rows: 4 bytes per cell of the map (5.6 MB per sample for the paper's
@@ -274,8 +283,9 @@ def _corners(source: SparseTensor, frame: MapFrame, points: Tensor, batch_index:
     keys = flat_keys(source.indices, source.spatial_shape, pad)
     order = torch.argsort(keys)
     sorted_keys = keys[order]
-    size = torch.tensor([xs, ys, zs], device=dev)
-    corners = torch.tensor(list(itertools.product((0, 1), repeat=3)), device=dev)  # (8, 3) as (dx, dy, dz)
+    size = device_constant((xs, ys, zs), torch.long, dev)
+    k = torch.arange(8, device=dev)
+    corners = torch.stack([k >> 2, (k >> 1) & 1, k & 1], dim=1)  # (8, 3) as (dx, dy, dz)
     yp, xp = ys + 2, xs + 2
     corner_offsets = (corners[:, 2] * yp + corners[:, 1]) * xp + corners[:, 0]
     all_rows, all_weights = [], []

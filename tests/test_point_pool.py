@@ -10,6 +10,7 @@ import torch
 from btc_model import point_pool
 from btc_model.point_pool import PointBranch, PointSet, ball_query, grid_centres
 from btc_model.roi_pool import GRID_SHIFTS, local_grid_points
+from btc_model.sync_count import SyncCounter, gpu_paths
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -29,28 +30,46 @@ def brute_ball_query(points, point_batch, centres, centre_batch, radius, k):
     return idx, found
 
 
+RADII, NSAMPLES = (0.3, 0.6, 1.2), (4, 8, 20)
+
+
+def two_sample_query(seed: int) -> tuple:
+    """ball_query's arguments for two samples' random points and three RoIs (the samples interleaved; the last
+    RoI has no point near)."""
+    g = torch.Generator().manual_seed(seed)
+    points = torch.rand(300, 3, generator=g, dtype=torch.float64) * torch.tensor([6.0, 4.0, 2.0], dtype=torch.float64)
+    point_batch = (torch.rand(300, generator=g) < 0.4).long()
+    rois = torch.tensor([[2.0, 2.0, 1.0, 2.0, 1.0, 1.0, 0.4], [4.0, 1.0, 1.0, 1.5, 1.0, 0.8, -1.0],
+                         [30.0, 30.0, 1.0, 1.0, 1.0, 1.0, 0.0]], dtype=torch.float64)
+    roi_batch = torch.tensor([0, 1, 0])
+    centres = grid_centres(rois, 0.25)
+    spread = (centres - rois[:, None, :3]).norm(dim=-1).amax(1)
+    return points, point_batch, centres, roi_batch, rois[:, :3], spread + max(RADII), RADII, NSAMPLES
+
+
 @pytest.mark.parametrize("kernel", [True, False], ids=["cpu-kernel", "torch-ops"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ball_query_matches_brute_force(monkeypatch, seed, kernel):
     """Both paths (the CPU kernel and the torch ops other devices run) against brute force."""
     monkeypatch.setattr(point_pool, "uses_numba_kernels", lambda tensor: kernel)
-    g = torch.Generator().manual_seed(seed)
-    points = torch.rand(300, 3, generator=g, dtype=torch.float64) * torch.tensor([6.0, 4.0, 2.0], dtype=torch.float64)
-    point_batch = (torch.rand(300, generator=g) < 0.4).long()
-    rois = torch.tensor([[2.0, 2.0, 1.0, 2.0, 1.0, 1.0, 0.4], [4.0, 1.0, 1.0, 1.5, 1.0, 0.8, -1.0],
-                         [30.0, 30.0, 1.0, 1.0, 1.0, 1.0, 0.0]], dtype=torch.float64)  # the last: no points near
-    roi_batch = torch.tensor([0, 1, 0])
-    centres = grid_centres(rois, 0.25)
-    radii, ks = (0.3, 0.6, 1.2), (4, 8, 20)
-    spread = (centres - rois[:, None, :3]).norm(dim=-1).amax(1)
-    got = ball_query(points, point_batch, centres, roi_batch, rois[:, :3], spread + max(radii), radii, ks)
-    for (idx, found), radius, k in zip(got, radii, ks):
+    query = two_sample_query(seed)
+    points, point_batch, centres, roi_batch = query[:4]
+    got = ball_query(*query)
+    for (idx, found), radius, k in zip(got, RADII, NSAMPLES):
         ref_idx, ref_found = brute_ball_query(points, point_batch, centres, roi_batch, radius, k)
         assert torch.equal(found, ref_found)
         assert torch.equal(idx, ref_idx)
     assert int(got[2][1][:2].min()) > 0 and int(got[2][1][2].max()) == 0  # balls hit; far RoI's are empty
     assert int((got[2][1] == 20).sum()) > 0  # some 1.2 m balls are full: the k cap is exercised
 
+
+def test_ball_query_on_the_gpu_ops_waits_once():
+    """On the ops a GPU runs, the whole batch's query waits for the host once: the candidate count and width."""
+    query, rois = two_sample_query(0), torch.rand(2, 7)  # made outside the counter: device tensors to it
+    with gpu_paths(), SyncCounter() as counter:
+        ball_query(*query)
+        grid_centres(rois, 0.25)
+    assert counter.total == 1, dict(counter.sites)
 
 
 def test_ball_query_paths_agree_in_float32(monkeypatch):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -18,9 +19,10 @@ from btc_model.fusion import max_pool_occupancy
 from btc_model.roi_head import (FGEO_PADDINGS, LocalGeometry, RoiHead, RoiOutput, RoiTargets, SparseGridAggregation,
                                 confidence_target, decode_residuals, encode_residuals, match_rois, subsample_rois)
 from btc_model import roi_pool
-from btc_model.roi_pool import GRID_SHIFTS, MapFrame, local_grid_points, trilinear_sample
+from btc_model.roi_pool import GRID_SHIFTS, MapFrame, grid_shifts, local_grid_points, trilinear_sample
 from btc_model.rpn import smooth_l1, wrap_angle
 from btc_model.sparse import SparseConv3d, SparseTensor
+from btc_model.sync_count import SyncCounter, gpu_paths
 
 GRID = VoxelGrid((0.0, -6.4, -3.0, 12.8, 6.4, 1.0), (0.05, 0.05, 0.1))  # 40 x 256 x 256 voxels
 STAGES = (4, 8, 8, 8)
@@ -98,6 +100,11 @@ def test_local_grid_rotated_90_degrees():
         torch.testing.assert_close(grid.mean(dim=0), torch.tensor(centre, dtype=torch.float64))
 
 
+def test_grid_shifts_run_i_fastest_and_k_slowest():
+    assert GRID_SHIFTS == tuple((i, j, k) for k, j, i in itertools.product((-1, 0, 1), repeat=3))
+    assert torch.equal(grid_shifts(torch.float64, torch.device("cpu")), torch.tensor(GRID_SHIFTS, dtype=torch.float64))
+
+
 def test_map_frame_after_psi_convs_hand_worked():
     frame = MapFrame.after_convs(VoxelGrid((0.0, -40.0, -3.0, 70.4, 40.0, 1.0), (0.05, 0.05, 0.1)), FGEO_PADDINGS)
     # x / y (padding 1 at every stage): stage-4 cell o is centred on voxel 8 o; z (paddings 1, 1, 0): cell 0
@@ -164,6 +171,17 @@ def test_weighted_gather_kernels_give_the_torch_loops_bits(monkeypatch, dtype, t
     slow = run()
     assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
     assert torch.all(fast[0][:5] == 0) and fast[1].abs().sum() > 0
+
+
+def test_trilinear_pooling_on_the_gpu_ops_never_waits():
+    """The torch lookup and gather, forward and backward, take no data-dependent size and copy no constant."""
+    source, frame, points, batch = _random_map(torch.Generator().manual_seed(11), torch.float32)
+    features = source.features.clone().requires_grad_()
+    source = SparseTensor(features, source.indices, source.spatial_shape, source.batch_size)
+    with gpu_paths(), SyncCounter() as counter:
+        trilinear_sample(source, frame, points, batch).sum().backward()
+    assert counter.total == 0, dict(counter.sites)
+    assert features.grad.abs().sum() > 0
 
 
 def _random_map(g: torch.Generator, dtype: torch.dtype) -> tuple[SparseTensor, MapFrame, torch.Tensor, torch.Tensor]:
