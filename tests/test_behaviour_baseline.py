@@ -125,6 +125,7 @@ def test_prep_tables_unchanged(kitti_root, tmp_path):
     assert_summaries_close(prep_summaries(kitti_root, tmp_path), _recorded()["prep"])
 
 
+@pytest.mark.slow
 def test_training_losses_unchanged(tmp_path):
     record = _recorded()["train"]
     losses = train_losses(tmp_path)

@@ -40,6 +40,7 @@ def settings(tmp_path_factory) -> dict:
             "frames": 4, "epochs": 3}
 
 
+@pytest.mark.slow
 def test_stopped_run_resumes_to_the_uninterrupted_record(tmp_path, settings):
     bench = bench_ablation()
     whole, ran = bench.sweep(tmp_path / "whole", settings, [0], ["BtcDet_1"], jobs=1, threads=1)

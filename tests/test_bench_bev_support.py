@@ -46,6 +46,7 @@ def test_masked_forward_refuses_training_mode():
         bench().masked_bev_forward(bev.train(), torch.zeros(1, 6, 8, 8))
 
 
+@pytest.mark.slow
 def test_bad_arguments_stop_with_one_line(tmp_path):
     """An out-of-range --dense-above or --repeats, or no KITTI sample, stops before any work with argparse's error
     line, writing nothing."""

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
@@ -87,6 +88,7 @@ def test_sparse_conv_flops_equal_brute_force_pairs():
     assert tally.flops["backward"] == 2 * tally.flops["psi"]  # both need their input's and weight's gradients
 
 
+@pytest.mark.slow
 def test_floor_refusals_name_the_problem(tmp_path):
     """--floor with --against, or without the KITTI sample, stops before any work with argparse's error line."""
     script = str(REPO / "benchmarks" / "bench_train.py")

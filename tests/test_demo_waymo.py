@@ -11,6 +11,7 @@ from btc_prep.parquet_io import table_metadata
 from cli.demo import main as demo
 
 
+@pytest.mark.slow
 def test_waymo_demo_prints_the_waymo_table(tmp_path, torch_one_thread):
     out = tmp_path / "demo"
     result = CliRunner().invoke(demo, ["--dataset", "waymo", "--out", str(out), "--segments", "1,1", "--frames", "1",

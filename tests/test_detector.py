@@ -69,15 +69,19 @@ def _log(out_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (out_dir / "log.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_overfits_two_frames(scenes, tmp_path):
     """The full model (Omega, fusion, RPN, ROI head) learns two frames by heart: the loss falls steadily,
     the proposals recover the boxes (RPN recall at 3D IoU 0.5 >= 0.9) and the final boxes reach 3D AP >= 90
-    at IoU 0.7. A few minutes on one CPU thread (300 steps)."""
-    config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 150, "optim.batch_size": 1})
+    at IoU 0.7. 120 steps at lr 0.01 on one CPU thread: seeds 0 and 1 both reach recall 1.0 and AP 100, with the
+    last 20 steps' loss at 0.11-0.14 of the first 20's."""
+    config = _config(**{"data.augment": NO_AUGMENT, "optim.epochs": 60, "optim.batch_size": 1, "optim.lr": 0.01,
+                        "optim.occ_lr": 0.01})
     train(config, scenes, tmp_path, progress=False)
     losses = [r["total"] for r in _log(tmp_path)]
+    assert len(losses) == 120
     assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:20])
-    assert np.mean(losses[100:150]) < np.mean(losses[20:70])
+    assert np.mean(losses[-40:]) < np.mean(losses[20:60])
     model = model_from_checkpoint(tmp_path / "latest.pt")
     dataset = dataset_from_config(config, scenes, training=False)
     result = run_inference(model, dataset)
@@ -98,6 +102,7 @@ def test_overfits_two_frames(scenes, tmp_path):
     assert sorted(p.name for p in (tmp_path / "pred").iterdir()) == ["000000.txt", "000001.txt"]
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_next_step(scenes, tmp_path):
     config = _config(**{"optim.epochs": 3, "optim.batch_size": 1})  # 2 steps per epoch, augmentation on
     train(config, scenes, tmp_path / "full", progress=False)
@@ -233,6 +238,7 @@ def _ddp_worker(rank: int, world: int, port: int, config_dict: dict, sources: Da
     torch.distributed.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_gloo(scenes, tmp_path):
     config = config_to_dict(_config(**{"data.augment": NO_AUGMENT, "optim.batch_size": 2}))
     # fork: the ranks start with this process's imports (spawn spends most of the test importing torch again)

@@ -123,6 +123,7 @@ def test_second_writer_refused_then_dead_writer_cleaned_up(sample_gtdb, tmp_path
             holder.wait()
 
 
+@pytest.mark.slow
 def test_sigkill_during_build_then_rerun_gives_the_same_bytes(kitti_root, tmp_path):
     """kill -9 while build-gtdb's two spawned workers run: the workers die with it (never to write beside a
     rerun), and a rerun's tables equal an uninterrupted run's byte for byte with nothing of the killed run
@@ -151,6 +152,7 @@ def test_sigkill_during_build_then_rerun_gives_the_same_bytes(kitti_root, tmp_pa
     assert sorted(p.name for p in killed.iterdir()) == ["frames_train.parquet", "objects_train.parquet"]
 
 
+@pytest.mark.slow
 def test_sigkill_during_a_waymo_shard_then_rerun_gives_the_same_bytes(tmp_path):
     """kill -9 while shard 1/2 of a Waymo build has written part of its points stores (its tables not yet),
     beside a finished shard 2/2: shard 2's files are untouched, and a rerun of shard 1 alone leaves the folder

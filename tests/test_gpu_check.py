@@ -63,6 +63,7 @@ def test_a_missing_package_is_named_in_one_line(tmp_path):
     assert "cannot import pyarrow" in line and "installs nothing" in line
 
 
+@pytest.mark.slow
 def test_cpu_dry_run_prints_every_row(tmp_path):
     out = tmp_path / "table.json"
     res = _run(["--device", "cpu", *FAST, "--out", str(out)])
@@ -83,6 +84,7 @@ def test_cpu_dry_run_prints_every_row(tmp_path):
     assert [r["check"] for s in written["steps"] for r in s["rows"]] == [r[1] for r in rows]
 
 
+@pytest.mark.slow
 def test_a_failing_step_is_a_fail_row_and_the_others_still_run(tmp_path):
     env = _sitecustomize(tmp_path, "import bench_sparse\n\ndef broken(*args, **kwargs):\n"
                                    "    raise RuntimeError('forced failure\\nsecond line')\n\n"

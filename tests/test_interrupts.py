@@ -22,6 +22,7 @@ from btc_prep.runtime import LOCK_NAME
 from processes import alive, pool_workers, require_proc, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
 _PROGRESS = re.compile(r"^[\w -]+: +\d+%\|.*\|")  # a tqdm bar's line
 
 

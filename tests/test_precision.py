@@ -160,6 +160,7 @@ def test_sparse_conv_under_autocast(layer, input_dtype, torch_pair_loop):
         torch.testing.assert_close(p.grad, want, rtol=2e-2, atol=5e-2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("overrides", [{}, {"model.roi.point_branches": True, "model.roi.aggregation": "sparse"}],
                          ids=["tiny", "paper-head"])
 def test_model_is_autocast_safe(scenes, overrides, torch_pair_loop):

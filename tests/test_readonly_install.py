@@ -50,6 +50,7 @@ def writable_again(tmp_path):
             path.chmod(path.stat().st_mode | stat.S_IWUSR)
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("writable_again")
 def test_a_read_only_install_runs_uncached_with_one_warning(tmp_path):
     install, home, tmp = tmp_path / "install", tmp_path / "home", tmp_path / "tmp"
@@ -77,6 +78,7 @@ def test_a_read_only_install_runs_uncached_with_one_warning(tmp_path):
     assert result.stderr.splitlines() == [warning]
 
 
+@pytest.mark.slow
 def test_a_writable_cache_folder_is_still_used(tmp_path):
     install, cache_dir = tmp_path / "install", tmp_path / "numba_cache"
     _copy_packages(install)

@@ -383,6 +383,7 @@ def _cli(gtdb: Path, out: Path, *extra: str, abort_after: int | None = None) -> 
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_identical_bytes(small_gtdb, tmp_path):
     whole, resumed = tmp_path / "whole", tmp_path / "resumed"
     assert _cli(small_gtdb, whole).returncode == 0

@@ -255,6 +255,7 @@ def test_filters_match_brute_force():
     assert len(idx) == len(pts)
 
 
+@pytest.mark.slow
 def test_box_voxels_match_brute_force():
     rng = np.random.default_rng(4)
     boxes = np.array([

@@ -55,6 +55,7 @@ def _random_rays(rng: np.random.Generator, centre: np.ndarray, spread: np.ndarra
     return origins, dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
 
 
+@pytest.mark.slow
 def test_ray_box_matches_ray_marching():
     rng = np.random.default_rng(7)
     step = 1e-3
@@ -480,6 +481,7 @@ def test_truncation_at_image_edge_and_unlabelled_outside():
 
 # ----------------------------------------------------------------------------------------------
 # determinism, layout, CLI
+@pytest.mark.slow
 def test_same_seed_same_bytes_any_threads_or_workers(tmp_path):
     config = dataclasses.replace(SynthConfig(), frames=3, seed=4)
     write_dataset(tmp_path / "a", config, progress=False)

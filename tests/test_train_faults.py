@@ -90,6 +90,7 @@ class _Killed(BaseException):
     """Stands in for SIGKILL: nothing after it runs, not even `finally`-style cleanup in train()."""
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_log(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
     real_save = train_module.save_checkpoint
 
@@ -211,6 +212,7 @@ def test_corrupt_checkpoint_is_one_error_line(scenes, config_file, uninterrupted
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_load_checkpoint_raises_input_error_for_any_bytes(tmp_path, uninterrupted):
     """Bytes flipped in a real checkpoint: either it still loads as a checkpoint or it is an InputError."""
     good = (uninterrupted / "checkpoint_epoch_1.pt").read_bytes()
@@ -337,6 +339,7 @@ def _opening_checkpoints_as(kind: type[io.FileIO]):
     return opener
 
 
+@pytest.mark.slow
 def test_disk_full_while_saving_keeps_the_last_checkpoint(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
     run = tmp_path / "run"
     before = _resumable(uninterrupted, run)
@@ -378,6 +381,7 @@ main(sys.argv[1:])
 """
 
 
+@pytest.mark.slow
 def test_sigterm_during_a_save_exits_cleanly(scenes, config_file, uninterrupted, tmp_path):
     run = tmp_path / "run"
     before = _resumable(uninterrupted, run)
@@ -419,6 +423,7 @@ def test_sigint_during_a_save_exits_cleanly(scenes, config_file, uninterrupted, 
     _assert_interrupted_cleanly(run, before)
 
 
+@pytest.mark.slow
 def test_unreadable_scan_in_a_worker_is_the_same_one_line(scenes, config_file, uninterrupted, tmp_path, monkeypatch):
     data = tmp_path / "data"
     shutil.copytree(scenes.data_root, data)

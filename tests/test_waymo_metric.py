@@ -463,7 +463,7 @@ def test_cli_waymo_bad_inputs(waymo_files):
     res = _run(["--pred", str(pred)])
     assert res.exit_code == 2 and "needs --gtdb and --pred" in res.output
     res = _run([*base, "--pred", str(pred), "--config", "kitti_car"])
-    assert res.exit_code == 2 and "--config, --out-dir and --device go with --checkpoint" in res.output
+    assert res.exit_code == 2 and "--config, --out-dir, --device and --workers go with --checkpoint" in res.output
     res = _run([*base, "--pred", str(pred), "--checkpoint", str(pred)])
     assert res.exit_code == 2 and "either --checkpoint or --pred" in res.output
     res = _run([*base, "--pred", str(pred), "--out-json", str(pred)])

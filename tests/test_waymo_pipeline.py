@@ -158,6 +158,7 @@ def test_shards_from_other_settings_are_refused(v2_root, tmp_path):
         open_split(tmp_path, "training")
 
 
+@pytest.mark.slow
 def test_pipeline_end_to_end(v2_root, tmp_path, torch_one_thread):
     from btc_model.data.dataset import DataSources
     from btc_model.evaluation.waymo import evaluate_waymo, load_waymo
