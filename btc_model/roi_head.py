@@ -183,7 +183,8 @@ def _pick(n: int, count: int, replace: bool, generator: torch.Generator | None) 
 
 
 def subsample_rois(max_iou: Tensor, settings: RoiConfig, generator: torch.Generator | None = None) -> Tensor:
-    """Indices of the RoIs kept for training one frame (OpenPCDet's PV-RCNN sampler).
+    """Indices (on the host, where the sampler draws them) of the RoIs kept for training one frame (OpenPCDet's
+    PV-RCNN sampler).
 
     fg: IoU >= min(reg_fg, cls_fg) threshold, at most round(fg_ratio * rois_per_image), without replacement.
     bg fills the rest: hard bg IoU in [bg_low_threshold, fg threshold), easy bg below bg_low_threshold,
@@ -211,7 +212,7 @@ def subsample_rois(max_iou: Tensor, settings: RoiConfig, generator: torch.Genera
         bg = pool[_pick(pool.numel(), bg_count, True, generator)]
     else:
         bg = fg[:0]
-    return torch.cat([fg, bg]).to(max_iou.device)
+    return torch.cat([fg, bg])
 
 
 def match_rois(rois: Tensor, roi_labels: Tensor, gt: Tensor, gt_labels: Tensor) -> tuple[Tensor, Tensor]:
@@ -421,7 +422,8 @@ class RoiHead(nn.Module):
         rois = torch.cat([p.boxes.detach() for p in proposals]).to(dev)
         labels = torch.cat([p.labels for p in proposals]).to(dev).long()
         scores = torch.cat([p.scores.detach() for p in proposals]).to(dev)
-        batch_index = torch.cat([torch.full((len(p),), b, dtype=torch.long) for b, p in enumerate(proposals)]).to(dev)
+        batch_index = torch.cat([torch.full((len(p),), b, dtype=torch.long, device=dev)
+                                 for b, p in enumerate(proposals)])
         n = rois.shape[0]
         if n == 0:
             empty = backbone.stages[3].features.new_zeros(0)
@@ -454,8 +456,7 @@ class RoiHead(nn.Module):
         if not (len(proposals) == len(gt_boxes) == len(gt_labels)):
             raise ValueError(f"{len(proposals)} proposal sets, {len(gt_boxes)} GT box and {len(gt_labels)} label tensors")
         s = self.settings
-        out: list[Boxes] = []
-        parts: list[tuple[Tensor, Tensor]] = []
+        frames = []
         for props, gt, lab in zip(proposals, gt_boxes, gt_labels):
             rois, labels, scores = props.boxes.detach(), props.labels.long(), props.scores.detach()
             gt = gt.to(device=rois.device, dtype=rois.dtype)
@@ -465,8 +466,14 @@ class RoiHead(nn.Module):
             if s.add_gt_boxes:
                 rois, labels = torch.cat([rois, gt]), torch.cat([labels, lab])
                 scores = torch.cat([scores, scores.new_ones(gt.shape[0])])
-            max_iou, assigned = match_rois(rois, labels, gt, lab)
-            keep = subsample_rois(max_iou, s, generator)
+            frames.append((rois, labels, scores, gt, *match_rois(rois, labels, gt, lab)))
+        # The batch's IoUs go to the sampler on the host, and the kept indices back, in one copy each.
+        host_ious = torch.cat([f[4] for f in frames]).cpu().split([f[4].shape[0] for f in frames])
+        keeps = [subsample_rois(iou, s, generator) for iou in host_ious]
+        keeps = torch.cat(keeps).to(frames[0][0].device).split([k.shape[0] for k in keeps])
+        out: list[Boxes] = []
+        parts: list[tuple[Tensor, Tensor]] = []
+        for (rois, labels, scores, gt, max_iou, assigned), keep in zip(frames, keeps):
             out.append(Boxes(rois[keep], scores[keep], labels[keep]))
             matched = gt[assigned[keep]] if gt.shape[0] else rois[keep]
             parts.append((max_iou[keep], matched))
@@ -498,9 +505,13 @@ class RoiHead(nn.Module):
         s = self.settings
         boxes = decode_residuals(output.residuals, output.rois.to(output.residuals.dtype))
         scores = torch.sigmoid(output.confidence)
+        # Every sample's RoIs above the threshold from one read of the per-sample counts.
+        samples = torch.arange(output.batch_size, device=scores.device)
+        selected = (output.batch_index[None] == samples[:, None]) & (scores >= s.score_threshold)[None]
+        counts = selected.sum(dim=1).tolist()
+        per_sample = torch.nonzero_static(selected, size=sum(counts))[:, 1].split(counts)
         result = []
-        for b in range(output.batch_size):
-            idx = torch.nonzero((output.batch_index == b) & (scores >= s.score_threshold), as_tuple=True)[0]
+        for idx in per_sample:
             keep = idx[classwise_nms(boxes[idx], scores[idx], output.roi_labels[idx], s.nms_iou_threshold,
                                      s.nms_pre_max, s.nms_post_max)]
             result.append(Boxes(boxes[keep], scores[keep], output.roi_labels[keep]))

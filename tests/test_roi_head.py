@@ -373,6 +373,23 @@ def test_targets_on_hand_made_boxes():
     assert torch.all(targets.ious == 0) and not targets.reg_mask.any() and torch.all(targets.residuals == 0)
 
 
+def _roi_head_waits(counter: SyncCounter) -> int:
+    return sum(n for (_, site), n in counter.sites.items() if site.startswith("btc_model/roi_head.py:"))
+
+
+def test_sampling_a_batch_copies_once_each_way():
+    """A batch's IoUs go to the sampler on the host in one copy, the kept indices back in one; the rest of the
+    batch's waits are the IoUs' own (boxes.py)."""
+    gt = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    props = [_shifted([0.8, 0.5, 0.2, 0.0]), _shifted([0.7, 0.3])]
+    head = RoiHead(GRID, STAGES, False, RoiConfig(rois_per_image=6, channels=4, shared_fc=(8,), branch_fc=(8,)))
+    labels = torch.tensor([1])
+    with gpu_paths(), SyncCounter() as counter:
+        sampled, _ = head.sample(props, [gt, gt], [labels, labels], torch.Generator().manual_seed(0))
+    assert _roi_head_waits(counter) == 2, dict(counter.sites)
+    assert [len(s) for s in sampled] == [6, 6]
+
+
 def test_residual_round_trip_and_hand_value():
     g = torch.Generator().manual_seed(5)
     rois = torch.cat([torch.randn(50, 3, generator=g) * 10, torch.rand(50, 3, generator=g) * 3 + 0.5,
@@ -420,7 +437,9 @@ def test_post_processing_keeps_best_per_class():
     residuals = torch.zeros(5, 7)
     residuals[3, 0] = 0.5 / math.sqrt(20.0)  # moves RoI 3 by +0.5 m along its heading
     output = RoiOutput(rois, labels, torch.ones(5), torch.tensor([0, 0, 0, 0, 1]), conf, residuals, 2)
-    dets = head.detections(output)
+    with gpu_paths(), SyncCounter() as counter:
+        dets = head.detections(output)
+    assert _roi_head_waits(counter) == 1, dict(counter.sites)  # the per-sample counts, read together
     assert len(dets) == 2 and len(dets[1]) == 0  # sample 1's only box is below the score threshold
     torch.testing.assert_close(dets[0].scores, torch.tensor([0.9, 0.5, 0.3]))
     assert dets[0].labels.tolist() == [1, 2, 1]
