@@ -117,7 +117,7 @@ def keep_sites(x: SparseTensor, test) -> SparseTensor:
     indice_dict: the index set may change, so the rulebooks of later layers belong to the kept sites."""
     if test is None:
         return SparseTensor(x.features, x.indices, x.spatial_shape, x.batch_size)
-    inside = test(x.indices)
+    inside = torch.nonzero(test(x.indices), as_tuple=True)[0]  # one wait for the size, not one per mask index
     return SparseTensor(x.features[inside], x.indices[inside], x.spatial_shape, x.batch_size)
 
 

@@ -13,9 +13,10 @@ import torch.nn.functional as F
 from btc_model.backbone import SparseBackbone
 from btc_model.data.voxelize import VoxelGrid
 from btc_model.fusion import gather_at, max_pool_occupancy, merge_into_input, spherical_to_cartesian_max
-from btc_model.occupancy_net import (OccupancyNet, OccupancyTargets, RegionSites, occupancy_focal_loss, spherical_input,
-                                     spherical_sparse_shape)
+from btc_model.occupancy_net import (OccupancyNet, OccupancyTargets, RegionSites, keep_sites, occupancy_focal_loss,
+                                     spherical_input, spherical_sparse_shape)
 from btc_model.sparse import SparseTensor
+from btc_model.sync_count import SyncCounter
 from btc_prep.spherical import SphericalGrid
 
 SMALL = SphericalGrid(voxel_size=(0.5, 2.0, 2.0), r_range=(2.0, 20.0), phi_range=(-20.0, 20.0),
@@ -123,6 +124,16 @@ def test_occupancy_net_predicts_at_new_sites_and_backpropagates():
                     if keep}
         # (half-resolution pruning only drops sites whose up-sampled footprint misses the region)
         assert {tuple(r) for r in pruned.indices.tolist()} == expected and len(expected) < len(out.indices)
+
+
+def test_keep_sites_keeps_the_passing_sites_in_order_with_one_wait():
+    x = _spherical_batch(np.random.default_rng(4))
+    passing = torch.from_numpy(np.random.default_rng(6).uniform(size=len(x.indices)) < 0.5)
+    with SyncCounter() as counter:
+        kept = keep_sites(x, lambda indices: passing)
+    assert counter.total == 1, dict(counter.sites)  # the number kept, for features and indices both
+    assert torch.equal(kept.indices, x.indices[passing]) and torch.equal(kept.features, x.features[passing])
+    assert 0 < len(kept.indices) < len(x.indices)
 
 
 def test_focal_loss_hand_computed():
