@@ -15,6 +15,7 @@ import pyarrow as pa
 import torch
 from tqdm import tqdm
 
+from btc_prep.errors import InputError
 from btc_prep.geometry import alpha_from_box, lidar_to_camera_boxes, project_boxes_to_image
 from btc_prep.kitti import Calib, KittiLayout, Labels, read_label, write_label
 from btc_prep.occupancy_metrics import OccupancyEvaluator, OccupancyMetrics
@@ -23,14 +24,14 @@ from btc_prep.runtime import OutputStage, atomic_path, check_output_files, check
 from btc_prep.waymo.frame import WAYMO_CLASSES
 
 from .boxes import Boxes, iou3d
-from .config import load_config
+from .config import BtcDetConfig, load_config
 from .data.collate import Batch, collate
 from .data.dataset import BtcDataset, DataSources, FrameSample
 from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
 from .evaluation.waymo import WaymoReport, evaluate_waymo, load_waymo
 from .precision import autocast, float_outputs
-from .train import dataset_from_config, model_from_checkpoint, require_frames
+from .train import checkpoint_config, dataset_from_config, load_checkpoint, model_from_checkpoint, require_frames
 
 RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
 
@@ -221,6 +222,15 @@ def evaluate_model(model: BtcDet, dataset: BtcDataset, device: str = "cpu", out_
     return result, inference
 
 
+def require_model_classes(checkpoint: str | Path, config: BtcDetConfig, classes: tuple[str, ...] | None) -> None:
+    """Refuse, before any inference or write, a class asked for that the checkpoint's model does not detect
+    (None: the model's own classes)."""
+    missing = [c for c in classes or () if c not in config.data.classes]
+    if missing:
+        raise InputError(checkpoint, f"the model detects no {', '.join(missing)}; its classes: "
+                                     f"{', '.join(config.data.classes)}")
+
+
 def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir: str | Path, split: str,
                         shapes_dir: str | Path | None = None, config_path: str | Path | None = None,
                         out_dir: str | Path | None = None, device: str = "cpu",
@@ -229,6 +239,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, gtdb_dir:
     """btc-eval --checkpoint: the checkpoint's model over a split, predictions to out_dir (default
     <checkpoint dir>/predictions_<split>), then evaluate_model."""
     model = model_from_checkpoint(checkpoint, device, load_config(config_path) if config_path else None)
+    require_model_classes(checkpoint, model.config, classes)
     out_dir = check_writable_dir(out_dir if out_dir else Path(checkpoint).parent / f"predictions_{split}")
     sources = DataSources(Path(data_root), Path(gtdb_dir), split, Path(shapes_dir) if shapes_dir else None)
     inputs = [Path(checkpoint), Path(data_root) / "training", *Path(gtdb_dir).glob(f"*_{split}.parquet")]
@@ -287,6 +298,8 @@ def evaluate_waymo_checkpoint(checkpoint: str | Path, gtdb_dir: str | Path, spli
                               progress: bool = False, workers: int = 0) -> tuple[WaymoReport, Path]:
     """btc-eval --dataset waymo --checkpoint: the checkpoint over a Waymo split, its detections table written to
     out_dir/detections_<split>.parquet (default: next to the checkpoint), then the Waymo metric of that table."""
+    config = load_config(config_path) if config_path else checkpoint_config(checkpoint, load_checkpoint(checkpoint))
+    require_model_classes(checkpoint, config, classes)
     out = Path(out_dir if out_dir else Path(checkpoint).parent) / f"detections_{split}.parquet"
     waymo_detections(checkpoint, gtdb_dir, split, out=out, config_path=config_path, device=device, progress=progress,
                      workers=workers)

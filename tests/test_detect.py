@@ -237,3 +237,23 @@ def test_an_error_in_a_worker_is_the_same_one_line(checkpoint, synth_root, tmp_p
         lines.append(errors[0])
     assert lines[0] == lines[1]
     assert not (tmp_path / "out").exists()
+
+
+def test_eval_refuses_a_class_the_model_does_not_have_before_any_work(checkpoint, kitti_root, sample_gtdb, tmp_path,
+                                                                       monkeypatch):
+    """btc-eval --checkpoint --classes Pedestrian on a Car model: one line naming the class and the model's
+    classes, before inference runs or any file is written."""
+    from btc_model import infer
+
+    def no_inference(*args, **kwargs):
+        raise AssertionError("inference ran before the classes were checked")
+
+    monkeypatch.setattr(infer, "run_inference", no_inference)
+    out = tmp_path / "pred"
+    res = CliRunner().invoke(eval_cli, ["--checkpoint", str(checkpoint), "--data-root", str(kitti_root),
+                                        "--gtdb", str(sample_gtdb), "--split", "val", "--classes", "Car,Pedestrian",
+                                        "--out-dir", str(out), "--out-json", str(tmp_path / "eval.json")])
+    assert res.exit_code == 1, res.output
+    assert res.stderr.strip().splitlines() == [
+        f"error: {checkpoint}: the model detects no Pedestrian; its classes: Car"], res.stderr
+    assert not out.exists() and not (tmp_path / "eval.json").exists()
