@@ -9,6 +9,7 @@ denominator is nan.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,5 +106,7 @@ def format_table(metrics: list[OccupancyMetrics]) -> str:
     lines = ["threshold  precision  recall    F1        accuracy  coverage"]
     for m in metrics:
         vals = [m.precision, m.recall, m.f1, m.accuracy, m.object_coverage]
-        lines.append(f"{m.threshold:<9.2f}  " + "  ".join(f"{100 * v:6.1f} % " for v in vals))
+        # 0 / 0 (nothing predicted, say) is undefined: n/a, not nan
+        lines.append(f"{m.threshold:<9.2f}  " + "  ".join("   n/a   " if math.isnan(v) else f"{100 * v:6.1f} % "
+                                                           for v in vals))
     return "\n".join(lines)

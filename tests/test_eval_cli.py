@@ -294,6 +294,8 @@ def test_extra_metric_groups_reach_table_and_json(sample, tmp_path):
     assert base.extra == {} and result.extra == {"occupancy": {"precision": 0.75, "recall": 0.5, "f1": 0.6}}
     assert "occupancy: precision 0.7500, recall 0.5000, f1 0.6000\n" in format_table(result)
     assert to_json_dict(result)["extra"] == {"occupancy": {"precision": 0.75, "recall": 0.5, "f1": 0.6}}
-    assert json.dumps(to_json_dict(result.with_extra("x", {"nan": float("nan")})), allow_nan=False)
+    undefined = result.with_extra("x", {"precision": float("nan")})  # 0 / 0: nothing predicted
+    assert to_json_dict(undefined)["extra"]["x"] == {"precision": None}
+    assert "x: precision n/a\n" in format_table(undefined) and "nan" not in format_table(undefined)
     with pytest.raises(ValueError, match="already present"):
         result.with_extra("occupancy", {"f1": 0.1})

@@ -46,6 +46,9 @@ def test_hand_made_counts():
     assert (m3.covered_boxes, m5.covered_boxes, m7.covered_boxes) == (2, 1, 1)
     assert m3.object_coverage == pytest.approx(2 / 3) and m3.num_boxes == 3
     assert "precision" in format_table([m3, m5, m7])
+    nothing = occupancy_metrics(np.zeros_like(prob), region, target, boxes, GRID)[0]  # no voxel predicted
+    assert nothing.tp + nothing.fp == 0 and math.isnan(nothing.precision)
+    assert "n/a" in format_table([nothing]) and "nan" not in format_table([nothing])
 
 
 def test_accumulates_over_frames_and_nan_when_undefined():

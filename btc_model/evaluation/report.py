@@ -15,7 +15,7 @@ _ROW_LABEL = {"bbox": "bbox AP:", "bev": "bev  AP:", "3d": "3d   AP:", "aos": "a
 
 
 def _fmt(value: float, digits: int) -> str:
-    return "nan" if math.isnan(value) else f"{value:.{digits}f}"
+    return "n/a" if math.isnan(value) else f"{value:.{digits}f}"  # 0 / 0, e.g. precision with nothing predicted
 
 
 def format_table(result: EvalResult) -> str:
