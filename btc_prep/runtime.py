@@ -328,8 +328,8 @@ def _signals_held() -> Iterator[None]:
         for s, handler in handlers.items():
             signal.signal(s, handler)
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        for s in dict.fromkeys(came):
-            signal.raise_signal(s)
+        for signum in dict.fromkeys(came):
+            signal.raise_signal(signum)
 
 
 @contextlib.contextmanager
