@@ -130,7 +130,9 @@ class SphericalOmega(_Omega):
             x = spherical_input(batch.spherical_coords, batch.spherical_features, self.spherical_grid,
                                 batch.batch_size)
             region = RegionSites(batch.regions)
-            logits = keep_sites(self.network(x, region), region.fine)
+            # Omega's output lies in region.fine already (its last layers are SubM); a tensor of its own lets
+            # Omega's rulebooks go.
+            logits = keep_sites(self.network(x, region), None)
         prob = torch.sigmoid(logits.features[:, 0])
         with timer("fusion"):
             cartesian = self._spherical_to_cartesian(prob, logits.indices, batch)
@@ -150,7 +152,7 @@ class CartesianOmega(_Omega):
     def forward(self, batch: Batch, voxels: SparseTensor, timer=no_timer) -> OccupancyOutput:
         with timer("omega"):
             region = CartesianRegionSites(batch.regions, self.voxel_grid, self.spherical_grid, batch.rotation)
-            logits = keep_sites(self.network(voxels, region), region.fine)
+            logits = keep_sites(self.network(voxels, region), None)  # as SphericalOmega's
         with timer("fusion"):
             prob, sites = self.fused(torch.sigmoid(logits.features[:, 0]), logits.indices)
             cartesian = SparseTensor(torch.stack([prob, torch.ones_like(prob)], dim=1), sites,
