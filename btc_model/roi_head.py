@@ -456,7 +456,7 @@ class RoiHead(nn.Module):
         if not (len(proposals) == len(gt_boxes) == len(gt_labels)):
             raise ValueError(f"{len(proposals)} proposal sets, {len(gt_boxes)} GT box and {len(gt_labels)} label tensors")
         s = self.settings
-        frames = []
+        frames, ious = [], []
         for props, gt, lab in zip(proposals, gt_boxes, gt_labels):
             rois, labels, scores = props.boxes.detach(), props.labels.long(), props.scores.detach()
             gt = gt.to(device=rois.device, dtype=rois.dtype)
@@ -466,14 +466,16 @@ class RoiHead(nn.Module):
             if s.add_gt_boxes:
                 rois, labels = torch.cat([rois, gt]), torch.cat([labels, lab])
                 scores = torch.cat([scores, scores.new_ones(gt.shape[0])])
-            frames.append((rois, labels, scores, gt, *match_rois(rois, labels, gt, lab)))
+            max_iou, assigned = match_rois(rois, labels, gt, lab)
+            frames.append((rois, labels, scores, gt, assigned))
+            ious.append(max_iou)
         # The batch's IoUs go to the sampler on the host, and the kept indices back, in one copy each.
-        host_ious = torch.cat([f[4] for f in frames]).cpu().split([f[4].shape[0] for f in frames])
+        host_ious = torch.cat(ious).cpu().split([iou.shape[0] for iou in ious])
         keeps = [subsample_rois(iou, s, generator) for iou in host_ious]
-        keeps = torch.cat(keeps).to(frames[0][0].device).split([k.shape[0] for k in keeps])
+        keeps = torch.cat(keeps).to(ious[0].device).split([k.shape[0] for k in keeps])
         out: list[Boxes] = []
         parts: list[tuple[Tensor, Tensor]] = []
-        for (rois, labels, scores, gt, max_iou, assigned), keep in zip(frames, keeps):
+        for (rois, labels, scores, gt, assigned), max_iou, keep in zip(frames, ious, keeps):
             out.append(Boxes(rois[keep], scores[keep], labels[keep]))
             matched = gt[assigned[keep]] if gt.shape[0] else rois[keep]
             parts.append((max_iou[keep], matched))
