@@ -498,6 +498,7 @@ def test_sparse_pooling_reads_only_nonzero_cells_with_the_same_bits():
     assert got[:54].abs().sum() > 0 and torch.all(got[54:] == 0)  # the far RoIs' grids see no site
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout, point_branches, aggregation",
                          [("paper", False, "dense"), ("released", False, "dense"), ("paper", True, "dense"),
                           ("paper", False, "sparse")])
