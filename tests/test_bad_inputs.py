@@ -890,6 +890,50 @@ def waymo_truncated_component_file(env, tmp):
     return _waymo_build_case(env, tmp, damage, "not a readable Parquet file")
 
 
+def _nan_in(component: str, column: str, value: float = float("nan")):
+    """A damage() that sets the first value of `column` in the first training segment's `component` file."""
+    def damage(v2):
+        path = _segment_file(v2, component)
+        table = pq.read_table(path)
+        index = table.schema.get_field_index(column)
+        col = table.column(column).combine_chunks()
+        if pa.types.is_floating(col.type):
+            values = col.to_numpy(zero_copy_only=False).copy()
+            values[0] = value
+            new = pa.array(values, col.type)
+        else:  # a list column: its first value
+            flat = col.values.to_numpy(zero_copy_only=False).copy()
+            flat[0] = value
+            new = (pa.FixedSizeListArray.from_arrays(pa.array(flat), col.type.list_size)
+                   if pa.types.is_fixed_size_list(col.type) else pa.ListArray.from_arrays(col.offsets, pa.array(flat)))
+        pq.write_table(table.set_column(index, table.schema.field(index), new), path)
+        return path
+    return damage
+
+
+@waymo_case
+def waymo_nan_box_size(env, tmp):
+    return _waymo_build_case(env, tmp, _nan_in("lidar_box", waymo_v2.BOX_SIZE[0]),
+                             "the box of row 0 holds a NaN or infinite value")
+
+
+@waymo_case
+def waymo_infinite_vehicle_pose(env, tmp):
+    return _waymo_build_case(env, tmp, _nan_in("vehicle_pose", waymo_v2.WORLD_FROM_VEHICLE, float("inf")),
+                             "world_from_vehicle.transform of row 0 holds a NaN or infinite value")
+
+
+@waymo_case
+def waymo_nan_in_a_range_image(env, tmp):
+    return _waymo_build_case(env, tmp, _nan_in("lidar", waymo_v2.RANGE_IMAGE[1][0]), "holds a NaN or infinite value")
+
+
+@waymo_case
+def waymo_zero_box_size(env, tmp):
+    return _waymo_build_case(env, tmp, _nan_in("lidar_box", waymo_v2.BOX_SIZE[1], 0.0),
+                             "the box of row 0 has a size <= 0")
+
+
 @waymo_case
 def waymo_missing_column(env, tmp):
     def damage(v2):
@@ -1157,3 +1201,11 @@ def test_debug_flag_shows_the_traceback(env, tmp_path):
     assert result.exit_code == 1 and not isinstance(result.exception, SystemExit)
     assert "non-positive dimensions" in str(result.exception)
 
+
+
+def test_the_documented_count_is_the_catalogue():
+    """docs/reliability.md states how many cases this catalogue holds."""
+    text = (REPO / "docs" / "reliability.md").read_text()
+    total, kitti, waymo = (int(n) for n in re.search(r"(\d+) cases: (\d+) on the real KITTI sample \(`CASES`\) "
+                                                     r"and (\d+) on a", text).groups())
+    assert (kitti, waymo, total) == (len(CASES), len(WAYMO_CASES), len(CASES) + len(WAYMO_CASES))

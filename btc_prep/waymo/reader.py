@@ -67,13 +67,21 @@ def _list_rows(table: pa.Table, column: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pc.list_flatten(col)), offsets
 
 
+def _finite_rows(values: np.ndarray, path: Path, what: str) -> np.ndarray:
+    """values (rows first), or InputError naming the file and the first row with a NaN or infinite value."""
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        raise InputError(path, f"{what} of row {int(np.flatnonzero(bad)[0])} holds a NaN or infinite value")
+    return values
+
+
 def _transforms(table: pa.Table, column: str, path: Path) -> np.ndarray:
     values, offsets = _list_rows(table, column)
     if np.any(np.diff(offsets) != 16):
         row = int(np.flatnonzero(np.diff(offsets) != 16)[0])
         raise InputError(path, f"{column} of row {row} has {int(np.diff(offsets)[row])} values, expected 16 "
                                "(a row-major 4 x 4 transform)")
-    return np.asarray(values, dtype=np.float64).reshape(-1, 4, 4)
+    return _finite_rows(np.asarray(values, dtype=np.float64).reshape(-1, 4, 4), path, column)
 
 
 def _image(values: np.ndarray, offsets: np.ndarray, shapes: np.ndarray, row: int, channels: int, what: str,
@@ -85,6 +93,8 @@ def _image(values: np.ndarray, offsets: np.ndarray, shapes: np.ndarray, row: int
     if flat.size != shape[0] * shape[1] * shape[2]:
         raise InputError(path, f"{what} has {flat.size} values, but its shape {list(shape)} needs "
                                f"{shape[0] * shape[1] * shape[2]}")
+    if not np.isfinite(flat).all():
+        raise InputError(path, f"{what} holds a NaN or infinite value")
     return flat.reshape(shape)
 
 
@@ -124,6 +134,9 @@ def _calibrations(path: Path, segment: str, lasers: tuple[int, ...]) -> dict[int
             raise InputError(path, f"no calibration for laser {laser} ({LASER_NAMES[laser]}) of segment {segment}")
         i = int(rows[0])
         values = np.asarray(incl[incl_offsets[i]:incl_offsets[i + 1]], dtype=np.float64)
+        if not np.isfinite([*values, lo[i], hi[i]]).all():
+            raise InputError(path, f"the beam inclinations of laser {laser} ({LASER_NAMES[laser]}) hold a NaN or "
+                                   "infinite value")
         out[laser] = _Calibration(extrinsics[i], values if len(values) else None, float(lo[i]), float(hi[i]))
     return out
 
@@ -262,7 +275,11 @@ def _boxes(path: Path, frame_filter: list) -> dict[int, _FrameBoxes]:
         return np.asarray(table.column(column).fill_null(0).to_numpy(zero_copy_only=False), dtype=dtype)
 
     ts = num(v2.TIMESTAMP, np.int64)
-    boxes = np.stack([num(c, np.float64) for c in (*v2.BOX_CENTER, *v2.BOX_SIZE, v2.BOX_HEADING)], axis=1)
+    boxes = _finite_rows(np.stack([num(c, np.float64) for c in (*v2.BOX_CENTER, *v2.BOX_SIZE, v2.BOX_HEADING)],
+                                  axis=1), path, "the box")
+    flat = np.flatnonzero((boxes[:, 3:6] <= 0).any(axis=1))
+    if len(flat):
+        raise InputError(path, f"the box of row {int(flat[0])} has a size <= 0: {boxes[flat[0], 3:6].tolist()}")
     boxes[:, 6] = wrap_angle(boxes[:, 6])
     types = num(v2.BOX_TYPE, np.int64)
     ids = table.column(v2.OBJECT_ID).to_pylist()
