@@ -105,7 +105,8 @@ def main(ctx, dataset, gt_dir, pred_dir, ids_file, allow_missing, checkpoint, co
         from btc_model.infer import default_workers, evaluate_checkpoint
 
         result = evaluate_checkpoint(checkpoint, data_root, gtdb_dir, split, shapes_dir=shapes_dir,
-                                     config_path=config_path, out_dir=out_dir, device=device, classes=classes,
+                                     config_path=config_path, out_dir=out_dir, device=device,
+                                     classes=classes if _given(ctx, "classes") else None,
                                      overlap_sets=overlap_sets, progress=True,
                                      workers=default_workers() if workers is None else workers)
     else:
@@ -131,10 +132,14 @@ def _param(ctx: click.Context, name: str) -> click.Parameter:
     return next(p for p in ctx.command.params if p.name == name)
 
 
+def _given(ctx: click.Context, name: str) -> bool:
+    """Whether the option was on the command line (not its default)."""
+    return ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+
+
 def _waymo(ctx: click.Context, pred_path, gtdb_dir, split, classes, allow_missing, out_json, checkpoint, config_path,
            out_dir, device, workers) -> None:
-    given = [_param(ctx, name).opts[0] for name in _KITTI_ONLY
-             if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
+    given = [_param(ctx, name).opts[0] for name in _KITTI_ONLY if _given(ctx, name)]
     if given:
         raise click.UsageError(f"{', '.join(given)}: not an option of --dataset waymo")
     if checkpoint:
@@ -147,7 +152,8 @@ def _waymo(ctx: click.Context, pred_path, gtdb_dir, split, classes, allow_missin
         from btc_model.infer import default_workers, evaluate_waymo_checkpoint
 
         report, written = evaluate_waymo_checkpoint(checkpoint, gtdb_dir, split, out_dir=out_dir,
-                                                    config_path=config_path, device=device, classes=classes,
+                                                    config_path=config_path, device=device,
+                                                    classes=classes if _given(ctx, "classes") else None,
                                                     progress=True,
                                                     workers=default_workers() if workers is None else workers)
         click.echo(f"detections: {written}", err=True)
