@@ -1,5 +1,5 @@
 """A plain (not editable) `pip install` works away from the source tree: configs load by name from the
-installed package, the console scripts run, and the demo runs end to end (at a tiny size)."""
+installed package, the console scripts run, and btc-train trains by a packaged config's name."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from conftest import synth_sources
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -43,18 +45,17 @@ def test_imports_come_from_the_install(installed, tmp_path):
     assert res.returncode == 0 and "kitti_car" in res.stdout, res.stderr
 
 
-def test_demo_and_train_by_config_name(installed, tmp_path):
+def test_console_scripts_and_train_by_config_name(installed, tmp_path):
+    """The console scripts of the install run; btc-train takes a packaged config by its name and trains a step on
+    a small generated split (made here by the checkout's code: the demo end to end is tests/test_demo_kitti.py)."""
     target, env = installed
     env = {**env, "PATH": f"{target / 'bin'}{os.pathsep}{env['PATH']}"}
-    demo = _run([sys.executable, "-m", "cli.demo", "--out", str(tmp_path / "demo"), "--frames", "4", "--epochs", "1"],
-                env, tmp_path)
-    assert demo.returncode == 0, demo.stderr[-2000:]
-    assert "Car AP" in demo.stdout
-    data = tmp_path / "demo" / "data"
-    # A packaged config by its name (the cheapest one: the console script and the name lookup are what is tested;
-    # test_imports_come_from_the_install loads kitti_car by name too).
-    train = _run(["btc-train", "--config", "synth_tiny", "--data-root", str(data), "--gtdb",
-                  str(tmp_path / "demo" / "gtdb"), "--out", str(tmp_path / "run"), "--max-steps", "1", "--threads", "2",
+    for script in ("btc-prep", "btc-eval", "btc-detect", "btc-viz"):
+        res = _run([script, "--help"], env, tmp_path)
+        assert res.returncode == 0 and "Usage:" in res.stdout, (script, res.stderr[-2000:])
+    sources = synth_sources(tmp_path / "data")
+    train = _run(["btc-train", "--config", "synth_tiny", "--data-root", str(sources.data_root), "--gtdb",
+                  str(sources.gtdb_dir), "--out", str(tmp_path / "run"), "--max-steps", "1", "--threads", "2",
                   "--workers", "0"], env, tmp_path)
     assert train.returncode == 0, train.stderr[-2000:]
-    assert (tmp_path / "run" / "latest.pt").is_file()
+    assert "trained 1 steps" in train.stdout and (tmp_path / "run" / "latest.pt").is_file()
