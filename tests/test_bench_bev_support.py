@@ -46,21 +46,20 @@ def test_masked_forward_refuses_training_mode():
         bench().masked_bev_forward(bev.train(), torch.zeros(1, 6, 8, 8))
 
 
-@pytest.mark.slow
-def test_bad_arguments_stop_with_one_line(tmp_path):
+def test_bad_arguments_stop_with_one_line(tmp_path, monkeypatch, capsys):
     """An out-of-range --dense-above or --repeats, or no KITTI sample, stops before any work with argparse's error
-    line, writing nothing."""
-    import subprocess
-
-    script = str(REPO / "benchmarks" / "bench_bev_support.py")
+    line, writing nothing. (The script's main in this process: what a subprocess would add is torch's import.)"""
+    monkeypatch.chdir(tmp_path)
     for extra, message in ((["--dense-above", "1.5"], "--dense-above in [0, 1]"),
                            (["--repeats", "0"], "--repeats must be at least 1"),
                            (["--kitti", str(tmp_path / "none")], "needs the KITTI sample")):
         if "--kitti" not in extra and not (REPO.parent / "shared" / "kitti_sample" / "ImageSets").is_dir():
             continue  # the sample is checked first
-        res = subprocess.run([sys.executable, script, *extra], capture_output=True, text=True, cwd=tmp_path,
-                             timeout=120)
-        assert res.returncode == 2
-        assert message in res.stderr.strip().splitlines()[-1]
-        assert res.stdout == ""
+        monkeypatch.setattr(sys, "argv", ["bench_bev_support.py", *extra])
+        with pytest.raises(SystemExit) as stop:
+            bench().main()
+        out, err = capsys.readouterr()
+        assert stop.value.code == 2
+        assert message in err.strip().splitlines()[-1]
+        assert out == ""
     assert list(tmp_path.iterdir()) == []

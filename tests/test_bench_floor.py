@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib.util
 import itertools
-import subprocess
 import sys
 from pathlib import Path
 
@@ -88,17 +87,19 @@ def test_sparse_conv_flops_equal_brute_force_pairs():
     assert tally.flops["backward"] == 2 * tally.flops["psi"]  # both need their input's and weight's gradients
 
 
-@pytest.mark.slow
-def test_floor_refusals_name_the_problem(tmp_path):
-    """--floor with --against, or without the KITTI sample, stops before any work with argparse's error line."""
-    script = str(REPO / "benchmarks" / "bench_train.py")
+def test_floor_refusals_name_the_problem(tmp_path, monkeypatch, capsys):
+    """--floor with --against, or without the KITTI sample, stops before any work with argparse's error line.
+    (The script's main in this process: what a subprocess would add is torch's import.)"""
+    monkeypatch.chdir(tmp_path)
     for extra, message in ((["--against", str(tmp_path)], "--floor measures this tree only"),
                            (["--kitti", str(tmp_path / "none")], "--floor needs the KITTI sample")):
-        res = subprocess.run([sys.executable, script, "--floor", *extra], capture_output=True, text=True,
-                             cwd=tmp_path, timeout=120)
-        assert res.returncode == 2
-        assert message in res.stderr.strip().splitlines()[-1]
-        assert res.stdout == ""
+        monkeypatch.setattr(sys, "argv", ["bench_train.py", "--floor", *extra])
+        with pytest.raises(SystemExit) as stop:
+            bench_train().main()
+        out, err = capsys.readouterr()
+        assert stop.value.code == 2
+        assert message in err.strip().splitlines()[-1]
+        assert out == ""
     assert list(tmp_path.iterdir()) == []
 
 
