@@ -10,7 +10,7 @@ setup() {
     if [ ! -x "$VENV/bin/python" ]; then
         python3 -m venv "$VENV"
     fi
-    if ! "$VENV/bin/python" -c "import btc_prep, btc_model, cli, pytest" 2>/dev/null \
+    if ! "$VENV/bin/python" -c "import btc_prep, btc_model, cli, pytest, xdist" 2>/dev/null \
        || [ pyproject.toml -nt "$VENV/.btcdet-installed" ]; then
         "$VENV/bin/python" -m pip install -q --upgrade pip
         # The CPU wheel of torch 2.13.0 first, so pip never picks a multi-GB CUDA build for the range.
@@ -34,7 +34,8 @@ case "$cmd" in
         # The gate first: lint the whole tree and type-check btc_prep (settings in pyproject.toml), then the tests.
         "$VENV/bin/ruff" check .
         "$VENV/bin/python" -m mypy
-        exec "$VENV/bin/python" -m pytest -q tests "$@"
+        # Two processes (pytest-xdist): the suite's tests are mostly single-threaded; `-n 0` runs them in one.
+        exec "$VENV/bin/python" -m pytest -q -n 2 tests "$@"
         ;;
     gpu-check)
         # No setup: a GPU machine may be offline, so gpu-check installs nothing. A python3 whose torch sees CUDA
