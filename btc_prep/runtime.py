@@ -212,9 +212,12 @@ class OutputStage:
 
     def __enter__(self) -> Self:
         check_apart(self.outputs, self.inputs)
-        self._makedirs(self.out_dir)
         try:
-            self._lock.acquire()
+            # Signals held: an interrupt between creating the folder or the lock file and noting it as ours would
+            # leave it behind; held, it lands here, after, and the rollback removes both.
+            with _signals_held():
+                self._makedirs(self.out_dir)
+                self._lock.acquire()
             remove_stale_temps(self.out_dir)
         except BaseException:
             self._rollback()
@@ -312,9 +315,9 @@ def worker_init(parent: int) -> None:
 
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM blocked in this thread (the one that forks the workers, which inherit its mask) and,
-    should one reach another thread of the process, only noted; the command's own handlers get what came
-    meanwhile at the end."""
+    """SIGINT and SIGTERM held back over a short critical section (creating an output's folder and lock, starting
+    a pool): blocked in this thread, so that processes it starts inherit the mask, and, should one reach another
+    thread of the process, only noted; the command's own handlers get what came meanwhile at the end."""
     held = (signal.SIGINT, signal.SIGTERM)
     if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
         yield
