@@ -30,7 +30,7 @@ def kitti_root() -> Path:
 
 @pytest.fixture(scope="session")
 def sample_gtdb(kitti_root, tmp_path_factory) -> Path:
-    """GT database of both splits of the real sample, built once per test session."""
+    """GT database of both splits of the real sample, built once per pytest run (per worker process)."""
     from btc_prep.gtdb import build_gtdb
 
     out = tmp_path_factory.mktemp("gtdb_sample")

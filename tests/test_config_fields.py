@@ -1,6 +1,6 @@
 """Every config field is read by some code, and every numeric field declares its valid range.
 
-A field that no code reads is a setting that silently does nothing (issue 13: data.fov_only was one). The first
+A field that no code reads is a setting that silently does nothing (data.fov_only once was one). The first
 test records which fields a tiny pipeline reads: one training step through `train`, then train- and eval-mode
 forwards of the options that read fields of their own (hard integration, the region map, Cartesian Omega,
 the point branches, both f_geo layouts and both aggregations, no ROI head).
