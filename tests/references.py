@@ -301,3 +301,18 @@ def compute_labels_numpy(points: np.ndarray, boxes: np.ndarray, shapes: Sequence
                          config: LabelConfig = LabelConfig()) -> OccupancyLabels:
     """The listed voxels of dense_labels_numpy, in linear-key order, as OccupancyLabels."""
     return dense_labels_numpy(points, boxes, shapes, num_own, grid, config).sparse(grid, config)
+
+
+# The rows of the paper's Tables 4 and 5 as config values: (occupancy.source, coords, integration, fusion_layers,
+# fuse_fgeo) of each variant.
+PAPER_VARIANTS = {
+    "BtcDet": ("learned", "spherical", "soft", (1, 2), True),
+    "BtcDet_1": ("none", "spherical", "soft", (), False),
+    "BtcDet_2": ("region_map", "spherical", "soft", (1, 2), True),
+    "BtcDet_3": ("learned", "cartesian", "soft", (1, 2), True),
+    "BtcDet_4": ("learned", "spherical", "hard", (1, 2), True),
+    "BtcDet_5": ("learned", "spherical", "soft", (), True),
+    "BtcDet_6": ("learned", "spherical", "soft", (1, 2), False),
+    "BtcDet_7": ("learned", "spherical", "soft", (1,), True),
+    "BtcDet_8": ("learned", "spherical", "soft", (1, 2, 3), True),
+}

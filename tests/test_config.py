@@ -11,6 +11,7 @@ import pytest
 from btc_model.config import (VARIANTS, BtcDetConfig, ConfigError, anchor_classes, config_from_dict,
                               config_to_dict, load_config, validate)
 from btc_prep.errors import InputError
+from references import PAPER_VARIANTS
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((REPO / "btc_model" / "configs").glob("*.toml"))
@@ -236,26 +237,12 @@ def test_from_dict_errors_are_config_errors():
     assert err.value.key == "model.bev"
 
 
-# Paper Tables 4 and 5: (source, coords, integration, fusion_layers, fuse_fgeo).
-EXPECTED_VARIANTS = {
-    "BtcDet": ("learned", "spherical", "soft", (1, 2), True),
-    "BtcDet_1": ("none", "spherical", "soft", (), False),
-    "BtcDet_2": ("region_map", "spherical", "soft", (1, 2), True),
-    "BtcDet_3": ("learned", "cartesian", "soft", (1, 2), True),
-    "BtcDet_4": ("learned", "spherical", "hard", (1, 2), True),
-    "BtcDet_5": ("learned", "spherical", "soft", (), True),
-    "BtcDet_6": ("learned", "spherical", "soft", (1, 2), False),
-    "BtcDet_7": ("learned", "spherical", "soft", (1,), True),
-    "BtcDet_8": ("learned", "spherical", "soft", (1, 2, 3), True),
-}
-
-
-@pytest.mark.parametrize("name", sorted(EXPECTED_VARIANTS))
+@pytest.mark.parametrize("name", sorted(PAPER_VARIANTS))
 def test_every_variant_resolves(tmp_path, name):
-    assert set(VARIANTS) == set(EXPECTED_VARIANTS)
+    assert set(VARIANTS) == set(PAPER_VARIANTS)
     c = load_config(write(tmp_path, f'variant = "{name}"\n[optim]\nepochs = 3\n'))
     occ = c.model.occupancy
-    assert (occ.source, occ.coords, occ.integration, occ.fusion_layers, occ.fuse_fgeo) == EXPECTED_VARIANTS[name]
+    assert (occ.source, occ.coords, occ.integration, occ.fusion_layers, occ.fuse_fgeo) == PAPER_VARIANTS[name]
     assert c.variant == name and c.optim.epochs == 3
     assert config_from_dict(config_to_dict(c)) == c
 

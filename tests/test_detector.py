@@ -24,6 +24,7 @@ from btc_model.roi_head import SparseGridAggregation
 from btc_model.train import dataset_from_config, model_from_checkpoint, train
 from cli.eval import main as eval_cli
 from conftest import synth_sources, tiny_config_tables
+from references import PAPER_VARIANTS
 
 REPO = Path(__file__).resolve().parents[1]
 NO_AUGMENT = {"gt_sampling": False, "flip_probability": 0.0, "rotation_range": [0.0, 0.0], "scale_range": [1.0, 1.0]}
@@ -124,22 +125,6 @@ def test_resume_refuses_another_config(scenes, tmp_path):
         train(other, scenes, tmp_path, resume=True, progress=False)
 
 
-# The rows of the paper's Tables 4 and 5: (what P(O_S)_perp is made of: "learned" by Omega, the binary
-# R_OC u R_SM "region_map" or "none"; the grid Omega learns on; the fused values: "soft" P, "hard"
-# 1(P >= 0.5) or "binary" 1 on every region voxel; the layers of Psi that take it; whether f_geo takes it).
-VARIANT_ROWS = {
-    "BtcDet": ("learned", "spherical", "soft", (1, 2), True),
-    "BtcDet_1": ("none", None, None, (), False),
-    "BtcDet_2": ("region_map", None, "binary", (1, 2), True),
-    "BtcDet_3": ("learned", "cartesian", "soft", (1, 2), True),
-    "BtcDet_4": ("learned", "spherical", "hard", (1, 2), True),
-    "BtcDet_5": ("learned", "spherical", "soft", (), True),
-    "BtcDet_6": ("learned", "spherical", "soft", (1, 2), False),
-    "BtcDet_7": ("learned", "spherical", "soft", (1,), True),
-    "BtcDet_8": ("learned", "spherical", "soft", (1, 2, 3), True),
-}
-
-
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_variants_build_and_train_one_step(scenes, tmp_path, variant, monkeypatch):
     """Each ablation variant trains one step and builds and runs what its row of Tables 4 / 5 says: Omega and
@@ -148,8 +133,12 @@ def test_variants_build_and_train_one_step(scenes, tmp_path, variant, monkeypatc
     from btc_model.roi_head import RoiHead
     from btc_prep.spherical import SphericalGrid
 
-    assert set(VARIANT_ROWS) == set(VARIANTS)
-    source, omega_grid, values, layers, fgeo = VARIANT_ROWS[variant]
+    assert set(PAPER_VARIANTS) == set(VARIANTS)
+    # What the row's config values make observable: Omega's grid only where P(O_S) is learned; the fused values
+    # soft P, hard 1(P >= 0.5), or 1 on every region voxel for the binary R_OC u R_SM map whatever the integration.
+    source, coords, integration, layers, fgeo = PAPER_VARIANTS[variant]
+    omega_grid = coords if source == "learned" else None
+    values = {"none": None, "region_map": "binary"}.get(source, integration)
     outputs, roi_occupancy = [], []  # what the training step's forward gave, and what f_geo was given
     forward, roi_forward = BtcDet.forward, RoiHead.forward
 
