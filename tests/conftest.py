@@ -79,3 +79,17 @@ def tiny_config_tables(base: dict | None = None, **overrides) -> dict:
             node = node.setdefault(key, {})
         node[last] = value
     return data
+
+
+def assert_usage_error(main, argv: list[str], message: str, monkeypatch, capsys) -> None:
+    """A script's argparse `main()` run with sys.argv = argv stops with status 2, `message` in its last stderr
+    line and nothing on stdout."""
+    import sys
+
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as stop:
+        main()
+    out, err = capsys.readouterr()
+    assert stop.value.code == 2
+    assert message in err.strip().splitlines()[-1]
+    assert out == ""

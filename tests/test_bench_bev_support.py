@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from btc_model.bev import BEVBackbone
+from conftest import assert_usage_error
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -55,11 +56,5 @@ def test_bad_arguments_stop_with_one_line(tmp_path, monkeypatch, capsys):
                            (["--kitti", str(tmp_path / "none")], "needs the KITTI sample")):
         if "--kitti" not in extra and not (REPO.parent / "shared" / "kitti_sample" / "ImageSets").is_dir():
             continue  # the sample is checked first
-        monkeypatch.setattr(sys, "argv", ["bench_bev_support.py", *extra])
-        with pytest.raises(SystemExit) as stop:
-            bench().main()
-        out, err = capsys.readouterr()
-        assert stop.value.code == 2
-        assert message in err.strip().splitlines()[-1]
-        assert out == ""
+        assert_usage_error(bench().main, ["bench_bev_support.py", *extra], message, monkeypatch, capsys)
     assert list(tmp_path.iterdir()) == []

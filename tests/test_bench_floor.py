@@ -8,12 +8,12 @@ import itertools
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from btc_model.sparse import SparseConv3d, SparseTensor, SubMConv3d
+from conftest import assert_usage_error
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -93,13 +93,7 @@ def test_floor_refusals_name_the_problem(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     for extra, message in ((["--against", str(tmp_path)], "--floor measures this tree only"),
                            (["--kitti", str(tmp_path / "none")], "--floor needs the KITTI sample")):
-        monkeypatch.setattr(sys, "argv", ["bench_train.py", "--floor", *extra])
-        with pytest.raises(SystemExit) as stop:
-            bench_train().main()
-        out, err = capsys.readouterr()
-        assert stop.value.code == 2
-        assert message in err.strip().splitlines()[-1]
-        assert out == ""
+        assert_usage_error(bench_train().main, ["bench_train.py", "--floor", *extra], message, monkeypatch, capsys)
     assert list(tmp_path.iterdir()) == []
 
 
