@@ -4,7 +4,6 @@ Waymo gtdb, the detections table in the vehicle frame that the Waymo metric read
 from __future__ import annotations
 
 import math
-import os
 import pickle
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -31,7 +30,8 @@ from .detector import BtcDet
 from .evaluation import EvalResult, evaluate
 from .evaluation.waymo import WaymoReport, evaluate_waymo, load_waymo
 from .precision import autocast, float_outputs
-from .train import checkpoint_config, dataset_from_config, load_checkpoint, model_from_checkpoint, require_frames
+from .train import (checkpoint_config, dataset_from_config, load_checkpoint, model_from_checkpoint, require_frames,
+                    usable_cpus)
 
 RECALL_THRESHOLDS = (0.3, 0.5, 0.7)
 
@@ -83,8 +83,7 @@ def default_workers() -> int:
     """Sample-building processes for btc-eval and btc-detect: the CPUs this process may use less the main
     process's own (it drives the model), at most 8, so that a many-core machine does not fork a process per
     core to feed one model."""
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return min(8, cpus - 1)
+    return min(8, usable_cpus() - 1)
 
 
 class _Batches(torch.utils.data.Dataset):

@@ -120,12 +120,16 @@ def _collate(samples: list) -> object:
     return failures[0] if failures else collate(samples)
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def default_workers() -> int:
     """btc-train's DataLoader processes when --workers is not given: the cores this process may use (its share
     under torchrun) less one for the training loop itself, at most 4, since each worker holds its own copy of
     the dataset's tables and GT-sampling bank. 0 (on one core) loads in the training process."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    per_process = cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    per_process = usable_cpus() // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
     return max(0, min(4, per_process - 1))
 
 
