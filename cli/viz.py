@@ -58,6 +58,12 @@ def main(checkpoint, data_root, split, subset, scans_dir, calib_file, device, ba
         raise click.UsageError("--data-root / --scans need --checkpoint")
     if "occlusion" in views and (gtdb_dir is None or data_root is None):
         raise click.UsageError("--view occlusion needs --data-root and --gtdb (the objects and shapes of --split)")
+    ctx = click.get_current_context()
+    stray = [f"--{name.removesuffix('_dir').replace('_', '-')}" for name in ("gtdb_dir", "shapes_dir", "objects",
+                                                                            "occupancy_threshold")
+             if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
+    if stray and "occlusion" not in views:
+        raise click.UsageError(f"{', '.join(stray)}: only for --view occlusion")
     frames = frames_from_options(data_root, split, subset, scans_dir, calib_file) if checkpoint else []
     curves = curves_from_json(eval_json, overlap_set) if eval_json else None
     model = model_from_checkpoint(checkpoint, device) if checkpoint else None

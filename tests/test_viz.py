@@ -308,6 +308,13 @@ def test_btc_viz_occlusion_and_min_score(checkpoint, kitti_root, sample_gtdb, tm
                                        "--split", "val", "--subset", "training", "--view", "occlusion",
                                        "--out", str(tmp_path / "other")])
     assert res.exit_code == 2 and "--gtdb" in res.output
+    for extra, name in ((["--objects", "2"], "--objects"), (["--occupancy-threshold", "0.3"], "--occupancy-threshold"),
+                        (["--shapes", str(tmp_path)], "--shapes")):  # the occlusion view's options without it
+        res = CliRunner().invoke(viz_cli, ["--checkpoint", str(checkpoint), "--data-root", str(kitti_root),
+                                           "--split", "val", "--subset", "training", *extra,
+                                           "--out", str(tmp_path / "other")])
+        assert res.exit_code == 2 and f"{name}: only for --view occlusion" in res.output, res.output
+    assert not (tmp_path / "other").exists()
     # A frame the GT database does not hold is named, and nothing is written.
     root = tmp_path / "kitti"
     (root / "ImageSets").mkdir(parents=True)
