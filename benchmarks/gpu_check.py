@@ -484,6 +484,8 @@ def parse_args(argv=None):
         ap.error(f"--device {args.device}: choose cuda, cuda:N or cpu")
     if min(args.frames, args.epochs, args.repeats) < 1:
         ap.error("--frames, --epochs and --repeats must be at least 1")
+    if not args.budget > 0:
+        ap.error(f"--budget {args.budget:g}: must be > 0 seconds")
     if not (REPO / "btc_model" / "configs" / f"{args.config}.toml").is_file():
         ap.error(f"--config {args.config}: no btc_model/configs/{args.config}.toml")
     args.tests = [str(Path(t).resolve()) for t in args.tests]  # the steps run in the repository root

@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import assert_usage_error
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "gpu_check.py"
 # The CUDA tests step on one small file: on the CPU its test with a mocked synchronize runs, the rest skips.
@@ -116,3 +118,25 @@ def test_run_sh_uses_a_cuda_python3_as_it_is(tmp_path):
     assert res.returncode == 0, res.stderr
     assert calls.read_text() == f"PYTHONPATH={REPO} benchmarks/gpu_check.py --out x.md\n"
     assert not (tmp_path / "no_venv").exists()
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--device", "tpu"], "--device tpu: choose cuda, cuda:N or cpu"),
+    (["--frames", "0"], "--frames, --epochs and --repeats must be at least 1"),
+    (["--repeats", "-1"], "--frames, --epochs and --repeats must be at least 1"),
+    (["--budget", "0"], "--budget 0: must be > 0 seconds"),
+    (["--config", "nope"], "--config nope: no btc_model/configs/nope.toml"),
+    (["--steps", "sparse,warp"], "--steps warp: choose from"),
+    (["--out", "/nonexistent/dir/x.md"], "folder /nonexistent/dir does not exist"),
+])
+def test_bad_arguments_are_one_usage_line(extra, message, monkeypatch, capsys, tmp_path):
+    """Refused before any step runs or anything is written."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gpu_check_args", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    monkeypatch.chdir(tmp_path)
+    assert_usage_error(module.parse_args, ["gpu_check.py", "--device", "cpu", *extra], message, monkeypatch, capsys)
+    assert list(tmp_path.iterdir()) == []
