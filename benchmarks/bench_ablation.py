@@ -30,6 +30,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import tempfile
@@ -44,6 +45,7 @@ import torch
 from btc_model.config import config_from_dict, load_config
 from btc_model.data.collate import collate
 from btc_model.data.dataset import DataSources
+from btc_model.demo import KittiDemo, VariantRun, run_demo
 from btc_model.detector import BtcDet
 from btc_model.infer import evaluate_model
 from btc_model.train import dataset_from_config, load_checkpoint, train
@@ -56,7 +58,10 @@ REPO = Path(__file__).resolve().parents[1]
 # Paper Tables 4 and 5: final boxes, 3D AP R11, KITTI val Car moderate.
 PAPER_R11 = {"BtcDet": 86.57, "BtcDet_1": 83.71, "BtcDet_2": 84.01, "BtcDet_3": 86.03, "BtcDet_4": 85.59,
              "BtcDet_5": 84.50, "BtcDet_6": 85.72, "BtcDet_7": 85.73, "BtcDet_8": 86.11}
+DEMO_VARIANTS = ("BtcDet", *KittiDemo().compare_with)
 METRICS = (("3D R40", "ap3d_r40"), ("3D R11", "ap3d_r11"), ("BEV R40", "apbev_r40"), ("recall@0.7", "recall07"))
+# The demo's comparison: also the proposals' recall at 3D IoU 0.7 (the RPN's part).
+DEMO_METRICS = (*METRICS, ("prop r@0.7", "proposal_recall07"))
 
 
 def heavy_occlusion(frames: int, seed: int, x_max: float) -> SynthConfig:
@@ -174,21 +179,21 @@ def mean_std(values: list[float]) -> str:
     return f"{statistics.fmean(values):6.2f} +- {std:5.2f}"
 
 
-def report(records: list[dict], seeds: list[int], variants: list[str]) -> None:
+def report(records: list[dict], seeds: list[int], variants: list[str], metrics=METRICS, compared=METRICS[:3]) -> None:
     by = {(r["variant"], r["seed"]): r for r in records}
-    print(f"{'variant':<10}{'seed':>5}{'steps':>7}" + "".join(f"{name:>12}" for name, _ in METRICS)
+    print(f"{'variant':<10}{'seed':>5}{'steps':>7}" + "".join(f"{name:>12}" for name, _ in metrics)
           + f"{'occ F1@0.5':>12}{'train s':>9}")
     for variant in variants:
         for seed in seeds:
             r = by[(variant, seed)]
             f1 = "-" if r["occ_f1"] is None else f"{r['occ_f1']:.2f}"
-            print(f"{variant:<10}{seed:>5}{r['steps']:>7}" + "".join(f"{r[key]:>12.2f}" for _, key in METRICS)
+            print(f"{variant:<10}{seed:>5}{r['steps']:>7}" + "".join(f"{r[key]:>12.2f}" for _, key in metrics)
                   + f"{f1:>12}{r['train_seconds']:>9.0f}")
     print(f"\nmean +- sample std over seeds {seeds}")
-    print(f"{'variant':<10}" + "".join(f"{name:>18}" for name, _ in METRICS) + f"{'paper R11':>11}")
+    print(f"{'variant':<10}" + "".join(f"{name:>18}" for name, _ in metrics) + f"{'paper R11':>11}")
     for variant in variants:
         print(f"{variant:<10}" + "".join(f"{mean_std([by[(variant, s)][key] for s in seeds]):>18}"
-                                         for _, key in METRICS) + f"{PAPER_R11.get(variant, float('nan')):>11.2f}")
+                                         for _, key in metrics) + f"{PAPER_R11.get(variant, float('nan')):>11.2f}")
     resumed = [f"{r['variant']} seed {r['seed']} (at step {r['resumed_at_step']})" for r in records
                if r["resumed_at_step"]]
     if resumed:
@@ -204,7 +209,7 @@ def report(records: list[dict], seeds: list[int], variants: list[str]) -> None:
               f"{PAPER_R11['BtcDet'] - PAPER_R11.get(other, float('nan')):+.2f})")
         print(f"{'metric':<12}" + "".join(f"{'seed ' + str(s):>10}" for s in seeds) + f"{'mean +- std':>18}"
               + f"{'seeds > 0':>11}")
-        for name, key in METRICS[:3]:
+        for name, key in compared:
             diffs = [by[("BtcDet", s)][key] - by[(other, s)][key] for s in seeds]
             print(f"{name:<12}" + "".join(f"{d:>+10.2f}" for d in diffs) + f"{mean_std(diffs):>18}"
                   + f"{sum(d > 0 for d in diffs):>8d}/{len(diffs)}")
@@ -240,20 +245,87 @@ def sweep(out: Path, settings: dict, seeds: list[int], variants: list[str], jobs
     return records, len(tasks)
 
 
+def demo_record(run: VariantRun, seed: int, wall: float, commit: str) -> dict:
+    """A demo run as a sweep record (the report's fields), plus the wall time of its whole demo."""
+    extra = run.result.extra
+    f1 = extra.get("occupancy t=0.5", {}).get("f1")
+    return {"settings": {"demo": True}, "variant": run.variant, "seed": seed, "steps": run.steps,
+            "ap3d_r40": run.result.ap("Car", "3d", "moderate", recall_points=40) or 0.0,
+            "ap3d_r11": run.result.ap("Car", "3d", "moderate", recall_points=11) or 0.0,
+            "apbev_r40": run.result.ap("Car", "bev", "moderate", recall_points=40) or 0.0,
+            "recall07": extra["detection recall (3D IoU)"]["recall@0.7"],
+            "proposal_recall07": extra["proposal recall (3D IoU)"]["recall@0.7"], "occ_f1": f1,
+            "train_seconds": round(run.train_seconds, 1), "resumed_at_step": 0, "threads": torch.get_num_threads(),
+            "demo_seconds": round(wall, 1), "commit": commit}
+
+
+def demo_sweep(out: Path, seeds: list[int]) -> tuple[list[dict], int]:
+    """(records, demos run by this call): `./run.sh demo --seed S` (BtcDet and its BtcDet_1 beside it) for each
+    seed without a record in out/runs, in out/demo-seedS, timed from synth to figures."""
+    check_settings(out, {"demo": True})
+    records, ran, commit = [], 0, source_commit()
+    for seed in seeds:
+        paths = [out / "runs" / f"{v}-seed{seed}.json" for v in DEMO_VARIANTS]
+        if all(p.is_file() for p in paths):
+            records += [json.loads(p.read_text()) for p in paths]
+            continue
+        work = out / f"demo-seed{seed}"
+        if work.exists():
+            shutil.rmtree(work)  # a demo cut short is timed again from its start
+        t0 = time.perf_counter()
+        demo = run_demo(work, seed=seed, progress=False, log=lambda *_: None)
+        wall = time.perf_counter() - t0
+        ran += 1
+        for path, run in zip(paths, demo.runs):
+            record = demo_record(run, seed, wall, commit)
+            write_bytes_atomic(path, (json.dumps(record, indent=1) + "\n").encode())
+            records.append(record)
+        print(f"done: demo seed {seed}: {wall:.0f} s; " + ", ".join(
+            f"{r['variant']} 3D R40 {r['ap3d_r40']:.2f}" for r in records[-len(paths):]), flush=True)
+    return records, ran
+
+
+SWEEP_DEFAULTS = {"config": str(REPO / "btc_model" / "configs" / "synth_tiny.toml"), "frames": 192, "epochs": 32,
+                  "variants": ["BtcDet", "BtcDet_1"], "jobs": 2, "threads": 1}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default=str(REPO / "btc_model" / "configs" / "synth_tiny.toml"))
-    parser.add_argument("--frames", type=int, default=192, help="half train, half held-out")
-    parser.add_argument("--epochs", type=int, default=32)
+    parser.add_argument("--demo", action="store_true",
+                        help="run the KITTI demo (./run.sh demo --seed S: BtcDet and BtcDet_1 side by side, its "
+                             "scenes, frames and schedule) for each seed instead of the sweep")
+    d = SWEEP_DEFAULTS
+    parser.add_argument("--config", help=f"default {Path(d['config']).name}")
+    parser.add_argument("--frames", type=int, help=f"half train, half held-out (default {d['frames']})")
+    parser.add_argument("--epochs", type=int, help=f"default {d['epochs']}")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--variants", nargs="+", default=["BtcDet", "BtcDet_1"])
-    parser.add_argument("--jobs", type=int, default=2, help="runs side by side, each in its own process")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per training run (the inference timing uses torch's default)")
+    parser.add_argument("--variants", nargs="+", help=f"default {' '.join(d['variants'])}")
+    parser.add_argument("--jobs", type=int, help=f"runs side by side, each in its own process (default {d['jobs']})")
+    parser.add_argument("--threads", type=int, help="torch threads per training run (the inference timing uses "
+                                                    f"torch's default; default {d['threads']})")
     parser.add_argument("--out", help="keep the scenes, checkpoints and records here: a rerun skips finished runs and resumes the others")
     parser.add_argument("--kitti", default=str(REPO.parent / "shared" / "kitti_sample"))
     parser.add_argument("--kitti-config", default=str(REPO / "btc_model" / "configs" / "kitti_car.toml"))
     parser.add_argument("--frame", default="000008")
     args = parser.parse_args()
+    seeds = list(dict.fromkeys(args.seeds))
+    if args.demo:
+        given = [f"--{k}" for k in d if getattr(args, k) is not None]
+        if given:
+            parser.error(f"--demo runs the demo's own settings; {', '.join(given)} belong to the sweep")
+        with contextlib.ExitStack() as stack:
+            out = Path(args.out) if args.out else Path(stack.enter_context(tempfile.TemporaryDirectory()))
+            records, ran = demo_sweep(out, seeds)
+        walls = sorted({r["demo_seconds"] for r in records})
+        print(f"\nthe KITTI demo (./run.sh demo --seed S) for seeds {seeds}: {ran} demos this call; each took "
+              f"{walls[0]:.0f}-{walls[-1]:.0f} s from synth to figures, {torch.get_num_threads()} cores; Car "
+              "moderate, AP at IoU 0.7 on its val frames")
+        report(records, seeds, list(DEMO_VARIANTS), DEMO_METRICS,
+               (DEMO_METRICS[0], DEMO_METRICS[2], DEMO_METRICS[4]))
+        return
+    for name, default in d.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
     for name in ("epochs", "jobs", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
@@ -262,7 +334,7 @@ def main() -> None:
     config_path = Path(args.config).resolve()
     settings = {"config": str(config_path), "config_sha256": hashlib.sha256(config_path.read_bytes()).hexdigest(),
                 "frames": args.frames, "epochs": args.epochs}
-    seeds, variants = list(dict.fromkeys(args.seeds)), list(dict.fromkeys(args.variants))
+    variants = list(dict.fromkeys(args.variants))
     for variant in variants:
         variant_config(config_path, variant, args.epochs, seeds[0])  # an unknown variant fails before any work
 

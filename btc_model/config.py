@@ -497,8 +497,19 @@ def config_from_dict(data: dict[str, Any]) -> BtcDetConfig:
             key = f"model.occupancy.{name}"
             raise ConfigError(key, f"{key} = {occ_raw[name]!r} conflicts with variant {variant}, "
                                    f"which sets {_plain(want)!r}")
-    occ = dataclasses.replace(config.model.occupancy, **overrides)
-    config = dataclasses.replace(config, model=dataclasses.replace(config.model, occupancy=occ))
+    if variant:
+        return with_variant(config, variant)
+    validate(config)
+    return config
+
+
+def with_variant(config: BtcDetConfig, variant: str) -> BtcDetConfig:
+    """`config` as the ablation variant `variant` (paper Tables 4 and 5): every other field kept, the occupancy
+    fields the variant fixes replaced (BtcDet_1: the same detector without shape occupancy)."""
+    if variant not in VARIANTS:
+        raise _bad("variant", f"{variant!r} is not one of {', '.join(VARIANTS)}")
+    occ = dataclasses.replace(config.model.occupancy, **VARIANTS[variant])
+    config = dataclasses.replace(config, variant=variant, model=dataclasses.replace(config.model, occupancy=occ))
     validate(config)
     return config
 

@@ -17,10 +17,11 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from btc_prep.gtdb import build_gtdb
 from btc_prep.labels import LabelConfig, bake_labels
-from btc_prep.runtime import OutputStage
+from btc_prep.runtime import OutputStage, process_pool
 from btc_prep.shapes import PaperHeuristic, ShapeConfig, assemble_shapes
 from btc_prep.spherical import SphericalGrid
 from btc_prep.synth import RIGS, write_dataset
@@ -28,15 +29,16 @@ from btc_prep.synth_scene import SynthConfig
 from btc_prep.waymo.gtdb import build_waymo_gtdb
 from btc_prep.waymo.synth import WaymoSynthConfig, write_waymo_root
 
-from .config import BtcDetConfig, load_config
+from .config import BtcDetConfig, load_config, with_variant
 from .data.collate import collate
 from .data.dataset import DataSources
+from .detector import BtcDet
 from .detect import VIEWS, OcclusionView, kitti_frames, visualize_frames
 from .evaluation import format_table
 from .evaluation.pr_plot import curves_from_result
 from .infer import evaluate_model, evaluate_waymo_checkpoint
 from .precision import float_outputs
-from .train import TrainResult, dataset_from_config, train
+from .train import TrainResult, dataset_from_config, epoch_steps, model_from_checkpoint, train, usable_cpus
 from .viz import bev_figure, save_png
 
 DEFAULT_CONFIG = "synth_tiny"  # packaged: btc_model/configs/synth_tiny.toml
@@ -67,6 +69,7 @@ class DemoDataset(Protocol):
     eval_split: str
     shape_config: ShapeConfig  # assemble-shapes' heuristic settings
     shape_workers: int
+    compare_with: tuple[str, ...]  # ablation variants trained beside the main model, on the same data and schedule
 
     def generate(self, data: Path, config: BtcDetConfig, seed: int, progress: bool) -> Any:
         """Write the synthetic dataset under `data`; returns its summary (with .format())."""
@@ -84,9 +87,12 @@ class DemoDataset(Protocol):
     def format_result(self, result: Any) -> str:
         """The metric's table."""
 
-    def figures(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, result: Any, out_dir: Path,
+    def compare(self, runs: list[VariantRun]) -> str:
+        """The main model (runs[0]) against the compare_with variants, as text ("" without any)."""
+
+    def figures(self, model: BtcDet, config: BtcDetConfig, sources: DataSources, result: Any, out_dir: Path,
                 progress: bool) -> list[Path]:
-        """The figures written under out_dir."""
+        """The main model's figures, written under out_dir."""
 
 
 @dataclass(frozen=True)
@@ -98,7 +104,8 @@ class KittiDemo:
     train_split: str = "train"
     eval_split: str = "val"
     shape_config: ShapeConfig = field(default_factory=ShapeConfig)
-    shape_workers: int = 1
+    shape_workers: int = 2
+    compare_with: tuple[str, ...] = ("BtcDet_1",)  # the base detector: what shape occupancy adds
     rig: str = "kitti"  # btc_prep.synth.RIGS: "kitti" (real calibs, KITTI's ground) or "level" (the old scene)
 
     def generate(self, data: Path, config: BtcDetConfig, seed: int, progress: bool):
@@ -123,12 +130,15 @@ class KittiDemo:
     def format_result(self, result) -> str:
         return format_table(result)
 
-    def figures(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, result, out_dir: Path,
+    def compare(self, runs: list[VariantRun]) -> str:
+        return compare_kitti(runs)
+
+    def figures(self, model: BtcDet, config: BtcDetConfig, sources: DataSources, result, out_dir: Path,
                 progress: bool) -> list[Path]:
         assert sources.data_root is not None
         frames = kitti_frames(sources.data_root, self.eval_split, "training")[:DEMO_FIGURES]
         occlusion = OcclusionView(dataclasses.replace(sources, split=self.eval_split))
-        return visualize_frames(run.model.eval(), frames, out_dir / "figures", curves_from_result(result),
+        return visualize_frames(model, frames, out_dir / "figures", curves_from_result(result),
                                 progress=progress, views=VIEWS, occlusion=occlusion)
 
 
@@ -147,6 +157,8 @@ class WaymoDemo:
     # under half a minute on the demo's few hundred vehicles (about 5 minutes with the defaults).
     shape_config: ShapeConfig = field(default_factory=lambda: ShapeConfig(topk=32))
     shape_workers: int = 2
+    # A Waymo step costs several synth_tiny ones: the demo's budget holds one model.
+    compare_with: tuple[str, ...] = ()
 
     def generate(self, data: Path, config: BtcDetConfig, seed: int, progress: bool):
         x_min, y_min, _, x_max, y_max, _ = config.data.point_cloud_range
@@ -174,10 +186,12 @@ class WaymoDemo:
     def format_result(self, result) -> str:
         return result.format()
 
-    def figures(self, run: TrainResult, config: BtcDetConfig, sources: DataSources, result, out_dir: Path,
+    def compare(self, runs: list[VariantRun]) -> str:
+        return ""
+
+    def figures(self, model: BtcDet, config: BtcDetConfig, sources: DataSources, result, out_dir: Path,
                 progress: bool) -> list[Path]:
         """Bird's-eye views of the first validation frames (sensor frame; no camera to draw)."""
-        model = run.model.eval()
         val = dataset_from_config(config, dataclasses.replace(sources, split=self.eval_split), training=False)
         figures, written = out_dir / "figures", []
         with OutputStage(figures) as stage, torch.no_grad():
@@ -192,17 +206,112 @@ class WaymoDemo:
         return written
 
 
+# The comparison's metrics: (label, how to read it from an EvalResult), Car moderate at IoU 0.7.
+COMPARED = (("3D AP R40", lambda r: r.ap("Car", "3d", "moderate", recall_points=40)),
+            ("BEV AP R40", lambda r: r.ap("Car", "bev", "moderate", recall_points=40)),
+            ("proposal recall @0.7", lambda r: 100 * r.extra["proposal recall (3D IoU)"]["recall@0.7"]))
+# Sample sd over the demo's seeds 0, 1, 2 of each metric's BtcDet - BtcDet_1 difference, measured by
+# `benchmarks/bench_ablation.py --demo` (docs/results.md#demo-kitti): a difference within it is not told apart
+# from a change of seed.
+DEMO_DIFFERENCE_SD = {"3D AP R40": 5.0, "BEV AP R40": 5.0, "proposal recall @0.7": 5.0}
+
+
+def compare_kitti(runs: list[VariantRun]) -> str:
+    """The main model and each variant: Car moderate metrics, their difference, and whether it is within the seed
+    spread the demo's record measured (DEMO_DIFFERENCE_SD)."""
+    if len(runs) < 2:
+        return ""
+    main = runs[0]
+
+    def value(run: VariantRun, read) -> float:
+        v = read(run.result)
+        return 0.0 if v is None else float(v)
+
+    head = "| detector | " + " | ".join(label for label, _ in COMPARED) + " | train s |"
+    lines = ["", "Car moderate, IoU 0.7, on the val frames; the same frames, seed and schedule for every detector:",
+             head, "|---" * (len(COMPARED) + 2) + "|"]
+    for run in runs:
+        lines.append(f"| {run.variant} | " + " | ".join(f"{value(run, read):.2f}" for _, read in COMPARED)
+                     + f" | {run.train_seconds:.0f} |")
+    for other in runs[1:]:
+        diffs = [value(main, read) - value(other, read) for _, read in COMPARED]
+        lines.append(f"| {main.variant} - {other.variant} | " + " | ".join(f"{d:+.2f}" for d in diffs) + " | |")
+        verdicts = []
+        for (label, _), d in zip(COMPARED, diffs):
+            sd = DEMO_DIFFERENCE_SD[label]
+            verdicts.append(f"{label} {d:+.2f}: " + (f"within the seed spread (sd {sd:.1f}), not told apart from a "
+                                                       "change of seed" if abs(d) <= sd else
+                                                       f"beyond the seed spread (sd {sd:.1f})"))
+        lines.append(f"{main.variant} - {other.variant}: " + "; ".join(verdicts) + ".")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class VariantRun:
+    """One trained and evaluated detector of the demo (what a training process hands back)."""
+
+    variant: str
+    checkpoint: Path
+    steps: int
+    result: Any  # the dataset's metric
+    train_seconds: float
+    evaluate_seconds: float
+
+
+def _train_and_evaluate(task: tuple) -> VariantRun:
+    """Train (or continue, or reuse a finished) run of one variant and evaluate it: the body of a demo process."""
+    dataset, config, sources, run_dir, eval_dir, threads, progress = task
+    if threads is not None:
+        torch.set_num_threads(threads)
+    resume = (run_dir / "latest.pt").is_file()  # a rerun on the same --out continues (or reuses) the run
+    t0 = time.perf_counter()
+    run = train(config, sources, run_dir, resume=resume, progress=progress)
+    t1 = time.perf_counter()
+    result = dataset.evaluate(run, config, sources, eval_dir, progress)
+    return VariantRun(config.variant or "BtcDet", run.checkpoint, run.state.step, result, t1 - t0,
+                      time.perf_counter() - t1)
+
+
+def _logged_steps(log: Path) -> int:
+    try:
+        return log.read_bytes().count(b"\n")
+    except OSError:
+        return 0
+
+
+def train_variants(tasks: list[tuple], steps: int, progress: bool) -> list[VariantRun]:
+    """Every task through _train_and_evaluate: in one process each, at an equal share of the usable CPUs (one
+    training process hardly gains from a second thread, two side by side nearly double the work done), with one
+    progress bar over all their steps; in this process, one after the other, where there is a single CPU."""
+    cpus = usable_cpus()
+    if len(tasks) == 1 or cpus < 2:
+        return [_train_and_evaluate(task) for task in tasks]
+    threads = max(1, cpus // len(tasks))
+    tasks = [(*task[:5], threads, False) for task in tasks]
+    logs = [task[3] / "log.jsonl" for task in tasks]
+    names = " + ".join(task[1].variant or "BtcDet" for task in tasks)
+    with process_pool(len(tasks)) as pool, tqdm(total=steps * len(tasks), desc=f"train {names}", unit="step",
+                                                 disable=not progress) as bar:
+        pending = pool.map_async(_train_and_evaluate, tasks, chunksize=1)
+        while not pending.ready():
+            pending.wait(1.0)
+            bar.update(min(sum(_logged_steps(log) for log in logs), bar.total) - bar.n)
+        return pending.get()
+
+
 @dataclass
 class DemoResult:
     out_dir: Path
-    result: Any  # the dataset's metric: an EvalResult (KITTI) or a WaymoReport
+    result: Any  # the main model's metric: an EvalResult (KITTI) or a WaymoReport
     seconds: dict[str, float]
     figures: list[Path]
     table: str  # the metric as the dataset formats it
+    runs: list[VariantRun]  # the main model first, then the dataset's compare_with variants
+    comparison: str  # the variants side by side ("" with one variant)
 
     def format(self) -> str:
         stages = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
-        return (f"{self.table}\nstage times: {stages}\noutputs under {self.out_dir}\n"
+        return (f"{self.table}{self.comparison}\nstage times: {stages}\noutputs under {self.out_dir}\n"
                 f"{len(self.figures)} figures (btc-viz) under {self.out_dir / 'figures'}\n")
 
 
@@ -210,11 +319,13 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
              config: BtcDetConfig | None = None, progress: bool = True, log=print,
              dataset: DemoDataset | None = None) -> DemoResult:
     """Generate the dataset's synthetic data (default: KittiDemo(frames), half train, half val), prepare it, train
-    the config (default: the dataset's tiny one) for `epochs` (None: the config's own) and evaluate on the
-    dataset's eval split."""
+    the config (default: the dataset's tiny one) and the dataset's comparison variants for `epochs` (None: the
+    config's own) and evaluate them on the dataset's eval split. `seed` fixes the scenes and the training runs
+    (initialisation, data order, augmentation)."""
     out_dir = Path(out_dir)
     dataset = dataset or KittiDemo(frames)
     config = config or load_config(dataset.config_name)
+    config = dataclasses.replace(config, seed=seed)
     if epochs is not None:
         config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=epochs))
     data, gtdb, shapes, labels = out_dir / "data", out_dir / "gtdb", out_dir / "shapes", out_dir / "labels"
@@ -239,9 +350,15 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
                                                      grid, LabelConfig(delta=config.model.occupancy.delta), classes,
                                                      progress=progress))
     log(baked.format())
-    # A rerun on the same --out continues (or, when finished, reuses) the earlier run instead of refusing it.
-    resume = (out_dir / "run" / "latest.pt").is_file()
-    run = stage("train", lambda: train(config, sources, out_dir / "run", resume=resume, progress=progress))
-    result = stage("evaluate", lambda: dataset.evaluate(run, config, sources, out_dir, progress))
-    figures = stage("figures", lambda: dataset.figures(run, config, sources, result, out_dir, progress))
-    return DemoResult(out_dir, result, seconds, figures, dataset.format_result(result))
+    # The main model in out_dir/run, each comparison variant V in out_dir/V/run (its predictions beside it).
+    tasks = [(dataset, config, sources, out_dir / "run", out_dir, None, progress)]
+    tasks += [(dataset, with_variant(config, v), sources, out_dir / v / "run", out_dir / v, None, progress)
+              for v in dataset.compare_with]
+    frames = len(dataset_from_config(config, sources, training=True))
+    steps = config.optim.epochs * epoch_steps(frames, config.optim.batch_size)
+    runs = stage("train and evaluate", lambda: train_variants(tasks, steps, progress))
+    main = runs[0]
+    model = model_from_checkpoint(main.checkpoint)
+    figures = stage("figures", lambda: dataset.figures(model, config, sources, main.result, out_dir, progress))
+    return DemoResult(out_dir, main.result, seconds, figures, dataset.format_result(main.result), runs,
+                      dataset.compare(runs))

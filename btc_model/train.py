@@ -509,6 +509,12 @@ def _check_finite(step: int, losses: dict[str, float], norms: dict[str, float], 
             raise Diverged(step, f"gradient norm of the {group} parameters is not finite ({norm})", latest)
 
 
+def epoch_steps(frames: int, batch_size: int, world: int = 1) -> int:
+    """Optimizer steps in an epoch of `frames` frames: each of `world` ranks takes an equal share (EpochSampler
+    pads by wrapping) in batches of batch_size // world."""
+    return math.ceil(math.ceil(frames / world) / max(1, batch_size // world))
+
+
 def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bool, device: torch.device,
            workers: int, max_steps: int | None, progress: bool, rank: int, world: int) -> TrainResult:
     torch.manual_seed(config.seed)
@@ -523,7 +529,7 @@ def _train(config: BtcDetConfig, sources: DataSources, out_dir: Path, resume: bo
     loader = torch.utils.data.DataLoader(EpochFrames(dataset), batch_size=per_rank_batch, sampler=sampler,
                                          collate_fn=_collate, drop_last=False, **loader_options(device, workers),
                                          generator=torch.Generator().manual_seed(config.seed))
-    steps_per_epoch = math.ceil(len(sampler) / per_rank_batch)
+    steps_per_epoch = epoch_steps(len(dataset), config.optim.batch_size, world)
     model = BtcDet(config).to(device)
     optimizer, scheduler = build_optimizer(model, config, steps_per_epoch * config.optim.epochs)
     scaler = grad_scaler(config.precision, device)

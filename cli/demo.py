@@ -35,7 +35,8 @@ def _segments(ctx, param, value: str | None) -> tuple[int, int] | None:
                    f"waymo: frames per segment (default {WAYMO_SEGMENT_FRAMES}).")
 @click.option("--segments", callback=_segments,
               help=f"waymo only: TRAIN,VAL segment counts (default {','.join(map(str, WAYMO_SEGMENTS))}).")
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0))
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0),
+              help="Fixes the generated scenes and the training runs (initialisation, data order, augmentation).")
 @click.option("--epochs", type=click.IntRange(min=1),
               help=f"Training epochs (default kitti {DEMO_EPOCHS}, waymo {WAYMO_EPOCHS}; the tiny configs' own 2 "
                    "are for smoke runs).")
@@ -43,7 +44,8 @@ def _segments(ctx, param, value: str | None) -> tuple[int, int] | None:
               help=f"Default: {DEFAULT_CONFIG} (kitti), {WAYMO_CONFIG} (waymo).")
 def main(dataset: str, out_dir: Path, frames: int | None, segments: tuple[int, int] | None, seed: int,
          epochs: int | None, config_path: Path | None) -> None:
-    """synth -> build-gtdb -> assemble-shapes -> bake-labels -> btc-train -> evaluation, then the AP table."""
+    """synth -> build-gtdb -> assemble-shapes -> bake-labels -> btc-train -> evaluation, then the AP table; the
+    KITTI job also trains BtcDet_1 (no shape occupancy) beside BtcDet and prints the two side by side."""
     if dataset == "kitti":
         if segments is not None:
             raise click.UsageError("--segments is for --dataset waymo")

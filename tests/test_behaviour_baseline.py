@@ -104,7 +104,10 @@ def train_losses(work: Path) -> list[dict[str, float]]:
     from conftest import synth_sources, tiny_config_tables
 
     sources = synth_sources(work / "synth")
-    config = config_from_dict(tiny_config_tables({"optim": {"batch_size": 1, "epochs": 3}}))
+    # synth_tiny as it was recorded: the demo's tuning of it (no global rotation, lr 0.006) leaves the record as it
+    # is, and the record keeps covering the paper's rotation.
+    config = config_from_dict(tiny_config_tables({"optim": {"batch_size": 1, "epochs": 3, "lr": 0.003}},
+                                                 **{"data.augment.rotation_range": [-math.pi / 4, math.pi / 4]}))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from btc_model.config import (VARIANTS, BtcDetConfig, ConfigError, anchor_classes, config_from_dict,
-                              config_to_dict, load_config, validate)
+                              config_to_dict, load_config, validate, with_variant)
 from btc_prep.errors import InputError
 from references import PAPER_VARIANTS
 
@@ -245,6 +246,25 @@ def test_every_variant_resolves(tmp_path, name):
     assert (occ.source, occ.coords, occ.integration, occ.fusion_layers, occ.fuse_fgeo) == PAPER_VARIANTS[name]
     assert c.variant == name and c.optim.epochs == 3
     assert config_from_dict(config_to_dict(c)) == c
+
+
+@pytest.mark.parametrize("name", sorted(PAPER_VARIANTS))
+def test_with_variant_keeps_every_other_field(name):
+    """A config made a variant (the demo's BtcDet_1 beside its BtcDet): the variant's occupancy fields as the paper's
+    row, everything else as it was, and the same config as one loaded with that variant named."""
+    base = load_config("synth_tiny")
+    c = with_variant(base, name)
+    occ = c.model.occupancy
+    assert (occ.source, occ.coords, occ.integration, occ.fusion_layers, occ.fuse_fgeo) == PAPER_VARIANTS[name]
+    assert dataclasses.replace(c, variant="", model=dataclasses.replace(c.model, occupancy=base.model.occupancy)) \
+        == base
+    raw = config_to_dict(base)
+    raw["variant"] = name
+    for field in VARIANTS[name]:
+        del raw["model"]["occupancy"][field]
+    assert config_from_dict(raw) == c
+    with pytest.raises(ConfigError, match="'BtcDet_9' is not one of BtcDet, BtcDet_1"):
+        with_variant(base, "BtcDet_9")
 
 
 def test_variant_conflicts_are_rejected(tmp_path):

@@ -25,7 +25,17 @@ def test_kitti_demo_prints_the_kitti_table(tmp_path, torch_one_thread):
                      re.MULTILINE)
     assert re.search(r"^occupancy t=0.5: precision (n/a|[\d.]+), recall [\d.]+", text, re.MULTILINE)
     assert re.search(r"^stage times: synth \d+ s, build-gtdb train \d+ s, build-gtdb val \d+ s, assemble-shapes \d+ s, "
-                     r"bake-labels \d+ s, train \d+ s, evaluate \d+ s, figures \d+ s$", text, re.MULTILINE)
+                     r"bake-labels \d+ s, train and evaluate \d+ s, figures \d+ s$", text, re.MULTILINE)
+    # BtcDet_1 beside BtcDet: both rows, their difference, and the verdict against the seed spread
+    rows = re.findall(r"^\| (BtcDet|BtcDet_1|BtcDet - BtcDet_1) \| ([-+\d.]+) \| ([-+\d.]+) \| ([-+\d.]+) \|", text,
+                      re.MULTILINE)
+    assert [r[0] for r in rows] == ["BtcDet", "BtcDet_1", "BtcDet - BtcDet_1"], text
+    values = {name: [float(v) for v in vs] for name, *vs in rows}
+    assert values["BtcDet - BtcDet_1"] == pytest.approx(
+        [a - b for a, b in zip(values["BtcDet"], values["BtcDet_1"])], abs=0.011)
+    assert re.search(r"^BtcDet - BtcDet_1: 3D AP R40 [-+][\d.]+: (within|beyond) the seed spread", text, re.MULTILINE)
+    assert (out / "BtcDet_1" / "run" / "latest.pt").is_file()
+    assert sorted(p.name for p in (out / "BtcDet_1" / "predictions_val").iterdir()) == ["000002.txt", "000003.txt"]
     # 2 val frames: their predictions, a bird's-eye view and an occlusion view each, and the PR curves
     assert sorted(p.name for p in (out / "predictions_val").iterdir()) == ["000002.txt", "000003.txt"]
     assert sorted(p.name for p in (out / "figures").iterdir()) == [

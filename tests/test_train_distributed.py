@@ -147,3 +147,14 @@ def test_checkpoint_keeps_the_cuda_generators(tmp_path, monkeypatch):
     del rng["cuda"]  # a checkpoint of a CPU run, or written before the CUDA state was saved
     train_module._set_rng_state(rng)
     assert len(restored) == 1
+
+
+@pytest.mark.parametrize("frames, batch, world, steps", [(64, 2, 1, 32), (65, 2, 1, 33), (1, 4, 1, 1),
+                                                         (65, 4, 2, 17), (3, 2, 4, 1)])
+def test_epoch_steps_count_what_each_rank_draws(frames, batch, world, steps):
+    """Hand counts: ranks share ceil(frames / world) indices each (the sampler pads by wrapping), in batches of
+    batch // world (at least 1); each rank's sampler then yields exactly epoch_steps batches."""
+    assert train_module.epoch_steps(frames, batch, world) == steps
+    per_rank = [list(train_module.EpochSampler(frames, seed=0, rank=r, world=world)) for r in range(world)]
+    assert {len(p) for p in per_rank} == {-(-frames // world)}
+    assert -(-len(per_rank[0]) // max(1, batch // world)) == steps
