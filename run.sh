@@ -35,7 +35,8 @@ case "$cmd" in
         "$VENV/bin/ruff" check .
         "$VENV/bin/python" -m mypy
         # Two processes (pytest-xdist): the suite's tests are mostly single-threaded; `-n 0` runs them in one.
-        exec "$VENV/bin/python" -m pytest -q -n 2 tests "$@"
+        # worksteal: a process that runs out of tests takes pending ones from the other.
+        exec "$VENV/bin/python" -m pytest -q -n 2 --dist worksteal tests "$@"
         ;;
     gpu-check)
         # No setup: a GPU machine may be offline, so gpu-check installs nothing. A python3 whose torch sees CUDA

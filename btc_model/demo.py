@@ -42,8 +42,8 @@ from .train import TrainResult, dataset_from_config, epoch_steps, model_from_che
 from .viz import bev_figure, save_png
 
 DEFAULT_CONFIG = "synth_tiny"  # packaged: btc_model/configs/synth_tiny.toml
-# 64 train frames x 8 epochs = 256 steps: about 5.5 minutes of training on 2 cores, enough for the tiny
-# model to score visibly (3D AP ~5, 2D box AP ~35 at IoU 0.7 on the val half); 2 epochs scored ~0.
+# 64 train frames x 8 epochs = 256 steps: BtcDet about 6 minutes of training at one thread, BtcDet_1 beside it
+# about 3 (docs/results.md#demo-kitti has what the three seeds score).
 DEMO_FRAMES = 128
 DEMO_EPOCHS = 8
 DEMO_FIGURES = 3  # val frames drawn by btc-viz at the end (bird's-eye, camera and occlusion views)
@@ -211,9 +211,9 @@ COMPARED = (("3D AP R40", lambda r: r.ap("Car", "3d", "moderate", recall_points=
             ("BEV AP R40", lambda r: r.ap("Car", "bev", "moderate", recall_points=40)),
             ("proposal recall @0.7", lambda r: 100 * r.extra["proposal recall (3D IoU)"]["recall@0.7"]))
 # Sample sd over the demo's seeds 0, 1, 2 of each metric's BtcDet - BtcDet_1 difference, measured by
-# `benchmarks/bench_ablation.py --demo` (docs/results.md#demo-kitti): a difference within it is not told apart
-# from a change of seed.
-DEMO_DIFFERENCE_SD = {"3D AP R40": 5.0, "BEV AP R40": 5.0, "proposal recall @0.7": 5.0}
+# `benchmarks/bench_ablation.py --demo` at fe5e4d9 (docs/results.md#demo-kitti): a difference within it is not
+# told apart from a change of seed.
+DEMO_DIFFERENCE_SD = {"3D AP R40": 7.02, "BEV AP R40": 1.87, "proposal recall @0.7": 3.48}
 
 
 def compare_kitti(runs: list[VariantRun]) -> str:
