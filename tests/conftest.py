@@ -13,12 +13,6 @@ from btc_model.data.dataset import DataSources
 REPO = Path(__file__).resolve().parents[1]
 
 
-def pytest_collection_modifyitems(config, items):
-    """The slow tests first, each group in its collected order: two processes (./run.sh test) then start on the
-    longest work, and the short tests at the end fill in wherever one finishes early, instead of one process
-    still running a long test while the other has nothing left."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
-
 
 def kitti_sample_root() -> Path | None:
     env = os.environ.get("BTCDET_KITTI_SAMPLE")

@@ -24,7 +24,7 @@ def test_waymo_demo_prints_the_waymo_table(tmp_path, torch_one_thread):
     assert [r[0] for r in rows] == ["LEVEL_1", "LEVEL_2"]
     assert int(rows[1][1]) > 0 and all(0.0 <= float(aph) <= float(ap) <= 100.0 for _, _, ap, aph in rows)
     assert re.search(r"^stage times: synth \d+ s, build-gtdb training \d+ s, build-gtdb validation \d+ s, "
-                     r"assemble-shapes \d+ s, bake-labels \d+ s, train \d+ s, evaluate \d+ s, figures \d+ s$", text,
+                     r"assemble-shapes \d+ s, bake-labels \d+ s, train and evaluate \d+ s, figures \d+ s$", text,
                      re.MULTILINE)
     # the detections btc-eval --dataset waymo scored: the one validation frame, in the vehicle frame
     meta = table_metadata(out / "detections_validation.parquet")
