@@ -9,13 +9,26 @@ proposals (decode + rotated NMS), roi (sampling in training, f_geo, pooling, ref
 (training) and detect (final score threshold + per-class NMS, inference). Best of --repeats after one warm-up.
 Targets: an inference <= 1.5 s per frame on 2 cores; a training step <= 3 s.
 
---floor adds the step's GEMM floor: the multiply-add work of every dense conv, linear layer and sparse-conv pair
-product in one training step on the KITTI frame (forward per stage, backward as the gradients the layers need),
-divided by the best product rate (torch.mm or oneDNN's conv: gemm_rate) measured in the same process. It is
-what the step would cost if everything else were free and every product ran at that rate; a target below it
-cannot be met at that precision. It also counts how much of the BEV network's arithmetic makes cells that equal
-the map's per-channel constant (far from every site and from the border: bev_support), and what the floor
-would be were only the rest computed.
+--floor adds the roofline floor of one training step and of one inference of the KITTI frame (model.eval(),
+no gradients), each tallied while it runs (GemmTally) and printed as its own table, per stage and in total:
+- the arithmetic floor: the multiply-adds (2 FLOPs each) of every dense conv, linear layer and sparse-conv
+  pair product, divided by the best product rate (torch.mm or oneDNN's conv: gemm_rate);
+- the traffic floor: the bytes those layers must at least read and write once, divided by the best copy
+  bandwidth (dst.copy_(src) of a 256 MB float32 tensor, read plus write: copy_rate). A sparse conv moves its
+  input features gathered once per rulebook pair (SubM's implied centre pairs included), its output features
+  scattered once per pair, its weight, and its output written once; a dense conv, transposed conv or linear
+  layer its input, its weight and its output once each. Sizes come from the tensors' element sizes;
+- in training, the backward: both counts again for each gradient a layer needs (its weight's, its input's
+  when the input needs one).
+Both rates are measured in the same process, before and after the runs, the best kept. A stage's floor is the
+larger of its two (the "bound" column says which); the total's floor is the sum of the stages' floors (they
+run one after the other). Measured seconds are those of the tallied run itself, since a training step's GT
+sampling and augmentation make each step's work differ. A floor is what the stage would cost if everything
+but these layers were free and each ran at the better of the two rates; a target below it cannot be met at
+that precision. Data that stays in cache from one layer to the next moves faster than the copy bandwidth, so
+the traffic floor holds for work that streams through memory. Each table also counts how much of the BEV
+network's arithmetic makes cells that equal the map's per-channel constant (far from every site and from the
+border: bev_support), and what the floor would be were only the rest computed.
 
 --syncs counts, instead of timing, the host-device synchronisations a GPU would wait on
 (btc_model/sync_count.py) in one training step on a batch of two KITTI frames (--frame and the split's next
@@ -80,8 +93,8 @@ def train_step(model: BtcDet, dataset, index: int, timer: StageTimer | None = No
 
 
 @torch.no_grad()
-def infer_step(model: BtcDet, dataset, index: int) -> dict[str, float]:
-    timer = StageTimer()
+def infer_step(model: BtcDet, dataset, index: int, timer: StageTimer | None = None) -> dict[str, float]:
+    timer = StageTimer() if timer is None else timer
     model.eval()
     with timer("data"):
         batch = collate([dataset[index]])
@@ -93,12 +106,15 @@ def infer_step(model: BtcDet, dataset, index: int) -> dict[str, float]:
 
 class GemmTally(StageTimer):
     """A StageTimer that also adds up, per stage, the FLOPs (2 per multiply-add) of the GEMM-shaped work run
-    inside it; the gradients of that work go to "backward": 1 product for the weight, 1 more when the input
-    needs a gradient (as autograd computes them)."""
+    inside it (flops) and the bytes that work must at least read and write once (moved: the module docstring's
+    --floor paragraph). When autograd records the work, its gradients go to "backward": the same FLOPs and
+    bytes once for the weight's, once more when the input needs a gradient (as autograd computes them). Biases
+    are left out of the bytes: C_out numbers per layer."""
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.flops: dict[str, float] = {}
+        self.moved: dict[str, float] = {}
         self._stages: list[str] = []
         self._model = model
 
@@ -111,11 +127,16 @@ class GemmTally(StageTimer):
         finally:
             self._stages.pop()
 
-    def add(self, forward: float, weight: Tensor, inputs: Tensor) -> None:
+    def add(self, forward: float, moved: float, weight: Tensor, inputs: Tensor) -> None:
+        """Adds one layer's forward FLOPs and bytes to the current stage, and its gradients' to "backward"."""
         stage = self._stages[-1] if self._stages else "other"
         self.flops[stage] = self.flops.get(stage, 0.0) + forward
-        grads = int(weight.requires_grad) + int(inputs.requires_grad)
-        self.flops["backward"] = self.flops.get("backward", 0.0) + forward * grads
+        self.moved[stage] = self.moved.get(stage, 0.0) + moved
+        # under no_grad (inference) the parameters still require a gradient, but none is computed
+        grads = (int(weight.requires_grad) + int(inputs.requires_grad)) if torch.is_grad_enabled() else 0
+        if grads:
+            self.flops["backward"] = self.flops.get("backward", 0.0) + forward * grads
+            self.moved["backward"] = self.moved.get("backward", 0.0) + moved * grads
 
     def _dense_hook(self, module: nn.Module, inputs: tuple, output: Tensor) -> None:
         x = inputs[0]
@@ -125,11 +146,15 @@ class GemmTally(StageTimer):
             forward = 2.0 * x.numel() * module.out_channels * module.weight[0, 0].numel() / module.groups
         else:  # nn.Conv2d
             forward = 2.0 * output.numel() * module.weight[0].numel()
-        self.add(forward, module.weight, x)
+        moved = sum(t.numel() * t.element_size() for t in (x, module.weight, output))
+        self.add(forward, float(moved), module.weight, x)
 
     def _pair_conv(self, features, weight, bias, pair_in, pair_out, counts, num_out, identity):
         rows = sum(counts) + (num_out if identity is not None else 0)  # SubM's centre pairs are implied
-        self.add(2.0 * rows * weight.shape[-2] * weight.shape[-1], weight, features)
+        cin, cout = weight.shape[-2], weight.shape[-1]
+        size = features.element_size()
+        moved = rows * cin * size + rows * cout * size + weight.numel() * weight.element_size() + num_out * cout * size
+        self.add(2.0 * rows * cin * cout, float(moved), weight, features)
         return self._pair_conv_impl(features, weight, bias, pair_in, pair_out, counts, num_out, identity)
 
     _pair_conv_impl = staticmethod(sparse_conv.pair_conv)
@@ -165,6 +190,21 @@ def gemm_rate(repeats: int = 10) -> float:
             t0 = time.perf_counter()
             product()
             best_rate = max(best_rate, flops / (time.perf_counter() - t0))
+    return best_rate
+
+
+def copy_rate(repeats: int = 10, numbers: int = 1 << 26) -> float:
+    """Best bytes/s of dst.copy_(src) at this thread count, src and dst float32 of `numbers` elements (256 MB
+    by default: far beyond any cache), counting each copy as its bytes read plus its bytes written."""
+    src = torch.ones(numbers)
+    dst = torch.empty_like(src)
+    moved = 2.0 * src.numel() * src.element_size()
+    dst.copy_(src)  # the first touch of dst's pages costs page faults, not bandwidth
+    best_rate = 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        dst.copy_(src)
+        best_rate = max(best_rate, moved / (time.perf_counter() - t0))
     return best_rate
 
 
@@ -204,40 +244,83 @@ def bev_support_flops(bev: BEVBackbone, features: Tensor) -> tuple[float, float]
     return dense, support
 
 
-def floor_step(model: BtcDet, dataset, index: int) -> tuple[dict[str, float], dict[str, float], tuple[float, float]]:
-    """(seconds, FLOPs) per stage of one more training step, the tallied one, and its bev_support_flops."""
+@dataclasses.dataclass
+class FloorRun:
+    """One tallied run: seconds, FLOPs and bytes moved per stage (GemmTally), and its bev_support_flops."""
+
+    seconds: dict[str, float]
+    flops: dict[str, float]
+    moved: dict[str, float]
+    bev_flops: tuple[float, float]
+
+
+def floor_run(model: BtcDet, step) -> FloorRun:
+    """The FloorRun of step(timer) (train_step or infer_step with the model, dataset and frame bound), run
+    once more with a GemmTally as its timer."""
     seen: list[Tensor] = []
     hook = model.bev.register_forward_pre_hook(lambda module, inputs: seen.append(inputs[0].detach()))
     tally = GemmTally(model)
     try:
         with tally:
-            seconds = train_step(model, dataset, index, tally)
+            seconds = step(tally)
     finally:
         hook.remove()
-    return seconds, tally.flops, bev_support_flops(model.bev, seen[0])
+    return FloorRun(seconds, tally.flops, tally.moved, bev_support_flops(model.bev, seen[0]))
 
 
-def print_floor(seconds: dict[str, float], flops: dict[str, float], bev_flops: tuple[float, float],
-                rate: float) -> None:
-    print(f"GEMM floor of one training step (KITTI frame), at {rate / 1e9:.1f} GFLOP/s (the best product rate "
-          "measured in this process)")
-    print(f"{'stage':<12}{'GFLOP':>10}{'floor s':>10}{'measured s':>12}{'measured/floor':>16}")
-    for stage in [*TRAIN_STAGES, *sorted(set(flops) - set(TRAIN_STAGES)), "total"]:  # "other": outside every stage
-        f = sum(flops.values()) if stage == "total" else flops.get(stage, 0.0)
-        s = sum(seconds.values()) if stage == "total" else seconds.get(stage, 0.0)
-        ratio = f"{s / (f / rate):>16.2f}" if f else f"{'-':>16}"
-        print(f"{stage:<12}{f / 1e9:>10.1f}{f / rate:>10.2f}{s:>12.3f}{ratio}")
-    dense, support = bev_flops
-    if abs(dense - flops["bev"]) > 1e-9 * dense:
+def floor_rows(run: FloorRun, stages: tuple[str, ...], rate: float, bandwidth: float) -> list[tuple]:
+    """(stage, FLOPs, arithmetic floor s, bytes, traffic floor s, floor s, bound, measured s, measured / floor or
+    None where the floor is 0) per stage, then "total": its floor is the sum of the stages' floors and its
+    bound "arith" or "traffic" where every stage with a floor has that bound, else "mixed". Stages outside
+    `stages` that hold work ("other": outside every stage) come after them."""
+    rows, bounds = [], set()
+    names = [*stages, *sorted((set(run.flops) | set(run.moved)) - set(stages))]
+    for stage in names:
+        f, b, s = run.flops.get(stage, 0.0), run.moved.get(stage, 0.0), run.seconds.get(stage, 0.0)
+        arith, traffic = f / rate, b / bandwidth
+        floor = max(arith, traffic)
+        bound = ("arith" if arith >= traffic else "traffic") if floor else "-"
+        if floor:
+            bounds.add(bound)
+        rows.append((stage, f, arith, b, traffic, floor, bound, s, s / floor if floor else None))
+    floor = sum(r[5] for r in rows)
+    total = sum(run.seconds.values())
+    rows.append(("total", sum(r[1] for r in rows), sum(r[2] for r in rows), sum(r[3] for r in rows),
+                 sum(r[4] for r in rows), floor, bounds.pop() if len(bounds) == 1 else "mixed", total,
+                 total / floor if floor else None))
+    return rows
+
+
+def print_floor(title: str, run: FloorRun, stages: tuple[str, ...], rate: float, bandwidth: float,
+                target: float, training: bool) -> None:
+    """Prints the floor_rows table of one tallied run, its total floor against `target` seconds and the BEV
+    network off its constant; raises RuntimeError where bev_support_flops and the tally disagree on the BEV
+    network's FLOPs."""
+    print(f"roofline floor of {title} (KITTI frame): arithmetic at {rate / 1e9:.1f} GFLOP/s (the best product "
+          f"rate), traffic at {bandwidth / 1e9:.1f} GB/s (the best copy bandwidth), both measured in this process")
+    print(f"{'stage':<12}{'GFLOP':>9}{'arith s':>9}{'GB moved':>10}{'traffic s':>11}{'floor s':>9}{'bound':>9}"
+          f"{'measured s':>12}{'measured/floor':>16}")
+    rows = floor_rows(run, stages, rate, bandwidth)
+    for stage, f, arith, b, traffic, floor, bound, s, ratio in rows:
+        shown = f"{ratio:>16.2f}" if ratio is not None else f"{'-':>16}"
+        print(f"{stage:<12}{f / 1e9:>9.1f}{arith:>9.2f}{b / 1e9:>10.2f}{traffic:>11.2f}{floor:>9.2f}{bound:>9}"
+              f"{s:>12.3f}{shown}")
+    dense, support = run.bev_flops
+    if abs(dense - run.flops["bev"]) > 1e-9 * dense:
         raise RuntimeError(f"bev_support_flops counts {dense:.4g} FLOPs for the BEV network, the tally "
-                           f"{flops['bev']:.4g}: one of them misses a layer")
-    print(f"floor {sum(flops.values()) / rate:.2f} s against the 3.0 s target")
-    # every BEV conv needs its weight's and its input's gradient (Psi trains), each over the same cells
-    saved = 3.0 * (dense - support)
+                           f"{run.flops['bev']:.4g}: one of them misses a layer")
+    floor = rows[-1][5]
+    print(f"floor {floor:.2f} s against the {target} s target")
+    # in training every BEV conv needs its weight's and its input's gradient (Psi trains), each over the same
+    # cells; the bytes are kept as they are, so the cut floor is if anything too high
+    cut = dict(run.flops, bev=support)
+    if training:
+        cut["backward"] = run.flops["backward"] - 2.0 * (dense - support)
+    cut_floor = floor_rows(dataclasses.replace(run, flops=cut), stages, rate, bandwidth)[-1][5]
     print(f"bev off its constant: {1 - support / dense:.0%} of the BEV convs' forward FLOPs make cells that "
           f"equal the map's per-channel constant; computing only the rest ({support / 1e9:.1f} of "
-          f"{dense / 1e9:.1f} GFLOP, and by estimate the same share of the backward) would bring the floor to "
-          f"{(sum(flops.values()) - saved) / rate:.2f} s")
+          f"{dense / 1e9:.1f} GFLOP" + (", and by estimate the same share of the backward" if training else "")
+          + f", bytes as they are) would bring the floor to {cut_floor:.2f} s")
 
 
 SYNC_TARGETS = {"train": 100, "infer": 40}
@@ -316,7 +399,9 @@ def syncs(args: argparse.Namespace) -> None:
 def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
     """{column: {stage: best seconds}} for the KITTI frame (when the sample is there) and a synthetic one."""
     torch.set_num_threads(args.threads)
-    rate = gemm_rate() if args.floor else 0.0  # measured first too: a process that has trained runs it slower
+    # measured first too: a process that has trained runs them slower
+    rate = gemm_rate() if args.floor else 0.0
+    bandwidth = copy_rate() if args.floor else 0.0
     config = load_config(args.config)
     torch.manual_seed(0)
     model = BtcDet(config)
@@ -330,7 +415,11 @@ def measure(args: argparse.Namespace) -> dict[str, dict[str, float]]:
             columns[f"KITTI {args.frame} train"] = best(lambda: train_step(model, train_ds, index), args.repeats)
             columns[f"KITTI {args.frame} infer"] = best(lambda: infer_step(model, test_ds, index), args.repeats)
             if args.floor:
-                print_floor(*floor_step(model, train_ds, index), max(rate, gemm_rate()))
+                train = floor_run(model, lambda timer: train_step(model, train_ds, index, timer))
+                infer = floor_run(model, lambda timer: infer_step(model, test_ds, index, timer))
+                rate, bandwidth = max(rate, gemm_rate()), max(bandwidth, copy_rate())
+                print_floor("one training step", train, TRAIN_STAGES, rate, bandwidth, 3.0, training=True)
+                print_floor("one inference", infer, INFER_STAGES, rate, bandwidth, 1.5, training=False)
         if not args.no_synth:
             synth = dataclasses.replace(SynthConfig(), frames=4, train_fraction=1.0)
             write_dataset(tmp / "synth", synth, progress=False)
@@ -365,7 +454,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-synth", action="store_true", help="time the KITTI frame only")
-    parser.add_argument("--floor", action="store_true", help="also print the training step's GEMM floor (see above)")
+    parser.add_argument("--floor", action="store_true",
+                        help="also print the roofline floors of a training step and an inference (see above)")
     parser.add_argument("--syncs", action="store_true",
                         help="count host-device synchronisations instead of timing (see above)")
     parser.add_argument("--against", help="a baseline checkout to time in the same run (see above)")
