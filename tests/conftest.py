@@ -14,6 +14,17 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 
+def benchmark(name: str):
+    """The script benchmarks/NAME.py as a module, imported by name from that folder (it is no package): by name,
+    so processes a benchmark spawns can unpickle its functions."""
+    import importlib
+    import sys
+
+    if str(REPO / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(REPO / "benchmarks"))
+    return importlib.import_module(name)
+
+
 def kitti_sample_root() -> Path | None:
     env = os.environ.get("BTCDET_KITTI_SAMPLE")
     root = Path(env) if env else REPO.parent / "shared" / "kitti_sample"

@@ -4,26 +4,22 @@ refused."""
 
 from __future__ import annotations
 
-import importlib
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 from btc_model.train import train
+from conftest import benchmark
 
 REPO = Path(__file__).resolve().parents[1]
 HISTORY_KEYS = ("train_seconds", "resumed_at_step", "commit")
 
 
 def bench_ablation():
-    # Imported by name from the benchmarks folder: the sweep's spawned processes unpickle run_variant from it.
-    if str(REPO / "benchmarks") not in sys.path:
-        sys.path.insert(0, str(REPO / "benchmarks"))
-    return importlib.import_module("bench_ablation")
+    return benchmark("bench_ablation")  # the sweep's spawned processes unpickle run_variant from it
 
 
 def losses(log: Path) -> list[dict]:

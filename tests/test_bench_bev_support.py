@@ -3,23 +3,19 @@ network's in evaluation, at every layer masked and in the hybrid; in training it
 
 from __future__ import annotations
 
-import importlib
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 from btc_model.bev import BEVBackbone
-from conftest import assert_usage_error
+from conftest import assert_usage_error, benchmark
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def bench():
-    if str(REPO / "benchmarks") not in sys.path:
-        sys.path.insert(0, str(REPO / "benchmarks"))
-    return importlib.import_module("bench_bev_support")
+    return benchmark("bench_bev_support")
 
 
 def test_masked_forward_equals_the_dense_network():

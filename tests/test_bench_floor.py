@@ -3,9 +3,7 @@ FlopCounterMode on the same layers, and a sparse conv's equal a brute-force coun
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
-import sys
 from pathlib import Path
 
 import torch
@@ -13,17 +11,13 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from btc_model.sparse import SparseConv3d, SparseTensor, SubMConv3d
-from conftest import assert_usage_error
+from conftest import assert_usage_error, benchmark
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def bench_train():
-    spec = importlib.util.spec_from_file_location("bench_train", REPO / "benchmarks" / "bench_train.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("bench_train", module)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark("bench_train")
 
 
 class Dense(nn.Module):

@@ -4,9 +4,6 @@ no_grad; copy_rate measures a copy; floor_rows takes each stage's larger floor a
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -14,17 +11,11 @@ from torch import nn
 
 from btc_model.sparse import SparseConv3d, SparseTensor, SubMConv3d
 from btc_model.sparse import conv as conv_module
-
-REPO = Path(__file__).resolve().parents[1]
+from conftest import benchmark
 
 
 def bench_train():
-    """The benchmark script imported by path (the benchmarks folder is no package)."""
-    spec = importlib.util.spec_from_file_location("bench_train", REPO / "benchmarks" / "bench_train.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("bench_train", module)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark("bench_train")
 
 
 @pytest.fixture
