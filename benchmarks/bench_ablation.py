@@ -48,7 +48,7 @@ from btc_model.data.dataset import DataSources
 from btc_model.demo import KittiDemo, VariantRun, run_demo
 from btc_model.detector import BtcDet
 from btc_model.infer import evaluate_model
-from btc_model.train import dataset_from_config, load_checkpoint, train
+from btc_model.train import dataset_from_config, load_checkpoint, train, usable_cpus
 from btc_prep.gtdb import build_gtdb
 from btc_prep.runtime import write_bytes_atomic
 from btc_prep.synth import write_dataset
@@ -255,7 +255,7 @@ def demo_record(run: VariantRun, seed: int, wall: float, commit: str) -> dict:
             "apbev_r40": run.result.ap("Car", "bev", "moderate", recall_points=40) or 0.0,
             "recall07": extra["detection recall (3D IoU)"]["recall@0.7"],
             "proposal_recall07": extra["proposal recall (3D IoU)"]["recall@0.7"], "occ_f1": f1,
-            "train_seconds": round(run.train_seconds, 1), "resumed_at_step": 0, "threads": torch.get_num_threads(),
+            "train_seconds": round(run.train_seconds, 1), "resumed_at_step": 0, "threads": run.threads,
             "demo_seconds": round(wall, 1), "commit": commit}
 
 
@@ -318,7 +318,7 @@ def main() -> None:
             records, ran = demo_sweep(out, seeds)
         walls = sorted({r["demo_seconds"] for r in records})
         print(f"\nthe KITTI demo (./run.sh demo --seed S) for seeds {seeds}: {ran} demos this call; each took "
-              f"{walls[0]:.0f}-{walls[-1]:.0f} s from synth to figures, {torch.get_num_threads()} cores; Car "
+              f"{walls[0]:.0f}-{walls[-1]:.0f} s from synth to figures, {usable_cpus()} cores; Car "
               "moderate, AP at IoU 0.7 on its val frames")
         report(records, seeds, list(DEMO_VARIANTS), DEMO_METRICS,
                (DEMO_METRICS[0], DEMO_METRICS[2], DEMO_METRICS[4]))

@@ -247,6 +247,24 @@ def compare_kitti(runs: list[VariantRun]) -> str:
 
 
 @dataclass(frozen=True)
+class VariantTask:
+    """One detector of the demo to train and evaluate: its config, the prepared data, where its run and its
+    predictions go, its torch threads (None: as they are) and whether it shows progress bars."""
+
+    dataset: DemoDataset
+    config: BtcDetConfig
+    sources: DataSources
+    run_dir: Path
+    eval_dir: Path
+    threads: int | None = None
+    progress: bool = True
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant or "BtcDet"
+
+
+@dataclass(frozen=True)
 class VariantRun:
     """One trained and evaluated detector of the demo (what a training process hands back)."""
 
@@ -256,20 +274,20 @@ class VariantRun:
     result: Any  # the dataset's metric
     train_seconds: float
     evaluate_seconds: float
+    threads: int  # torch threads it trained at
 
 
-def _train_and_evaluate(task: tuple) -> VariantRun:
+def _train_and_evaluate(task: VariantTask) -> VariantRun:
     """Train (or continue, or reuse a finished) run of one variant and evaluate it: the body of a demo process."""
-    dataset, config, sources, run_dir, eval_dir, threads, progress = task
-    if threads is not None:
-        torch.set_num_threads(threads)
-    resume = (run_dir / "latest.pt").is_file()  # a rerun on the same --out continues (or reuses) the run
+    if task.threads is not None:
+        torch.set_num_threads(task.threads)
+    resume = (task.run_dir / "latest.pt").is_file()  # a rerun on the same --out continues (or reuses) the run
     t0 = time.perf_counter()
-    run = train(config, sources, run_dir, resume=resume, progress=progress)
+    run = train(task.config, task.sources, task.run_dir, resume=resume, progress=task.progress)
     t1 = time.perf_counter()
-    result = dataset.evaluate(run, config, sources, eval_dir, progress)
-    return VariantRun(config.variant or "BtcDet", run.checkpoint, run.state.step, result, t1 - t0,
-                      time.perf_counter() - t1)
+    result = task.dataset.evaluate(run, task.config, task.sources, task.eval_dir, task.progress)
+    return VariantRun(task.variant, run.checkpoint, run.state.step, result, t1 - t0, time.perf_counter() - t1,
+                      torch.get_num_threads())
 
 
 def _logged_steps(log: Path) -> int:
@@ -279,7 +297,7 @@ def _logged_steps(log: Path) -> int:
         return 0
 
 
-def train_variants(tasks: list[tuple], steps: int, progress: bool) -> list[VariantRun]:
+def train_variants(tasks: list[VariantTask], progress: bool) -> list[VariantRun]:
     """Every task through _train_and_evaluate: in one process each, at an equal share of the usable CPUs (one
     training process hardly gains from a second thread, two side by side nearly double the work done), with one
     progress bar over all their steps; in this process, one after the other, where there is a single CPU."""
@@ -287,9 +305,12 @@ def train_variants(tasks: list[tuple], steps: int, progress: bool) -> list[Varia
     if len(tasks) == 1 or cpus < 2:
         return [_train_and_evaluate(task) for task in tasks]
     threads = max(1, cpus // len(tasks))
-    tasks = [(*task[:5], threads, False) for task in tasks]
-    logs = [task[3] / "log.jsonl" for task in tasks]
-    names = " + ".join(task[1].variant or "BtcDet" for task in tasks)
+    tasks = [dataclasses.replace(task, threads=threads, progress=False) for task in tasks]
+    logs = [task.run_dir / "log.jsonl" for task in tasks]
+    first = tasks[0]
+    frames = len(dataset_from_config(first.config, first.sources, training=True))
+    steps = first.config.optim.epochs * epoch_steps(frames, first.config.optim.batch_size)
+    names = " + ".join(task.variant for task in tasks)
     with process_pool(len(tasks)) as pool, tqdm(total=steps * len(tasks), desc=f"train {names}", unit="step",
                                                  disable=not progress) as bar:
         pending = pool.map_async(_train_and_evaluate, tasks, chunksize=1)
@@ -351,12 +372,10 @@ def run_demo(out_dir: str | Path, frames: int = DEMO_FRAMES, seed: int = 0, epoc
                                                      progress=progress))
     log(baked.format())
     # The main model in out_dir/run, each comparison variant V in out_dir/V/run (its predictions beside it).
-    tasks = [(dataset, config, sources, out_dir / "run", out_dir, None, progress)]
-    tasks += [(dataset, with_variant(config, v), sources, out_dir / v / "run", out_dir / v, None, progress)
-              for v in dataset.compare_with]
-    frames = len(dataset_from_config(config, sources, training=True))
-    steps = config.optim.epochs * epoch_steps(frames, config.optim.batch_size)
-    runs = stage("train and evaluate", lambda: train_variants(tasks, steps, progress))
+    tasks = [VariantTask(dataset, config, sources, out_dir / "run", out_dir, progress=progress)]
+    tasks += [VariantTask(dataset, with_variant(config, v), sources, out_dir / v / "run", out_dir / v,
+                          progress=progress) for v in dataset.compare_with]
+    runs = stage("train and evaluate", lambda: train_variants(tasks, progress))
     main = runs[0]
     model = model_from_checkpoint(main.checkpoint)
     figures = stage("figures", lambda: dataset.figures(model, config, sources, main.result, out_dir, progress))

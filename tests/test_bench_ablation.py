@@ -129,7 +129,7 @@ def test_demo_sweep_records_each_seed_once_and_reports_both_detectors(tmp_path, 
         calls.append(seed)
         work.mkdir(parents=True)
         runs = [bench.VariantRun(v, work / v / "latest.pt", 256, _Result(30.0 + seed + (5 if v == "BtcDet" else 0)),
-                                 100.0, 10.0) for v in bench.DEMO_VARIANTS]
+                                 100.0, 10.0, 1) for v in bench.DEMO_VARIANTS]
         return type("Demo", (), {"runs": runs})()
 
     monkeypatch.setattr(bench, "run_demo", fake_demo)
@@ -139,7 +139,7 @@ def test_demo_sweep_records_each_seed_once_and_reports_both_detectors(tmp_path, 
     assert ran == 2 and calls == [0, 1] and not (tmp_path / "demo-seed1" / "left.txt").exists()
     by = {(r["variant"], r["seed"]): r for r in records}
     assert by[("BtcDet", 1)]["ap3d_r40"] == 36.0 and by[("BtcDet_1", 1)]["apbev_r40"] == 51.0
-    assert by[("BtcDet", 0)]["proposal_recall07"] == 0.35 and by[("BtcDet", 0)]["demo_seconds"] >= 0
+    assert by[("BtcDet", 0)]["proposal_recall07"] == 0.35 and by[("BtcDet", 0)]["threads"] == 1 and by[("BtcDet", 0)]["demo_seconds"] >= 0
     again, ran = bench.demo_sweep(tmp_path, [0, 1])
     assert ran == 0 and calls == [0, 1] and again == records
     capsys.readouterr()
